@@ -1,0 +1,203 @@
+"""The LIBERO environment as every stage sees it: reset to a fixed init state, step, success, views.
+
+    env = LiberoEnv("object", task=0, view="unseen_left", image_size=128)
+    obs = env.reset(init_state=3)        # settle steps included
+    obs, success, done = env.step(action)
+    obs["agentview"], obs["wrist"]       # (H, W, 3) uint8, upright
+    obs["proprio"]                       # (8,) float32: eef pos, eef axis-angle, gripper qpos
+    obs["state"]                         # flat MuJoCo state (what the HDF5 `states` hold)
+
+The view survives every reset: LIBERO's default `hard_reset=True` rebuilds the MuJoCo model on
+`reset()`, so the wrapper re-applies the camera pose after each one.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .conventions import CAMERA_NAMES, MOVABLE_CAMERA, SETTLE_ACTION, VIEW_ORDER, proprio_from_parts, upright
+from .gl import configure_gl
+from .suites import Task, get_suite, get_task
+from .views import CameraInfo, View, mat_to_quat, optical_axis_pivot, resolve_views
+
+DEFAULT_SETTLE_STEPS = 10  # zero-motion, gripper-open steps after set_init_state (OpenVLA convention)
+
+
+class _DropMacroWarning(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "macro" not in record.getMessage()
+
+
+logging.getLogger("robosuite_logs").addFilter(_DropMacroWarning())
+
+
+@dataclass(frozen=True)
+class CameraDefault:
+    pos: np.ndarray
+    quat: np.ndarray
+    fovy: float
+    pivot: np.ndarray
+
+
+class LiberoEnv:
+    def __init__(self, suite: str, task: int | str | Task, view: str | View = "original",
+                 image_size: int = 128, render: bool = True, settle_steps: int = DEFAULT_SETTLE_STEPS,
+                 max_steps: int | None = None, hard_reset: bool = True):
+        configure_gl()
+        if not isinstance(image_size, int) or not 8 <= image_size <= 1024:
+            raise ValueError(f"image_size must be an integer in [8, 1024], got {image_size!r}")
+        self.suite = get_suite(suite)
+        self.task = task if isinstance(task, Task) else get_task(self.suite.name, task)
+        self.family = self.task.family
+        self.image_size = image_size
+        self.render_enabled = render
+        self.settle_steps = settle_steps
+        self.max_steps = max_steps or self.suite.max_steps
+        self._view = self._as_view(view)
+        self._init_states: np.ndarray | None = None
+        self._camera_default: CameraDefault | None = None
+        self.steps = 0
+        self.raw_obs: dict = {}
+
+        # Camera observables stay off: the wrapper renders each camera itself from the current state
+        # (see _observe), so an image is a pure function of (state, view) and re-rendering a stored
+        # state reproduces it exactly.
+        from libero.libero.envs.env_wrapper import ControlEnv
+        self._env = ControlEnv(bddl_file_name=str(self.task.bddl_file), camera_names=list(CAMERA_NAMES),
+                               camera_heights=image_size, camera_widths=image_size, hard_reset=hard_reset,
+                               use_camera_obs=False, has_renderer=False, has_offscreen_renderer=render)
+
+    # ---- views ------------------------------------------------------------------------------
+    def _as_view(self, view: str | View) -> View:
+        if isinstance(view, View):
+            return view
+        views = resolve_views(view, self.family)
+        if len(views) != 1:
+            raise ValueError(f"expected one view, got {len(views)} from {view!r}")
+        return views[0]
+
+    @property
+    def view(self) -> View:
+        return self._view
+
+    def set_view(self, view: str | View) -> None:
+        """Move the agentview camera; takes effect now and survives every later reset."""
+        self._view = self._as_view(view)
+        if self._camera_default is not None:
+            self._apply_view()
+
+    @property
+    def sim(self):
+        return self._env.sim
+
+    def _camera_id(self) -> int:
+        return self.sim.model.camera_name2id(MOVABLE_CAMERA)
+
+    def _apply_view(self) -> None:
+        model = self.sim.model
+        cid = self._camera_id()
+        if self._camera_default is None:  # read once: later reads could see a moved camera
+            pos = np.array(model.cam_pos[cid], dtype=np.float64)
+            quat = np.array(model.cam_quat[cid], dtype=np.float64)
+            plane_z = float(np.asarray(self._env.env.workspace_offset)[2])
+            self._camera_default = CameraDefault(pos, quat, float(model.cam_fovy[cid]),
+                                                 optical_axis_pivot(pos, quat, plane_z))
+        d = self._camera_default
+        pos, quat = self._view.pose(d.pos, d.quat, d.pivot)
+        model.cam_pos[cid] = pos
+        model.cam_quat[cid] = quat
+        model.cam_fovy[cid] = d.fovy if self._view.fovy is None else self._view.fovy
+        self.sim.forward()
+
+    def camera(self, name: str = MOVABLE_CAMERA) -> CameraInfo:
+        """Intrinsics and world-from-camera extrinsics of a camera as it renders now."""
+        if self._camera_default is None:
+            raise RuntimeError("call reset() before camera(): the scene is built on the first reset")
+        model, data = self.sim.model, self.sim.data
+        cid = model.camera_name2id(name)
+        return CameraInfo(name=name, width=self.image_size, height=self.image_size,
+                          fovy=float(model.cam_fovy[cid]), pos=np.array(data.cam_xpos[cid]),
+                          quat=mat_to_quat(np.array(data.cam_xmat[cid]).reshape(3, 3)))
+
+    # ---- episode ----------------------------------------------------------------------------
+    @property
+    def init_states(self) -> np.ndarray:
+        if self._init_states is None:
+            self._init_states = self.task.init_states()
+        return self._init_states
+
+    def reset(self, init_state: int | np.ndarray = 0, settle_steps: int | None = None) -> dict:
+        """Reset the scene, load fixed init state `i` (or a given flat state), run the settle steps."""
+        if isinstance(init_state, (int, np.integer)):
+            n = len(self.init_states)
+            if not 0 <= int(init_state) < n:
+                raise ValueError(f"init state {init_state} out of range for task {self.task.name!r}; valid: 0..{n - 1}")
+            state = self.init_states[int(init_state)]
+        else:
+            state = np.asarray(init_state, dtype=np.float64)
+        self._env.reset()
+        self._apply_view()
+        self._env.set_init_state(state)
+        for _ in range(self.settle_steps if settle_steps is None else settle_steps):
+            self._env.step(SETTLE_ACTION)
+        self.steps = 0
+        return self._observe()
+
+    def step(self, action: np.ndarray) -> tuple[dict, bool, bool]:
+        """Apply one 7-D action. Returns (obs, success, done); done = success or step limit reached."""
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (7,):
+            raise ValueError(f"action must have shape (7,), got {action.shape}")
+        self._env.step(action)
+        self.steps += 1
+        success = bool(self._env.check_success())
+        return self._observe(), success, success or self.steps >= self.max_steps
+
+    def check_success(self) -> bool:
+        return bool(self._env.check_success())
+
+    def render_state(self, state: np.ndarray) -> dict:
+        """Observation for a stored flat simulator state, no physics step: re-rendering a demo."""
+        self.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
+        return self._observe()
+
+    def render_camera(self, state: np.ndarray, camera: str = MOVABLE_CAMERA) -> np.ndarray:
+        """Upright image of one camera for a stored flat simulator state (no physics step)."""
+        if not self.render_enabled:
+            raise RuntimeError("render_camera needs an environment created with render=True")
+        self.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
+        self.sim.forward()
+        return self._render(camera)
+
+    def _render(self, camera: str) -> np.ndarray:
+        return upright(self.sim.render(camera_name=camera, width=self.image_size, height=self.image_size))
+
+    def sim_state(self) -> np.ndarray:
+        return self._env.get_sim_state()
+
+    def _observe(self) -> dict:
+        # robosuite computes observations inside its substep loop, one integration step behind the
+        # state it ends on; recomputing kinematics first makes images and proprio match `state`.
+        self.sim.forward()
+        raw = self._env.env._get_observations(force_update=True)
+        self.raw_obs = raw
+        obs = {"proprio": proprio_from_parts(raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"]),
+               "state": self._env.get_sim_state()}
+        if self.render_enabled:
+            for cam, short in zip(CAMERA_NAMES, VIEW_ORDER):
+                obs[short] = self._render(cam)
+        return obs
+
+    def close(self) -> None:
+        env, self._env = getattr(self, "_env", None), None
+        if env is not None:
+            env.close()
+
+    def __enter__(self) -> "LiberoEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
