@@ -137,17 +137,19 @@ class CameraInfo:
 
 
 # ---- registry -----------------------------------------------------------------------------------
-# Unseen views, per scene family. The same three orbits suit every LIBERO family (all cameras look
-# down 32-39 deg from 0.9-1.3 m); a family whose scene needs other numbers overrides them here.
+# Unseen views, per scene family. All LIBERO agentview cameras look down 32-39 deg from 0.9-1.3 m,
+# so one set of orbits fits most families; where a scene needs other numbers it overrides them.
 _UNSEEN_BASE = {
     "unseen_left": dict(yaw=30.0),
     "unseen_right": dict(yaw=-30.0, elev=10.0),
     "unseen_high": dict(elev=20.0, dist=1.1),
 }
 FAMILY_UNSEEN: dict[str, dict[str, dict]] = {
-    fam: dict(_UNSEEN_BASE) for fam in
-    ("floor", "tabletop", "kitchen", "living_room", "study", "coffee_table")
+    fam: dict(_UNSEEN_BASE) for fam in ("floor", "kitchen", "living_room", "study", "coffee_table")
 }
+# Tabletop (spatial, goal): the wooden cabinet at the front left hides most of the table from the
+# low right orbit; a steeper, smaller turn keeps the workspace visible.
+FAMILY_UNSEEN["tabletop"] = {**_UNSEEN_BASE, "unseen_right": dict(yaw=-25.0, elev=20.0)}
 # Adapt3R (Wilcox et al. 2025) agentview presets: world-frame translations, then look at the scene.
 ADAPT3R = {
     "adapt3r_small": (0.0, 0.3, -0.1),

@@ -1,0 +1,1 @@
+"""Pipeline stages and the command line: `python -m pipeline <stage> --help`."""

@@ -1,0 +1,57 @@
+"""`python -m pipeline <stage> [--option value ...]`; `python -m pipeline <stage> --help` lists options."""
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+
+STAGES = {
+    "render": ("pipeline.render", "re-render stored demos at other camera views (from their states)"),
+    "views": ("pipeline.views_sheet", "contact sheet PNG of every named view, first task of each suite"),
+}
+# Stages whose issue has not landed yet: they say so instead of pretending.
+PLANNED = {
+    "demos": (3, "scripted-expert demos in the official LIBERO HDF5 layout"),
+    "features": (5, "frozen VGGT tokens of every demo frame into a zarr store"),
+    "train": (6, "train projector + trunk + head from the feature store"),
+    "eval": (7, "rollouts in LIBERO on the training view and unseen views"),
+}
+
+
+def usage() -> str:
+    lines = ["usage: python -m pipeline <stage> [options]", "", "stages:"]
+    lines += [f"  {k:<9} {v[1]}" for k, v in STAGES.items()]
+    lines += [f"  {k:<9} {v[1]} (not implemented yet: issue #{v[0]})" for k, v in PLANNED.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0 if argv else 2
+    stage, rest = argv[0], argv[1:]
+    if stage in PLANNED:
+        issue, what = PLANNED[stage]
+        print(f"error: stage '{stage}' ({what}) is not implemented yet: it is issue #{issue}", file=sys.stderr)
+        return 2
+    if stage not in STAGES:
+        print(f"error: unknown stage {stage!r}; valid: {', '.join([*STAGES, *PLANNED])}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(STAGES[stage][0])
+    try:
+        module.main(rest)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        if os.environ.get("GEOAWARE_DEBUG"):
+            raise
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: finished files are kept, partial ones were removed", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""Shared fixtures. Simulator fixtures are session-scoped: creating a LIBERO scene costs seconds."""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+torch_threads = os.environ.setdefault("OMP_NUM_THREADS", "2")
+
+
+@pytest.fixture(scope="session")
+def object_env():
+    """LIBERO-Object task 0, both cameras at 128x128; tests restore the original view when done."""
+    from sims.env import LiberoEnv
+    env = LiberoEnv("object", 0, image_size=128)
+    env.reset(0)
+    yield env
+    env.close()
+
+
+@pytest.fixture()
+def env(object_env):
+    object_env.set_view("original")
+    yield object_env
+    object_env.set_view("original")
+
+
+@pytest.fixture(scope="session")
+def recorded_demo(object_env):
+    """A short real rollout (random actions) recorded from init state 1 of LIBERO-Object task 0."""
+    from sims.record import Recorder
+    env = object_env
+    env.set_view("original")
+    obs = env.reset(1)
+    rec = Recorder(env)
+    rec.start(obs)
+    rng = np.random.default_rng(0)
+    for t in range(12):
+        action = np.r_[rng.uniform(-0.5, 0.5, 6), 1.0 if t > 6 else -1.0]
+        rec.add(obs, action)
+        obs, _, _ = env.step(action)
+    return rec.demo()
+
+
+@pytest.fixture()
+def demo_file(tmp_path, recorded_demo, object_env):
+    from sims.demos import DemoWriter, demo_path
+    path = demo_path(tmp_path / "demos", object_env.task.name)
+    with DemoWriter(path, object_env.task, image_size=128) as w:
+        w.add(recorded_demo)
+        w.add(recorded_demo)
+    return path

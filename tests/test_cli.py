@@ -1,0 +1,52 @@
+"""Stage commands: `make render` end to end on a recorded demo, and one-line errors for bad input."""
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from pipeline.paths import REPO_ROOT
+from sims.demos import DemoFile, view_path
+
+
+def run(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "pipeline", *args], cwd=REPO_ROOT, capture_output=True,
+                          text=True, env={**os.environ, **(env or {})}, timeout=600)
+
+
+def test_render_writes_views_next_to_the_demos_and_is_resumable(demo_file):
+    from pipeline.render import main
+    main(["--suite", "object", "--views", "unseen_left,yaw=-20,elev=5", "--data", str(demo_file.parent)])
+    out = view_path(demo_file, "unseen_left")
+    out2 = view_path(demo_file, "yaw=-20,elev=5")
+    assert out.parent.parent == demo_file.parent / "views"
+    with h5py.File(out) as f, DemoFile(demo_file) as src:
+        assert f["data"].attrs["view"] == "unseen_left"
+        assert sorted(f["data"].keys()) == ["demo_0", "demo_1"]
+        imgs = f["data/demo_0/obs/agentview_rgb"][()][:, ::-1]  # stored OpenGL-style like the source
+        orig = src.demo(0).agentview
+        assert imgs.shape == orig.shape == (12, 128, 128, 3)
+        assert np.abs(imgs.astype(int) - orig).mean() > 10  # a different viewpoint
+        assert f["data"].attrs["camera_K"].shape == (3, 3)
+    assert out2.exists()
+    mtime = out.stat().st_mtime_ns
+    main(["--suite", "object", "--views", "unseen_left", "--data", str(demo_file.parent)])
+    assert out.stat().st_mtime_ns == mtime  # finished files are not redone
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["render", "--suite", "nope"], "error: unknown suite 'nope'; valid: spatial, object, goal, long, 90"),
+    (["render", "--suite", "object", "--views", "sideways", "--data", "{demos}"], "error: unknown view 'sideways'; valid: original"),
+    (["render", "--suite", "object", "--tasks", "12", "--data", "{demos}"], "error: task index 12 out of range"),
+    (["render", "--suite", "object", "--data", "/nonexistent/dir"], "error: demo folder /nonexistent/dir does not exist"),
+    (["frobnicate"], "error: unknown stage 'frobnicate'"),
+    (["demos"], "not implemented yet: it is issue #3"),
+])
+def test_bad_input_gives_one_line_error_and_nonzero_exit(args, needle, demo_file):
+    args = [a.replace("{demos}", str(demo_file.parent)) for a in args]
+    r = run(*args)
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and needle in lines[0], r.stderr

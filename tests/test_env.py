@@ -1,0 +1,88 @@
+"""The LIBERO wrapper: stepping, success, proprio, views, and their survival across resets."""
+import numpy as np
+import pytest
+
+
+def test_reset_returns_upright_images_proprio_and_state(env):
+    obs = env.reset(0)
+    assert obs["agentview"].shape == (128, 128, 3) and obs["agentview"].dtype == np.uint8
+    assert obs["wrist"].shape == (128, 128, 3)
+    assert obs["proprio"].shape == (8,) and obs["proprio"].dtype == np.float32
+    import robosuite.utils.transform_utils as T
+    raw = env.raw_obs
+    expected = np.concatenate([raw["robot0_eef_pos"], T.quat2axisangle(raw["robot0_eef_quat"]), raw["robot0_gripper_qpos"]])
+    assert np.allclose(obs["proprio"], expected, atol=1e-6)
+    # upright: the floor (bottom rows) is nearer and brighter than the far wall (top rows) in this scene
+    img = obs["agentview"].astype(float)
+    assert img[-20:].mean() > img[:10].mean()
+
+
+def test_step_moves_the_end_effector_and_counts_steps(env):
+    obs = env.reset(0)
+    x0 = obs["proprio"][0]
+    for _ in range(10):
+        obs, success, done = env.step(np.array([1.0, 0, 0, 0, 0, 0, -1.0]))
+    assert env.steps == 10 and not success and not done
+    assert obs["proprio"][0] - x0 > 0.05  # +x action: the hand moved forward by several cm
+    with pytest.raises(ValueError, match=r"action must have shape \(7,\)"):
+        env.step(np.zeros(6))
+
+
+def test_success_is_reported_when_the_goal_holds(env):
+    env.reset(0)
+    assert not env.check_success()
+    sim = env.sim
+    basket = env.raw_obs["basket_1_pos"]
+    q = sim.data.get_joint_qpos("alphabet_soup_1_joint0").copy()
+    q[:3] = basket + np.array([0, 0, 0.06])  # drop the soup into the basket
+    sim.data.set_joint_qpos("alphabet_soup_1_joint0", q)
+    sim.forward()
+    for _ in range(10):
+        _, success, done = env.step(np.zeros(7))
+    assert success and done
+
+
+def test_original_view_is_the_scene_default_camera_exactly(env):
+    from sims.env import LiberoEnv
+    with LiberoEnv("object", 0, render=False) as fresh:  # the model as LIBERO builds it, untouched
+        cid = fresh.sim.model.camera_name2id("agentview")
+        pos, quat, fovy = (np.array(fresh.sim.model.cam_pos[cid]), np.array(fresh.sim.model.cam_quat[cid]),
+                           float(fresh.sim.model.cam_fovy[cid]))
+    env.set_view("unseen_left")
+    env.set_view("original")
+    cid = env.sim.model.camera_name2id("agentview")
+    assert np.array_equal(env.sim.model.cam_pos[cid], pos)
+    assert np.array_equal(env.sim.model.cam_quat[cid], quat)
+    assert env.sim.model.cam_fovy[cid] == fovy == 45.0
+
+
+def test_unseen_view_changes_agentview_not_wrist(env):
+    state = env.reset(0)["state"]
+    before = env.render_state(state)
+    env.set_view("unseen_left")
+    after = env.render_state(state)
+    assert np.abs(before["agentview"].astype(int) - after["agentview"]).mean() > 10
+    assert np.array_equal(before["wrist"], after["wrist"])
+    cam = env.camera()
+    assert np.linalg.norm(cam.pos - env._camera_default.pos) > 0.3
+    # the moved camera still looks at the pivot
+    assert np.allclose(cam.project(env._camera_default.pivot[None]), [[64, 64]], atol=1e-6)
+
+
+def test_view_survives_reset(env):
+    env.set_view("unseen_high")
+    expected = env.camera().pos.copy()
+    obs = env.reset(2)  # hard reset: LIBERO rebuilds the MuJoCo model
+    assert np.allclose(env.camera().pos, expected, atol=1e-9)
+    env.set_view("original")
+    obs_orig = env.render_state(obs["state"])
+    assert np.abs(obs["agentview"].astype(int) - obs_orig["agentview"]).mean() > 10
+
+
+def test_fovy_and_parametric_views(env):
+    env.reset(0)
+    env.set_view("fovy=60")
+    assert env.camera().fovy == 60.0
+    assert np.array_equal(env.camera().pos, env._camera_default.pos)
+    with pytest.raises(ValueError, match="out of range"):
+        env.reset(50)
