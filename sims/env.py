@@ -172,6 +172,9 @@ class LiberoEnv:
         return self._render(camera)
 
     def _render(self, camera: str) -> np.ndarray:
+        # robosuite's render() does not make its GL context current: with several envs in one process
+        # (or one closed after another was made) it would draw into the wrong context.
+        self.sim._render_context_offscreen.gl_ctx.make_current()
         return upright(self.sim.render(camera_name=camera, width=self.image_size, height=self.image_size))
 
     def sim_state(self) -> np.ndarray:

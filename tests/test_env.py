@@ -86,3 +86,15 @@ def test_fovy_and_parametric_views(env):
     assert np.array_equal(env.camera().pos, env._camera_default.pos)
     with pytest.raises(ValueError, match="out of range"):
         env.reset(50)
+
+
+def test_two_envs_in_one_process_each_render_their_own_scene(env):
+    from sims.env import LiberoEnv
+    state = env.reset(0)["state"]
+    before = env.render_camera(state)
+    other = LiberoEnv("object", 1, image_size=128)
+    other_img = other.reset(0)["agentview"]
+    assert np.abs(other_img.astype(int) - before).mean() > 1  # another task: other objects
+    assert np.array_equal(env.render_camera(state), before)
+    other.close()  # freeing another GL context must not disturb this one
+    assert np.array_equal(env.render_camera(state), before)
