@@ -137,6 +137,7 @@ class LiberoEnv:
             state = self.init_states[int(init_state)]
         else:
             state = np.asarray(init_state, dtype=np.float64)
+        self._make_current()
         self._env.reset()
         self._apply_view()
         self._env.set_init_state(state)
@@ -171,10 +172,16 @@ class LiberoEnv:
         self.sim.forward()
         return self._render(camera)
 
+    def _make_current(self) -> None:
+        # robosuite neither makes its GL context current before rendering nor before freeing it (hard
+        # reset, close). With several envs in one process it would draw into, or free the buffers of,
+        # another env's context. Every GL use here goes through this first.
+        ctx = getattr(self.sim, "_render_context_offscreen", None) if self._env is not None else None
+        if ctx is not None:
+            ctx.gl_ctx.make_current()
+
     def _render(self, camera: str) -> np.ndarray:
-        # robosuite's render() does not make its GL context current: with several envs in one process
-        # (or one closed after another was made) it would draw into the wrong context.
-        self.sim._render_context_offscreen.gl_ctx.make_current()
+        self._make_current()
         return upright(self.sim.render(camera_name=camera, width=self.image_size, height=self.image_size))
 
     def sim_state(self) -> np.ndarray:
@@ -194,9 +201,11 @@ class LiberoEnv:
         return obs
 
     def close(self) -> None:
-        env, self._env = getattr(self, "_env", None), None
-        if env is not None:
-            env.close()
+        if getattr(self, "_env", None) is None:
+            return
+        self._make_current()
+        env, self._env = self._env, None
+        env.close()
 
     def __enter__(self) -> "LiberoEnv":
         return self

@@ -96,5 +96,7 @@ def test_two_envs_in_one_process_each_render_their_own_scene(env):
     other_img = other.reset(0)["agentview"]
     assert np.abs(other_img.astype(int) - before).mean() > 1  # another task: other objects
     assert np.array_equal(env.render_camera(state), before)
+    other.reset(1)  # a hard reset frees and rebuilds the other env's GL context
+    assert np.array_equal(env.render_camera(state), before)
     other.close()  # freeing another GL context must not disturb this one
     assert np.array_equal(env.render_camera(state), before)
