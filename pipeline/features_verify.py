@@ -1,0 +1,98 @@
+"""`make features-verify STORE=<path>` (or SUITE=.. to check every store of a suite).
+
+Reports per store: demos complete, timesteps, bytes on disk, bytes per timestep, and a fidelity
+check: a sample of timesteps is recomputed with the recorded backbone (float32) and compared with
+what the store serves, as cosine similarity per token and relative L2 error; for int8 and bf16
+stores also against the fp16 rounding of the same tokens.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cache.dataset import TimestepBatches, to_torch
+from cache.store import FeatureStore
+from sims.demos import DemoFile
+
+from .config import parse
+from .paths import artifacts_root, demos_dir
+from .preprocess import prepare_views
+
+
+@dataclass
+class VerifyConfig:
+    """Check a feature store: completeness, size, and numerical fidelity on a sample."""
+    store: str | None = field(default=None, metadata={"help": "store path (default: every store of --suite)"})
+    suite: str = field(default="object", metadata={"help": "suite whose stores to check when --store is not given"})
+    data: str | None = field(default=None, metadata={"help": "demo folder for the fidelity sample (default $ARTIFACTS/demos/<suite>)"})
+    backbone: str | None = field(default=None, metadata={"help": "backbone for the sample (default: from the fingerprint; a path for real weights)"})
+    sample: int = field(default=8, metadata={"help": "timesteps to recompute (0 = skip the fidelity check)"})
+    artifacts: str | None = field(default=None, metadata={"help": "data root"})
+
+
+def _metrics(ref: np.ndarray, got: np.ndarray) -> tuple[float, float]:
+    """Mean per-token cosine and relative L2 error, ref/got [N, V, L, P, C]."""
+    r = ref.reshape(-1, ref.shape[-1]).astype(np.float64)
+    g = got.reshape(-1, got.shape[-1]).astype(np.float64)
+    cos = (r * g).sum(1) / np.maximum(np.linalg.norm(r, axis=1) * np.linalg.norm(g, axis=1), 1e-30)
+    return float(cos.mean()), float(np.linalg.norm(r - g) / max(np.linalg.norm(r), 1e-30))
+
+
+def verify(path: Path, cfg: VerifyConfig) -> dict:
+    s = FeatureStore(path)
+    done = s.done_flags()
+    steps = int(s.lengths[done].sum())
+    disk = s.disk_bytes()
+    rep = {"store": str(path), "dtype": s.dtype, "demos_done": int(done.sum()), "demos": len(done),
+           "timesteps": steps, "disk_bytes": disk, "bytes_per_timestep": disk / max(steps, 1),
+           "nominal_bytes_per_timestep": s.bytes_per_timestep}
+    if cfg.sample and done.any():
+        from policy.backbones import load_backbone
+        fp = s.fingerprint["backbone"]
+        src = cfg.backbone or (fp["weights"] if fp["weights"].startswith("random:") else "vggt-1b")
+        if src.startswith("random:"):
+            src = "random:" + fp["config"]
+            seed = int(fp["weights"].rsplit(":", 1)[1])
+        else:
+            seed = 0
+        model = load_backbone(src, s.fingerprint["layers"], seed=seed, device="cpu", precision="fp32")
+        if model.weights_id != fp["weights"]:
+            raise ValueError(f"{path}: backbone {model.weights_id} is not the one the store was built with ({fp['weights']})")
+        data = Path(cfg.data) if cfg.data else demos_dir(s.fingerprint["suite"], cfg.artifacts)
+        batches = TimestepBatches(s, demos=np.flatnonzero(done), batch_size=cfg.sample, seed=1234)
+        demos, ts = batches.sample(0)
+        served = to_torch(batches.batch_at(demos, ts))["tokens"].numpy()
+        frames = []
+        for d, t in zip(demos, ts):
+            ref = s.demos[int(d)]
+            with DemoFile(data / ref.file) as df:
+                demo = df.demo(ref.key)
+            frames.append(prepare_views(demo.agentview[t], demo.wrist[t], s.fingerprint["image_size"]))
+        with torch.inference_mode():
+            fresh = model(torch.stack(frames)).float().numpy()
+        rep["cosine_vs_fp32"], rep["rel_l2_vs_fp32"] = _metrics(fresh, served)
+        if s.dtype != "fp16":
+            rep["cosine_vs_fp16"], rep["rel_l2_vs_fp16"] = _metrics(fresh.astype(np.float16).astype(np.float32), served)
+    return rep
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = parse(VerifyConfig, argv, prog="make features-verify")
+    if cfg.store:
+        stores = [Path(cfg.store)]
+    else:
+        root = artifacts_root(cfg.artifacts) / "features" / cfg.suite
+        stores = sorted(root.glob("*.zarr")) if root.is_dir() else []
+        if not stores:
+            raise FileNotFoundError(f"no feature stores under {root}; run `make features SUITE={cfg.suite}` first")
+    print("| store | dtype | demos done | timesteps | MiB on disk | bytes/timestep | cosine vs fp32 | rel. L2 vs fp32 | cosine vs fp16 | rel. L2 vs fp16 |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for p in stores:
+        r = verify(p, cfg)
+        f = lambda k, fmt: (fmt % r[k]) if k in r else "-"  # noqa: E731
+        print(f"| {p.name} | {r['dtype']} | {r['demos_done']}/{r['demos']} | {r['timesteps']} | {r['disk_bytes'] / 2**20:.1f} "
+              f"| {r['bytes_per_timestep']:.0f} | {f('cosine_vs_fp32', '%.6f')} | {f('rel_l2_vs_fp32', '%.2e')} "
+              f"| {f('cosine_vs_fp16', '%.6f')} | {f('rel_l2_vs_fp16', '%.2e')} |")
