@@ -1,0 +1,20 @@
+"""Frozen vision backbones. `load_backbone(source, layers)` -> VGGTBackbone (see loading.py)."""
+
+from .loading import (
+    HEAD_PREFIXES,
+    LAYER_PRESETS,
+    CheckpointMismatchError,
+    file_sha256,
+    load_backbone,
+    random_state_dict,
+    read_checkpoint,
+    resolve_layers,
+    resolve_vggt_1b,
+)
+from .vggt import CONFIGS, VGGT_1B, VGGT_TINY, VGGTBackbone, VGGTConfig, count_parameters, gflops_per_timestep
+
+__all__ = [
+    "CONFIGS", "HEAD_PREFIXES", "LAYER_PRESETS", "VGGT_1B", "VGGT_TINY", "CheckpointMismatchError",
+    "VGGTBackbone", "VGGTConfig", "count_parameters", "file_sha256", "gflops_per_timestep", "load_backbone",
+    "random_state_dict", "read_checkpoint", "resolve_layers", "resolve_vggt_1b",
+]
