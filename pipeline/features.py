@@ -150,7 +150,16 @@ def encode_frames(model, frames: torch.Tensor, batch: int, device: torch.device)
     return torch.cat(outs).numpy()
 
 
-def run(cfg: FeaturesConfig, progress: bool = True) -> Path:
+@dataclass
+class FeaturesResult:
+    path: Path
+    demos: int        # demos encoded by this call
+    timesteps: int
+    wall_s: float     # encode phase: read + preprocess + forward + write, overlapped
+    forward_s: float  # of which in the backbone's forward
+
+
+def run(cfg: FeaturesConfig, progress: bool = True) -> FeaturesResult:
     suite = get_suite(cfg.suite).name
     if cfg.dtype not in ("fp16", "bf16", "int8"):
         raise ValueError(f"unknown dtype {cfg.dtype!r}; valid: fp16, bf16, int8")
@@ -247,9 +256,9 @@ def run(cfg: FeaturesConfig, progress: bool = True) -> Path:
     print(f"features: {n_done} demos, {total_steps} timesteps in {wall:.1f} s ({total_steps / max(wall, 1e-9):.1f} ts/s; "
           f"backbone {forward_s:.1f} s); store {complete}/{len(src.demos)} demos done, "
           f"{store.disk_bytes() / 2**20:.1f} MiB on disk")
-    return out
+    return FeaturesResult(out, n_done, total_steps, wall, forward_s)
 
 
 def main(argv: list[str] | None = None) -> None:
     cfg = parse(FeaturesConfig, argv, prog="make features")
-    print(run(cfg))
+    print(run(cfg).path)

@@ -56,3 +56,28 @@ def demo_file(tmp_path, recorded_demo, object_env):
         w.add(recorded_demo)
         w.add(recorded_demo)
     return path
+
+
+LENGTHS = (12, 11, 10, 9, 8, 7)
+
+
+@pytest.fixture(scope="session")
+def cache_demo_dir(tmp_path_factory, recorded_demo, object_env):
+    """Six real demos of different lengths (prefixes of one recorded rollout), one task."""
+    from dataclasses import replace
+    from sims.demos import DemoWriter, demo_path
+    folder = tmp_path_factory.mktemp("cache_demos")
+    with DemoWriter(demo_path(folder, object_env.task.name), object_env.task, image_size=128) as w:
+        for T in LENGTHS:
+            w.add(replace(recorded_demo, **{k: getattr(recorded_demo, k)[:T] for k in (
+                "actions", "states", "agentview", "wrist", "ee_states", "gripper_states", "joint_states", "robot_states")}))
+    return folder
+
+
+@pytest.fixture(scope="session")
+def tiny_store(cache_demo_dir, tmp_path_factory):
+    """fp16 feature store of `cache_demo_dir` with the vggt-tiny random-weight backbone."""
+    from pipeline.features import FeaturesConfig, run
+    out = tmp_path_factory.mktemp("store") / "fp16.zarr"
+    return run(FeaturesConfig(suite="object", data=str(cache_demo_dir), backbone="vggt-tiny", out=str(out), batch=5),
+               progress=False).path

@@ -18,27 +18,21 @@ from pipeline.paths import REPO_ROOT
 from pipeline.preprocess import prepare_views
 from sims.demos import DemoFile, DemoWriter, demo_path
 
-LENGTHS = (12, 11, 10, 9, 8, 7)
-
-
-@pytest.fixture(scope="module")
-def demo_dir(tmp_path_factory, recorded_demo, object_env):
-    """Six real demos of different lengths (prefixes of one recorded rollout)."""
-    folder = tmp_path_factory.mktemp("cache_demos")
-    with DemoWriter(demo_path(folder, object_env.task.name), object_env.task, image_size=128) as w:
-        for T in LENGTHS:
-            w.add(replace(recorded_demo, **{k: getattr(recorded_demo, k)[:T] for k in (
-                "actions", "states", "agentview", "wrist", "ee_states", "gripper_states", "joint_states", "robot_states")}))
-    return folder
+from conftest import LENGTHS
 
 
 def cfg(demo_dir, out, **kw):
     return FeaturesConfig(suite="object", data=str(demo_dir), backbone="vggt-tiny", out=str(out), batch=5, **kw)
 
 
-@pytest.fixture(scope="module")
-def fp16_store(demo_dir, tmp_path_factory):
-    return run(cfg(demo_dir, tmp_path_factory.mktemp("s") / "fp16.zarr"), progress=False)
+@pytest.fixture()
+def demo_dir(cache_demo_dir):
+    return cache_demo_dir
+
+
+@pytest.fixture()
+def fp16_store(tiny_store):
+    return tiny_store
 
 
 def features_cmd(demo_dir, out, *extra):
@@ -143,7 +137,7 @@ def test_fingerprint_mismatch_is_an_error(fp16_store, demo_dir):
 def test_int8_and_bf16_stores_dequantise_close_to_fp16(demo_dir, fp16_store, tmp_path):
     ref = FeatureStore(fp16_store).read_demo_tokens(0)
     for dtype, tol in (("bf16", 5e-3), ("int8", 2e-2)):
-        s = FeatureStore(run(cfg(demo_dir, tmp_path / f"{dtype}.zarr", dtype=dtype), progress=False))
+        s = FeatureStore(run(cfg(demo_dir, tmp_path / f"{dtype}.zarr", dtype=dtype), progress=False).path)
         got = s.read_demo_tokens(0)
         rel = np.linalg.norm(got - ref) / np.linalg.norm(ref)
         assert rel < tol, (dtype, rel)

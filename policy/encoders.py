@@ -1,0 +1,22 @@
+"""Language and proprioception encoders (BAKU): stored sentence embedding / 8-D proprio -> D_repr."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from torch import nn
+
+
+@dataclass
+class EncoderConfig:
+    lang_dim: int = 384      # all-MiniLM-L6-v2
+    proprio_dim: int = 8     # eef pos (3) + axis-angle (3) + gripper qpos (2)
+    d_repr: int = 512
+    hidden: int = 512
+
+
+def lang_encoder(cfg: EncoderConfig) -> nn.Module:
+    return nn.Sequential(nn.Linear(cfg.lang_dim, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.d_repr))
+
+
+def proprio_encoder(cfg: EncoderConfig) -> nn.Module:
+    return nn.Sequential(nn.Linear(cfg.proprio_dim, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.d_repr))

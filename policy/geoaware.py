@@ -1,0 +1,84 @@
+"""GeoAware policy: frozen-backbone tokens -> projector -> GPT trunk with language, proprio and a
+learned ACTION token -> action head.
+
+Token order into the trunk: [lang, agentview, wrist, proprio, ACTION]; with the causal mask the
+ACTION token (last) attends to everything and nothing attends to it. Its output feeds the head.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from .encoders import EncoderConfig, lang_encoder, proprio_encoder
+from .heads import HEADS
+from .projector import Projector, ProjectorConfig
+from .trunk import GPTTrunk, TrunkConfig
+
+
+@dataclass
+class PolicyConfig:
+    name: str = "geoaware"
+    head: str = "mlp"
+    chunk: int = 10
+    action_dim: int = 7
+    num_views: int = 2
+    projector: ProjectorConfig = field(default_factory=ProjectorConfig)
+    encoders: EncoderConfig = field(default_factory=EncoderConfig)
+    trunk: TrunkConfig = field(default_factory=TrunkConfig)
+    head_hidden: int = 256
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyConfig":
+        d = dict(d)
+        return cls(projector=ProjectorConfig(**d.pop("projector")), encoders=EncoderConfig(**d.pop("encoders")),
+                   trunk=TrunkConfig(**d.pop("trunk")), **d)
+
+
+class GeoAwarePolicy(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        if cfg.head not in HEADS:
+            raise ValueError(f"unknown head {cfg.head!r}; valid: {', '.join(HEADS)}")
+        if cfg.projector.d_repr != cfg.encoders.d_repr or cfg.trunk.d_in != cfg.encoders.d_repr:
+            raise ValueError("projector, encoders and trunk input must share d_repr")
+        self.cfg = cfg
+        self.projector = Projector(cfg.projector, cfg.num_views)
+        self.lang = lang_encoder(cfg.encoders)
+        self.proprio = proprio_encoder(cfg.encoders)
+        self.action_token = nn.Parameter(torch.zeros(1, 1, cfg.encoders.d_repr))
+        nn.init.normal_(self.action_token, std=0.02)
+        self.trunk = GPTTrunk(cfg.trunk)
+        head_cfg_cls, head_cls = HEADS[cfg.head]
+        self.head = head_cls(head_cfg_cls(d_in=cfg.trunk.width, hidden=cfg.head_hidden, chunk=cfg.chunk,
+                                          action_dim=cfg.action_dim))
+        # proprio normalisation (z-score), statistics of the training split; saved with the weights
+        self.register_buffer("proprio_mean", torch.zeros(cfg.encoders.proprio_dim))
+        self.register_buffer("proprio_std", torch.ones(cfg.encoders.proprio_dim))
+
+    def set_normalization(self, proprio_mean, proprio_std) -> None:
+        self.proprio_mean.copy_(torch.as_tensor(proprio_mean, dtype=torch.float32))
+        self.proprio_std.copy_(torch.as_tensor(proprio_std, dtype=torch.float32).clamp(min=1e-6))
+
+    def sequence(self, tokens: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """[B, 2 + V + 1, D_repr] trunk input: [lang, view_1..view_V, proprio, ACTION]."""
+        B = tokens.shape[0]
+        views = self.projector(tokens)                                        # [B, V, D]
+        p = self.proprio((proprio - self.proprio_mean) / self.proprio_std)
+        return torch.cat([self.lang(lang)[:, None], views, p[:, None], self.action_token.expand(B, 1, -1)], dim=1)
+
+    def encode(self, tokens: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        return self.trunk(self.sequence(tokens, lang, proprio))[:, -1]      # ACTION output [B, width]
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        h = self.encode(batch["tokens"], batch["lang"], batch["proprio"])
+        return self.head.loss(h, batch["actions"], batch["mask"])
+
+    @torch.no_grad()
+    def predict(self, tokens: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """Action chunk [B, K, 7]."""
+        return self.head.predict(self.encode(tokens, lang, proprio))

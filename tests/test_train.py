@@ -1,0 +1,149 @@
+"""Policy networks and the trainer on a tiny feature store (vggt-tiny, six short demos)."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from cache.store import FeatureStore
+from pipeline.train import TrainConfig, build_from_checkpoint, load_checkpoint, train
+from policy.factory import build_policy
+from policy.geoaware import PolicyConfig
+from policy.heads import MLPHead, MLPHeadConfig
+
+
+def tcfg(store, tmp_path, **kw):
+    base = dict(suite="object", store=str(store), steps=12, batch=8, log_every=1, val_every=6, ckpt_every=6,
+                val_batches=1, artifacts=str(tmp_path), run="t", threads=4)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def rows(run_dir):
+    return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def small_policy(**kw) -> torch.nn.Module:
+    cfg = PolicyConfig(**kw)
+    cfg.projector.in_dim, cfg.projector.num_layers = 128, 4
+    cfg.trunk.dropout = 0.0
+    torch.manual_seed(0)
+    return build_policy(cfg).eval()
+
+
+def test_policy_overfits_a_handful_of_demos(tiny_store, tmp_path):
+    ckpt = train(tcfg(tiny_store, tmp_path, steps=150, batch=16, val_frac=0.0, log_every=10, val_every=1000,
+                      ckpt_every=1000, run="overfit"), progress=False)
+    r = rows(ckpt.parent)
+    first, last = r[0]["train_loss"], r[-1]["train_loss"]
+    assert last < first / 10, (first, last)
+    assert (ckpt.parent / "loss.png").stat().st_size > 1000
+    ck = load_checkpoint(ckpt)
+    for key in ("policy_config", "backbone", "layers", "image_size", "views", "normalization", "lang_emb",
+                "tasks", "code_version", "preprocess"):
+        assert key in ck, key
+    assert ck["views"] == ["agentview", "wrist"] and ck["layers"] == [0, 1, 2, 3] and ck["image_size"] == 126
+    assert ck["backbone"]["weights"] == "random:vggt-tiny:0" and ck["lang_emb"].shape == (1, 384)
+    # the saved policy predicts the training chunks it fitted
+    model = build_from_checkpoint(ck)
+    from cache.dataset import TimestepBatches, to_torch
+    b = to_torch(TimestepBatches(tiny_store, batch_size=32, chunk=10).batch(5))
+    pred = model.predict(b["tokens"], b["lang"], b["proprio"])
+    err = (((pred - b["actions"]) ** 2).mean(-1) * b["mask"]).sum() / b["mask"].sum()
+    assert float(err) < first / 10
+
+
+def test_padded_chunk_positions_do_not_contribute():
+    head = MLPHead(MLPHeadConfig(d_in=16, hidden=16, chunk=4))
+    h = torch.randn(3, 16, requires_grad=True)
+    target = torch.rand(3, 4, 7) * 2 - 1
+    mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0], [1, 0, 0, 0]], dtype=torch.bool)
+    loss_a, _ = head.loss(h, target, mask)
+    (ga,) = torch.autograd.grad(loss_a, h)
+    target_b = target.clone()
+    target_b[~mask] = 123.0                      # garbage where the episode has ended
+    loss_b, _ = head.loss(h, target_b, mask)
+    (gb,) = torch.autograd.grad(loss_b, h)
+    assert torch.equal(loss_a, loss_b) and torch.equal(ga, gb)
+    pred = head(h).detach()
+    manual = ((pred - target) ** 2).mean(-1)[mask].mean()
+    assert torch.allclose(loss_a, manual)
+
+
+def test_resume_reproduces_the_uninterrupted_losses_exactly(tiny_store, tmp_path):
+    full = train(tcfg(tiny_store, tmp_path, run="full"), progress=False)
+    part = train(tcfg(tiny_store, tmp_path, run="part", steps=6), progress=False)
+    assert load_checkpoint(part)["step"] == 6
+    resumed = train(tcfg(tiny_store, tmp_path, run="part", resume=True), progress=False)
+    a, b = rows(full.parent), rows(resumed.parent)
+    assert [x["step"] for x in b] == list(range(1, 13))
+    assert [x["train_loss"] for x in a] == [x["train_loss"] for x in b]
+    assert [x["val_loss"] for x in a] == [x["val_loss"] for x in b]
+    sa, sb = load_checkpoint(full)["model"], load_checkpoint(resumed)["model"]
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_causal_mask_hides_the_action_token_from_earlier_tokens():
+    model = small_policy()
+    tokens, lang, proprio = torch.randn(2, 2, 4, 86, 128), torch.randn(2, 384), torch.randn(2, 8)
+    seq = model.sequence(tokens, lang, proprio)                  # [lang, agent, wrist, proprio, ACTION]
+    assert seq.shape == (2, 5, 512)
+    out = model.trunk(seq)
+    seq2 = seq.clone()
+    seq2[:, -1] += 5.0                                            # change only the ACTION token
+    out2 = model.trunk(seq2)
+    assert torch.equal(out[:, :-1], out2[:, :-1]) and not torch.allclose(out[:, -1], out2[:, -1])
+    seq3 = seq.clone()
+    seq3[:, 0] += 5.0                                             # the ACTION token sees the language token
+    assert not torch.allclose(model.trunk(seq3)[:, -1], out[:, -1])
+
+
+def test_projector_shared_or_per_view():
+    shared, per_view = small_policy(), small_policy()
+    per_view.cfg.projector.shared = False
+    from policy.projector import Projector
+    p = Projector(per_view.cfg.projector, 2)
+    assert len(shared.projector.views) == 1 and len(p.views) == 2
+    x = torch.randn(3, 2, 4, 86, 128)
+    y = shared.projector(x)
+    assert y.shape == (3, 2, 512)
+    swapped = shared.projector(x.flip(1))                         # shared weights: views are symmetric
+    assert torch.allclose(y.flip(1), swapped, atol=1e-6)
+    with pytest.raises(ValueError, match="expects 4 layers x 128 channels"):
+        shared.projector(torch.randn(1, 2, 3, 86, 128))
+
+
+def test_incomplete_store_and_bad_configs_are_refused(tiny_store, tmp_path):
+    broken = tmp_path / "broken.zarr"
+    shutil.copytree(tiny_store, broken)
+    s = FeatureStore(broken, mode="r+")
+    s.root["done"][2] = False
+    with pytest.raises(ValueError, match="is incomplete: 1 of 6 demos not done"):
+        train(tcfg(broken, tmp_path), progress=False)
+    with pytest.raises(ValueError, match="unknown head 'diffusion'; valid: mlp"):
+        train(tcfg(tiny_store, tmp_path, head="diffusion"), progress=False)
+    with pytest.raises(ValueError, match="steps must be >= 1"):
+        train(tcfg(tiny_store, tmp_path, steps=0), progress=False)
+    with pytest.raises(ValueError, match="is for suite 'object', not 'spatial'"):
+        train(tcfg(tiny_store, tmp_path, suite="spatial"), progress=False)
+    with pytest.raises(FileNotFoundError, match="--resume: no checkpoint"):
+        train(tcfg(tiny_store, tmp_path, run="never", resume=True), progress=False)
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_store, tmp_path, monkeypatch):
+    import pipeline.train as T
+    real = T.to_torch
+    calls = {"n": 0}
+
+    def poisoned(batch, device="cpu", dtype=torch.float32):
+        out = real(batch, device, dtype)
+        calls["n"] += 1
+        if calls["n"] == 9:                                       # step 9: NaN features
+            out["tokens"] = out["tokens"] * float("nan")
+        return out
+
+    monkeypatch.setattr(T, "to_torch", poisoned)
+    with pytest.raises(FloatingPointError, match=r"non-finite loss nan at step 8.*step 6\) is kept"):
+        train(tcfg(tiny_store, tmp_path, run="nan", ckpt_every=3, val_every=100), progress=False)
+    assert load_checkpoint(tmp_path / "runs" / "nan" / "last.pt")["step"] == 6
