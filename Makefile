@@ -18,9 +18,26 @@ TASKS ?=
 VIEWS ?=
 DATA ?=
 IMAGE_SIZE ?=
+N ?=
+SEED ?=
+WORKERS ?=
+NOISE ?=
+EPISODES ?=
+BACKBONE ?=
+LAYERS ?=
+DTYPE ?=
+BATCH ?=
+SHARD ?=
+STORE ?=
+HEAD ?=
+STEPS ?=
+LR ?=
+RESUME ?=
+RUN ?=
+NPROC ?= 1
 opt = $(if $(strip $(2)),--$(1) $(2))
 
-.PHONY: setup sysdeps test demos features train eval render views bench bench-sim bench-backbone clean-venv help
+.PHONY: setup sysdeps test demos coverage features features-verify train eval render views bench bench-sim bench-backbone clean-venv help
 
 help:
 	@echo "make setup                       create .venv and install everything (idempotent)"
@@ -28,7 +45,12 @@ help:
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
 	@echo "make views                       contact sheet of every named view (docs/views.png)"
 	@echo "make bench                       benchmarks (simulator wrapper overhead, backbone speed)"
-	@echo "make demos | features | train | eval   pipeline stages (see README)"
+	@echo "make demos SUITE=object [TASKS=0,3] [N=50] [SEED=0] [WORKERS=2] [NOISE=0.0]   scripted-expert demos"
+	@echo "make coverage SUITE=object [EPISODES=50]   expert success rate per task"
+	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path] [LAYERS=even4] [DTYPE=fp16|bf16|int8] [SHARD=i/n]"
+	@echo "make features-verify [STORE=path | SUITE=object]   completeness, size, fidelity of feature stores"
+	@echo "make train SUITE=object [HEAD=mlp] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N]"
+	@echo "make eval    later pipeline stage (see README)"
 
 setup: sysdeps $(STAMP)
 
@@ -72,7 +94,27 @@ render: setup
 views: setup
 	$(PY) -m pipeline views $(call opt,suites,$(SUITE)) $(call opt,out,$(OUT))
 
-demos features train eval: setup
+demos: setup
+	$(PY) -m pipeline demos $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,seed,$(SEED)) $(call opt,workers,$(WORKERS)) $(call opt,noise,$(NOISE)) $(call opt,data,$(DATA))
+
+coverage: setup
+	$(PY) -m pipeline coverage $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS))
+
+features: setup
+	$(PY) -m pipeline features $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,tasks,$(TASKS)) $(call opt,backbone,$(BACKBONE)) $(call opt,layers,$(LAYERS)) $(call opt,dtype,$(DTYPE)) $(call opt,batch,$(BATCH)) $(call opt,shard,$(SHARD))
+
+features-verify: setup
+	$(PY) -m pipeline features-verify $(call opt,store,$(STORE)) $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,backbone,$(BACKBONE))
+
+TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,head,$(HEAD)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run,$(RUN))
+train: setup
+ifeq ($(NPROC),1)
+	$(PY) -m pipeline train $(TRAIN_ARGS)
+else
+	$(VENV)/bin/torchrun --standalone --nproc_per_node=$(NPROC) -m pipeline train $(TRAIN_ARGS)
+endif
+
+eval: setup
 	$(PY) -m pipeline $@
 
 # ---- benchmarks ------------------------------------------------------------------------------

@@ -8,12 +8,13 @@ import sys
 STAGES = {
     "render": ("pipeline.render", "re-render stored demos at other camera views (from their states)"),
     "views": ("pipeline.views_sheet", "contact sheet PNG of every named view, first task of each suite"),
+    "features": ("pipeline.features", "frozen VGGT tokens of every demo frame into a zarr feature store"),
+    "features-verify": ("pipeline.features_verify", "report on a feature store: completeness, size, int8 error"),
+    "train": ("pipeline.train", "train projector + trunk + head from the feature store alone"),
 }
 # Stages whose issue has not landed yet: they say so instead of pretending.
 PLANNED = {
     "demos": (3, "scripted-expert demos in the official LIBERO HDF5 layout"),
-    "features": (5, "frozen VGGT tokens of every demo frame into a zarr store"),
-    "train": (6, "train projector + trunk + head from the feature store"),
     "eval": (7, "rollouts in LIBERO on the training view and unseen views"),
 }
 
@@ -41,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(STAGES[stage][0])
     try:
         module.main(rest)
-    except (ValueError, FileNotFoundError, KeyError) as e:
+    except (ValueError, FileNotFoundError, KeyError, OverflowError, FloatingPointError) as e:
         if os.environ.get("GEOAWARE_DEBUG"):
             raise
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
