@@ -41,21 +41,32 @@ def _drop_cache(paths) -> None:
         os.close(fd)
 
 
+def synthetic_store(root: Path, demos: int, steps: int, flat: Path | None = None) -> FeatureStore:
+    """An fp16 store of random tokens at the real size (and, optionally, the same bytes in one flat file)."""
+    rng = np.random.default_rng(0)
+    refs = [DemoRef(0, "synthetic_demo.hdf5", f"demo_{i}", steps) for i in range(demos)]
+    fp = {"suite": "object", "backbone": {"weights": "synthetic"}, "layers": [4, 11, 17, 23], "image_size": 126,
+          "views": ["agentview", "wrist"], "dtype": "fp16", "sources": {}, "preprocess": "synthetic"}
+    store = FeatureStore.create_or_open(root / "bench.zarr", fp, refs, [{"name": "t", "instruction": "x"}],
+                                        np.zeros((1, 384), np.float32), SHAPE)
+    f = open(flat, "wb") if flat else None
+    for i in range(demos):
+        x = rng.standard_normal((steps, *SHAPE), dtype=np.float32).astype(np.float16)
+        store.write_demo(i, x, rng.uniform(-1, 1, (steps, 7)), rng.standard_normal((steps, 8)))
+        if f:
+            f.write(x.tobytes())
+    if f:
+        f.close()
+    return store
+
+
 def bench_reader(root: Path, demos: int = 16, steps: int = 64, batches: int = 12, batch: int = 64,
                  threads: int = 16) -> dict:
     rng = np.random.default_rng(0)
-    refs = [DemoRef(0, "synthetic_demo.hdf5", f"demo_{i}", steps) for i in range(demos)]
-    fp = {"suite": "bench", "backbone": {"weights": "synthetic"}, "layers": [4, 11, 17, 23], "image_size": 126,
-          "views": ["agentview", "wrist"], "dtype": "fp16", "sources": {}}
-    store = FeatureStore.create_or_open(root / "bench.zarr", fp, refs, [{"name": "t", "instruction": "x"}],
-                                        np.zeros((1, 384), np.float32), SHAPE)
-    chunk = int(np.prod(SHAPE)) * 2
     flat = root / "flat.bin"
-    with open(flat, "wb") as f:
-        for i in range(demos):
-            x = rng.standard_normal((steps, *SHAPE), dtype=np.float32).astype(np.float16)
-            store.write_demo(i, x, np.zeros((steps, 7)), np.zeros((steps, 8)))
-            f.write(x.tobytes())
+    root.mkdir(parents=True, exist_ok=True)
+    synthetic_store(root, demos, steps, flat)
+    chunk = int(np.prod(SHAPE)) * 2
     shard_files = [p for p in (root / "bench.zarr" / "tokens").rglob("*") if p.is_file() and p.name != "zarr.json"]
     plan = [(rng.integers(demos, size=batch), rng.integers(steps, size=batch)) for _ in range(batches)]
 

@@ -108,3 +108,41 @@ def to_torch(batch: dict, device: str | torch.device = "cpu", dtype: torch.dtype
         tok = tok.to(dtype) * scales.unsqueeze(-2)
     out["tokens"] = tok.to(dtype)
     return out
+
+
+class Prefetcher:
+    """Produce `fn(step)` for steps start.. on a background thread, `depth` batches ahead.
+
+    The shard reads release the GIL, so reading the next batch overlaps the current training step.
+    """
+
+    def __init__(self, fn, start: int, stop: int, depth: int = 2):
+        import queue
+        import threading
+        self._q: queue.Queue = queue.Queue(maxsize=depth)
+        self._stop = threading.Event()
+
+        def work():
+            try:
+                for step in range(start, stop):
+                    if self._stop.is_set():
+                        return
+                    self._q.put((step, fn(step), None))
+            except BaseException as e:  # noqa: BLE001 - re-raised in the consumer
+                self._q.put((None, None, e))
+
+        self._thread = threading.Thread(target=work, daemon=True, name="prefetch")
+        self._thread.start()
+
+    def get(self, step: int):
+        got, value, err = self._q.get()
+        if err is not None:
+            raise err
+        if got != step:
+            raise RuntimeError(f"prefetcher out of order: wanted step {step}, got {got}")
+        return value
+
+    def close(self) -> None:
+        self._stop.set()
+        while not self._q.empty():
+            self._q.get_nowait()

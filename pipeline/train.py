@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cache.dataset import TimestepBatches, to_torch
+from cache.dataset import Prefetcher, TimestepBatches, to_torch
 from cache.store import FeatureStore, code_version
 from policy.factory import build_policy
 from policy.geoaware import PolicyConfig
@@ -283,16 +283,18 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     bar = tqdm(total=cfg.steps, initial=start, unit="step", desc=f"train {run_name}", disable=not progress or rank != 0)
     last_good = start
     t_log, n_log, loss_acc = time.perf_counter(), 0, 0.0
+    prefetch = Prefetcher(batches.batch, start, cfg.steps)
     with open(metrics_path, "a") if rank == 0 else open(os.devnull, "w") as mlog:
         for step in range(start, cfg.steps):
             lr = lr_at(step, cfg)
             for g in opt.param_groups:
                 g["lr"] = lr
-            batch = to_torch(batches.batch(step), device)
+            batch = to_torch(prefetch.get(step), device)
             with autocast:
                 loss, _ = model(batch)
             if not torch.isfinite(loss):
                 bar.close()
+                prefetch.close()
                 raise FloatingPointError(f"non-finite loss {loss.item()} at step {step}; the last good checkpoint "
                                          f"({ckpt_path}, step {last_good}) is kept")
             opt.zero_grad(set_to_none=True)
@@ -323,6 +325,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
                 checkpoint(s)
                 last_good = s
     bar.close()
+    prefetch.close()
     if rank == 0:
         plot_losses(metrics_path, run_dir / "loss.png")
     if world > 1:

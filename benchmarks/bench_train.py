@@ -1,0 +1,112 @@
+"""Trainer benchmarks (ratios in one run, this machine):
+
+loader:   train step time reading batches from the zarr store (prefetched, as `make train` does)
+          against the same batches already in memory: the loader must not be the bottleneck (<= 1.2x).
+cache:    the same step with the frozen backbone run live on the batch's images, i.e. what the cache
+          saves. The live backbone cost is measured on a few timesteps and scaled to the batch (on the
+          CPU its time is linear in timesteps).
+memory:   peak RSS of a short training run on a small and on a 4x larger store (must not grow).
+Synthetic fp16 tokens at the real size (2 x 4 x 86 x 2048), full-size policy.
+
+    python -m benchmarks.bench_train [--batch 16] [--steps 6]
+"""
+from __future__ import annotations
+
+import argparse
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from benchmarks.bench_cache import synthetic_store
+from cache.dataset import Prefetcher, TimestepBatches, to_torch
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _train_steps(store_path: Path, batch: int, steps: int, in_memory: bool) -> float:
+    from pipeline.train import TrainConfig, make_optimizer, policy_config
+    from cache.store import FeatureStore
+    from policy.factory import build_policy
+    store = FeatureStore(store_path)
+    torch.manual_seed(0)
+    cfg = TrainConfig(batch=batch)
+    model = build_policy(policy_config(cfg, store)).train()
+    opt = make_optimizer(model, cfg)
+    data = TimestepBatches(store, batch_size=batch, chunk=10, seed=0)
+    cached = [data.batch(s) for s in range(steps + 1)] if in_memory else None
+    source = (lambda s: cached[s]) if in_memory else None
+    pre = None if in_memory else Prefetcher(data.batch, 0, steps + 1)
+
+    def one(s):
+        b = to_torch(source(s) if in_memory else pre.get(s))
+        loss, _ = model(b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    one(0)  # warm-up
+    t = time.perf_counter()
+    for s in range(1, steps + 1):
+        one(s)
+    return (time.perf_counter() - t) / steps
+
+
+def _live_backbone_per_timestep(n: int = 2) -> float:
+    from policy.backbones import load_backbone
+    model = load_backbone("random:vggt-1b", "even4", device="cpu")
+    x = torch.rand(n, 2, 3, 126, 126)
+    with torch.inference_mode():
+        model(x[:1])
+        t = time.perf_counter()
+        model(x)
+    return (time.perf_counter() - t) / n
+
+
+def _rss_child(store: str, batch: int) -> None:
+    _train_steps(Path(store), batch, 3, in_memory=False)
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--steps", type=int, default=6)
+    p.add_argument("--rss-child", default=None, help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    if a.rss_child:
+        return _rss_child(a.rss_child, a.batch)
+    base = ROOT / "artifacts" / "bench"
+    base.mkdir(parents=True, exist_ok=True)
+    root = Path(tempfile.mkdtemp(dir=base))
+    try:
+        small = synthetic_store(root / "small", demos=4, steps=32).path
+        large = synthetic_store(root / "large", demos=16, steps=32).path
+        rss = {}  # first: Linux keeps a process's peak RSS across exec, so spawn before loading big models
+        for name, s in (("small", small), ("large", large)):
+            out = subprocess.run([sys.executable, "-m", "benchmarks.bench_train", "--rss-child", str(s), "--batch", str(a.batch)],
+                                 cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+            rss[name] = int(out[-1]) / 1024
+        t_store = _train_steps(large, a.batch, a.steps, in_memory=False)
+        t_mem = _train_steps(large, a.batch, a.steps, in_memory=True)
+        t_live = _live_backbone_per_timestep()
+        print(f"train step, batch {a.batch}, full-size policy, CPU ({torch.get_num_threads()} threads), {a.steps} steps:")
+        print("| case | s/step | ratio |\n|---|---|---|")
+        print(f"| batches in memory | {t_mem:.3f} | 1.00 |")
+        print(f"| batches from the zarr store (prefetched) | {t_store:.3f} | {t_store / t_mem:.2f} |")
+        live = t_mem + a.batch * t_live
+        print(f"| backbone live on the batch (VGGT-1B random, {t_live:.2f} s/timestep x {a.batch}) | {live:.1f} | {live / t_mem:.0f} |")
+        print(f"peak RSS: store of 4 demos {rss['small']:.0f} MiB, 16 demos {rss['large']:.0f} MiB "
+              f"({rss['large'] / rss['small']:.2f}x)")
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
