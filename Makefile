@@ -106,7 +106,7 @@ features: setup
 features-verify: setup
 	$(PY) -m pipeline features-verify $(call opt,store,$(STORE)) $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,backbone,$(BACKBONE))
 
-TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,head,$(HEAD)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run,$(RUN))
+TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,head,$(HEAD)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run-name,$(RUN))
 train: setup
 ifeq ($(NPROC),1)
 	$(PY) -m pipeline train $(TRAIN_ARGS)

@@ -62,7 +62,7 @@ class TrainConfig:
     log_every: int = field(default=100, metadata={"help": "metrics line every N steps"})
     seed: int = field(default=0, metadata={"help": "seed (weights, dropout, batches)"})
     resume: bool = field(default=False, metadata={"help": "continue from the run's last checkpoint"})
-    run: str | None = field(default=None, metadata={"help": "run name (default <suite>_<policy>_<head>_s<seed>)"})
+    run_name: str | None = field(default=None, metadata={"help": "run name (default <suite>_<policy>_<head>_s<seed>)"})
     device: str = field(default="auto", metadata={"help": "auto, cpu or cuda"})
     tensorboard: bool = field(default=False, metadata={"help": "also log to TensorBoard (needs tensorboard installed)"})
     threads: int = field(default=16, metadata={"help": "reader threads"})
@@ -199,7 +199,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     if device.type == "cuda" and world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
         torch.cuda.set_device(device)
-    run_name = cfg.run or f"{suite}_{cfg.policy}_{cfg.head}_s{cfg.seed}"
+    run_name = cfg.run_name or f"{suite}_{cfg.policy}_{cfg.head}_s{cfg.seed}"
     run_dir = artifacts_root(cfg.artifacts) / "runs" / run_name
     ckpt_path = run_dir / "last.pt"
     metrics_path = run_dir / "metrics.jsonl"
@@ -236,7 +236,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
             print(f"train: {ckpt_path} already has {start} >= {cfg.steps} steps")
             return ckpt_path
     elif rank == 0 and ckpt_path.exists():
-        raise ValueError(f"run {run_dir} already has a checkpoint; pass --resume 1 to continue or --run <new name>")
+        raise ValueError(f"run {run_dir} already has a checkpoint; pass --resume 1 to continue or --run-name <new name>")
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     core = model.module if world > 1 else model

@@ -15,7 +15,7 @@ from policy.heads import MLPHead, MLPHeadConfig
 
 def tcfg(store, tmp_path, **kw):
     base = dict(suite="object", store=str(store), steps=12, batch=8, log_every=1, val_every=6, ckpt_every=6,
-                val_batches=1, artifacts=str(tmp_path), run="t", threads=4)
+                val_batches=1, artifacts=str(tmp_path), run_name="t", threads=4)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -34,7 +34,7 @@ def small_policy(**kw) -> torch.nn.Module:
 
 def test_policy_overfits_a_handful_of_demos(tiny_store, tmp_path):
     ckpt = train(tcfg(tiny_store, tmp_path, steps=150, batch=16, val_frac=0.0, log_every=10, val_every=1000,
-                      ckpt_every=1000, run="overfit"), progress=False)
+                      ckpt_every=1000, run_name="overfit"), progress=False)
     r = rows(ckpt.parent)
     first, last = r[0]["train_loss"], r[-1]["train_loss"]
     assert last < first / 10, (first, last)
@@ -72,10 +72,10 @@ def test_padded_chunk_positions_do_not_contribute():
 
 
 def test_resume_reproduces_the_uninterrupted_losses_exactly(tiny_store, tmp_path):
-    full = train(tcfg(tiny_store, tmp_path, run="full"), progress=False)
-    part = train(tcfg(tiny_store, tmp_path, run="part", steps=6), progress=False)
+    full = train(tcfg(tiny_store, tmp_path, run_name="full"), progress=False)
+    part = train(tcfg(tiny_store, tmp_path, run_name="part", steps=6), progress=False)
     assert load_checkpoint(part)["step"] == 6
-    resumed = train(tcfg(tiny_store, tmp_path, run="part", resume=True), progress=False)
+    resumed = train(tcfg(tiny_store, tmp_path, run_name="part", resume=True), progress=False)
     a, b = rows(full.parent), rows(resumed.parent)
     assert [x["step"] for x in b] == list(range(1, 13))
     assert [x["train_loss"] for x in a] == [x["train_loss"] for x in b]
@@ -128,7 +128,7 @@ def test_incomplete_store_and_bad_configs_are_refused(tiny_store, tmp_path):
     with pytest.raises(ValueError, match="is for suite 'object', not 'spatial'"):
         train(tcfg(tiny_store, tmp_path, suite="spatial"), progress=False)
     with pytest.raises(FileNotFoundError, match="--resume: no checkpoint"):
-        train(tcfg(tiny_store, tmp_path, run="never", resume=True), progress=False)
+        train(tcfg(tiny_store, tmp_path, run_name="never", resume=True), progress=False)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_store, tmp_path, monkeypatch):
@@ -145,5 +145,22 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_store, tm
 
     monkeypatch.setattr(T, "to_torch", poisoned)
     with pytest.raises(FloatingPointError, match=r"non-finite loss nan at step 8.*step 6\) is kept"):
-        train(tcfg(tiny_store, tmp_path, run="nan", ckpt_every=3, val_every=100), progress=False)
+        train(tcfg(tiny_store, tmp_path, run_name="nan", ckpt_every=3, val_every=100), progress=False)
     assert load_checkpoint(tmp_path / "runs" / "nan" / "last.pt")["step"] == 6
+
+
+def test_torchrun_two_ranks_train_with_ddp(tiny_store, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+    torchrun = Path(sys.executable).parent / "torchrun"
+    r = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "pipeline", "train", "--suite", "object",
+                        "--store", str(tiny_store), "--steps", "4", "--batch", "4", "--log-every", "2", "--val-every", "4",
+                        "--run-name", "ddp", "--artifacts", str(tmp_path)],
+                       cwd=Path(__file__).resolve().parent.parent, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    ckpt = tmp_path / "runs" / "ddp" / "last.pt"
+    assert r.stdout.strip().splitlines()[-1] == str(ckpt)           # printed once, by rank 0
+    assert load_checkpoint(ckpt)["step"] == 4
+    assert [x["step"] for x in rows(ckpt.parent)] == [2, 4]
+    assert not any(k.startswith("module.") for k in load_checkpoint(ckpt)["model"])
