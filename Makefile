@@ -35,9 +35,13 @@ LR ?=
 RESUME ?=
 RUN ?=
 NPROC ?= 1
+CKPT ?=
+MAX_STEPS ?=
+VIDEO ?=
+EXEC ?=
 opt = $(if $(strip $(2)),--$(1) $(2))
 
-.PHONY: setup sysdeps test demos coverage features features-verify train eval render views bench bench-sim bench-backbone clean-venv help
+.PHONY: setup sysdeps test demos coverage features features-verify train eval render views bench bench-sim bench-backbone bench-cache bench-train clean-venv help
 
 help:
 	@echo "make setup                       create .venv and install everything (idempotent)"
@@ -50,7 +54,7 @@ help:
 	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path] [LAYERS=even4] [DTYPE=fp16|bf16|int8] [SHARD=i/n]"
 	@echo "make features-verify [STORE=path | SUITE=object]   completeness, size, fidelity of feature stores"
 	@echo "make train SUITE=object [HEAD=mlp] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N]"
-	@echo "make eval    later pipeline stage (see README)"
+	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk]"
 
 setup: sysdeps $(STAMP)
 
@@ -115,16 +119,22 @@ else
 endif
 
 eval: setup
-	$(PY) -m pipeline $@
+	$(PY) -m pipeline eval $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,max-steps,$(MAX_STEPS)) $(call opt,workers,$(WORKERS)) $(call opt,video,$(VIDEO)) $(call opt,exec,$(EXEC)) $(call opt,backbone,$(BACKBONE))
 
 # ---- benchmarks ------------------------------------------------------------------------------
-bench: bench-sim bench-backbone
+bench: bench-sim bench-backbone bench-cache bench-train
 
 bench-sim: setup
 	$(PY) -m benchmarks.bench_sim $(call opt,suite,$(SUITE))
 
 bench-backbone: setup
 	$(PY) -m benchmarks.bench_backbone
+
+bench-cache: setup
+	$(PY) -m benchmarks.bench_cache
+
+bench-train: setup
+	$(PY) -m benchmarks.bench_train
 
 clean-venv:
 	rm -rf $(VENV)

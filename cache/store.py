@@ -240,3 +240,16 @@ def _short(v) -> str:
 
 def now_iso() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def storage_roundtrip(tokens: np.ndarray, dtype: str) -> np.ndarray:
+    """What the store would serve for `tokens` (float32 [..., P, C]) stored as `dtype`: live
+    evaluation applies this so the policy sees tokens of the precision it was trained on."""
+    x = np.asarray(tokens, dtype=np.float32)
+    if dtype == "fp16":
+        return x.astype(np.float16).astype(np.float32)
+    if dtype == "bf16":
+        return bf16_to_f32(bf16_bits(x))
+    if dtype == "int8":
+        return dequantize_int8(*quantize_int8(x))
+    raise ValueError(f"unknown dtype {dtype!r}; valid: {', '.join(DTYPES)}")

@@ -11,11 +11,11 @@ STAGES = {
     "features": ("pipeline.features", "frozen VGGT tokens of every demo frame into a zarr feature store"),
     "features-verify": ("pipeline.features_verify", "report on a feature store: completeness, size, int8 error"),
     "train": ("pipeline.train", "train projector + trunk + head from the feature store alone"),
+    "eval": ("pipeline.eval", "rollouts in LIBERO with the live backbone on the training and unseen views"),
 }
 # Stages whose issue has not landed yet: they say so instead of pretending.
 PLANNED = {
     "demos": (3, "scripted-expert demos in the official LIBERO HDF5 layout"),
-    "eval": (7, "rollouts in LIBERO on the training view and unseen views"),
 }
 
 

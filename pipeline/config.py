@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import types
 import typing
 
 
 def _caster(tp):
     origin = typing.get_origin(tp)
-    if origin is typing.Union or str(origin) == "types.UnionType":  # Optional[X] / X | None
+    if origin is typing.Union or origin is types.UnionType:  # Optional[X] / X | None
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         return _caster(args[0]) if len(args) == 1 else str
     if tp is bool:

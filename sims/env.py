@@ -13,6 +13,7 @@ The view survives every reset: LIBERO's default `hard_reset=True` rebuilds the M
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,6 +61,7 @@ class LiberoEnv:
         self._camera_default: CameraDefault | None = None
         self.steps = 0
         self.raw_obs: dict = {}
+        self.timings = {"sim": 0.0, "render": 0.0}  # seconds spent in physics / observation+rendering
 
         # Camera observables stay off: the wrapper renders each camera itself from the current state
         # (see _observe), so an image is a pure function of (state, view) and re-rendering a stored
@@ -151,10 +153,15 @@ class LiberoEnv:
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (7,):
             raise ValueError(f"action must have shape (7,), got {action.shape}")
+        t0 = time.perf_counter()
         self._env.step(action)
         self.steps += 1
         success = bool(self._env.check_success())
-        return self._observe(), success, success or self.steps >= self.max_steps
+        t1 = time.perf_counter()
+        obs = self._observe()
+        self.timings["sim"] += t1 - t0
+        self.timings["render"] += time.perf_counter() - t1
+        return obs, success, success or self.steps >= self.max_steps
 
     def check_success(self) -> bool:
         return bool(self._env.check_success())

@@ -50,3 +50,23 @@ def test_bad_input_gives_one_line_error_and_nonzero_exit(args, needle, demo_file
     assert r.returncode == 2
     lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
     assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+def test_dataclass_flags_get_their_annotated_types():
+    from dataclasses import dataclass
+    from pipeline.config import parse
+
+    @dataclass
+    class C:
+        a: int = 1
+        b: int | None = None
+        c: float = 0.5
+        d: bool = False
+        e: str | None = None
+
+    c = parse(C, ["--a", "3", "--b", "7", "--c", "2.5", "--d", "1", "--e", "x"])
+    assert (c.a, c.b, c.c, c.d, c.e) == (3, 7, 2.5, True, "x")
+    assert isinstance(c.b, int)
+    assert parse(C, []).b is None
+    with pytest.raises(SystemExit):
+        parse(C, ["--b", "seven"])

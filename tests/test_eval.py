@@ -1,0 +1,87 @@
+"""Evaluation: live tokens equal cached ones, temporal aggregation, the rollout loop, resume, failures."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cache.dataset import TimestepBatches, to_torch
+from pipeline.eval import EvalConfig, LivePolicy, TemporalAggregator, evaluate
+from pipeline.train import TrainConfig, load_checkpoint, train
+from sims.demos import DemoFile
+from sims.env import LiberoEnv
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tiny_store, tmp_path_factory):
+    root = tmp_path_factory.mktemp("evalrun")
+    return train(TrainConfig(suite="object", store=str(tiny_store), steps=4, batch=4, val_every=100, ckpt_every=100,
+                             artifacts=str(root), run_name="tiny", threads=4), progress=False)
+
+
+def test_live_tokens_of_a_rerendered_demo_frame_equal_the_cached_tokens(tiny_ckpt, tiny_store, cache_demo_dir, env):
+    policy = LivePolicy(load_checkpoint(tiny_ckpt), torch.device("cpu"))
+    with DemoFile(next(cache_demo_dir.glob("*.hdf5"))) as f:
+        states = f.demo("demo_1").states
+    for t in (0, 6, 10):
+        obs = env.render_state(states[t])                # the evaluation path: simulator -> obs
+        live = policy.tokens(obs["agentview"][None], obs["wrist"][None])[0]
+        cached = to_torch(TimestepBatches(tiny_store, batch_size=1).batch_at(np.array([1]), np.array([t])))["tokens"][0]
+        assert torch.equal(live, cached), t
+
+
+def test_temporal_aggregation_weights_on_a_hand_made_example():
+    agg = TemporalAggregator(chunk=3, decay=0.01)
+    c0 = np.array([[0.0] * 7, [1.0] * 7, [2.0] * 7])
+    c1 = np.array([[10.0] * 7, [11.0] * 7, [12.0] * 7])
+    c2 = np.array([[20.0] * 7, [21.0] * 7, [22.0] * 7])
+    c3 = np.array([[30.0] * 7, [31.0] * 7, [32.0] * 7])
+    assert np.allclose(agg(0, c0), 0.0)
+    w = np.exp(-0.01 * np.arange(3))
+    assert np.allclose(agg(1, c1), (w[0] * 1 + w[1] * 10) / w[:2].sum())          # oldest weighted most
+    assert np.allclose(agg(2, c2), (w[0] * 2 + w[1] * 11 + w[2] * 20) / w.sum())
+    assert np.allclose(agg(3, c3), (w[0] * 12 + w[1] * 21 + w[2] * 30) / w.sum())  # c0 has expired
+
+
+class FlakyEnv(LiberoEnv):
+    """Raises inside the simulator step of the third step of every episode at the 'unseen_left' view."""
+
+    def step(self, action):
+        if self.view.name == "unseen_left" and self.steps == 2:
+            raise RuntimeError("MuJoCo warning: simulation unstable (injected)")
+        return super().step(action)
+
+
+def test_rollout_loop_schema_resume_and_failures(tiny_ckpt):
+    cfg = EvalConfig(suite="object", ckpt=str(tiny_ckpt), views="original,unseen_left", episodes=1, max_steps=4,
+                     workers=1, video=True, name="t")
+    out = evaluate(cfg, progress=False, env_factory="test_eval:FlakyEnv")
+    data = json.loads((out / "eval.json").read_text())
+    eps = data["episodes"]
+    assert len(eps) == 2
+    orig = eps["pick_up_the_alphabet_soup_and_place_it_in_the_basket|original|0"]
+    bad = eps["pick_up_the_alphabet_soup_and_place_it_in_the_basket|unseen_left|0"]
+    assert set(orig) == {"task", "view", "episode", "success", "steps", "failure", "seconds"}
+    assert orig["success"] is False and orig["steps"] == 4 and orig["failure"] == "step limit"
+    assert bad["success"] is False and "simulation unstable (injected)" in bad["failure"] and bad["steps"] == 3  # failed on its third action
+    assert data["meta"]["random_weights"] is True and set(data["meta"]["timing"]) >= {"sim", "render", "backbone", "policy"}
+    md = (out / "results.md").read_text()
+    assert "Random backbone weights: a smoke run" in md and "| pick_up_the_alphabet_soup" in md and "unseen avg" in md
+    assert (out / "bars.png").stat().st_size > 1000
+    assert (out / "videos" / "pick_up_the_alphabet_soup_and_place_it_in_the_basket__original.mp4").stat().st_size > 1000
+    mtime = (out / "eval.json").stat().st_mtime_ns
+    before = (out / "eval.json").read_text()
+    evaluate(cfg, progress=False)                        # resume: nothing left to run
+    assert json.loads((out / "eval.json").read_text())["episodes"] == json.loads(before)["episodes"]
+    assert (out / "eval.json").stat().st_mtime_ns >= mtime
+
+
+def test_bad_eval_requests_are_refused(tiny_ckpt):
+    with pytest.raises(ValueError, match="was not trained on task"):
+        evaluate(EvalConfig(suite="object", ckpt=str(tiny_ckpt), tasks="3"), progress=False)
+    with pytest.raises(ValueError, match="episodes must be in 1..50"):
+        evaluate(EvalConfig(suite="object", ckpt=str(tiny_ckpt), episodes=60), progress=False)
+    with pytest.raises(ValueError, match="was trained on suite 'object', not 'goal'"):
+        evaluate(EvalConfig(suite="goal", ckpt=str(tiny_ckpt)), progress=False)
+    with pytest.raises(ValueError, match="unknown view 'sideways'"):
+        evaluate(EvalConfig(suite="object", ckpt=str(tiny_ckpt), views="sideways"), progress=False)
