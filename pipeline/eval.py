@@ -137,6 +137,7 @@ def _import(spec: str):
 
 def _worker(suite: str, max_steps: int | None, inbox, outbox, env_factory: str = "sims.env:LiberoEnv") -> None:
     """Runs episodes on request: ('reset', task, view, init) -> obs; ('step', action) -> obs, success, done."""
+    torch.set_num_threads(1)  # the worker simulates and renders; it never computes with torch
     LiberoEnv = _import(env_factory)
     env, key = None, None
     while True:
@@ -146,13 +147,15 @@ def _worker(suite: str, max_steps: int | None, inbox, outbox, env_factory: str =
         try:
             if msg[0] == "reset":
                 _, task, view, init = msg
+                t0 = time.perf_counter()
                 if key != task:
                     if env is not None:
                         env.close()
                     env, key = LiberoEnv(suite, task, max_steps=max_steps), task
                 env.set_view(view)
-                env.timings = {"sim": 0.0, "render": 0.0}
-                outbox.put(("obs", env.reset(init), False, False, None))
+                obs = env.reset(init)
+                env.timings = {"sim": 0.0, "render": 0.0, "reset": time.perf_counter() - t0}
+                outbox.put(("obs", obs, False, False, None))
             else:
                 obs, success, done = env.step(msg[1])
                 outbox.put(("obs", obs, success, done, dict(env.timings) if done else None))
@@ -307,7 +310,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str = "sims.en
     meta = {"suite": suite.name, "run": ckpt_path.parent.name, "ckpt": str(ckpt_path), "step": ckpt["step"],
             "exec": cfg.exec, "episodes": cfg.episodes, "max_steps": max_steps, "views": view_names,
             "random_weights": ckpt["backbone"]["weights"].startswith("random:"), "config": asdict(cfg)}
-    timing = {"sim": 0.0, "render": 0.0, "backbone": 0.0, "policy": 0.0, "loop": 0.0}
+    timing = {"sim": 0.0, "render": 0.0, "reset": 0.0, "backbone": 0.0, "policy": 0.0}
+    if device.type == "cpu":  # leave the workers their cores: oversubscribed OpenMP threads spin and stall
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) - min(cfg.workers, len(todo) or 1)))
     n_steps = 0
 
     ctx = mp.get_context("spawn")
@@ -336,8 +341,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str = "sims.en
             "steps": j["t"], "failure": None if success else (reason or "step limit"),
             "seconds": round(time.perf_counter() - j["t0"], 2)}
         if env_timing:
-            timing["sim"] += env_timing["sim"]
-            timing["render"] += env_timing["render"]
+            for k in ("sim", "render", "reset"):
+                timing[k] += env_timing.get(k, 0.0)
         succ += bool(success)
         _atomic_write(results_path, json.dumps({"meta": meta, "episodes": results}, indent=1))
         if j["frames"]:
@@ -399,11 +404,11 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str = "sims.en
     timing["backbone"], timing["policy"] = policy.timings["backbone"], policy.timings["policy"]
     steps_total = max(n_steps, 1)
     if todo:
-        per_step = {k: timing[k] / steps_total for k in ("sim", "render", "backbone", "policy")}
+        parts = ("sim", "render", "reset", "backbone", "policy")  # reset: env build + reset + settle, per step
+        per_step = {k: timing[k] / steps_total for k in parts}
         per_step["wall per env step"] = wall * len(workers) / steps_total
         if len(workers) == 1:  # serial: whatever the components do not explain is the loop's own cost
-            per_step["loop overhead"] = per_step["wall per env step"] - sum(
-                per_step[k] for k in ("sim", "render", "backbone", "policy"))
+            per_step["loop overhead"] = per_step["wall per env step"] - sum(per_step[k] for k in parts)
         meta["timing"] = per_step
         print("per-step time: " + ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in per_step.items()))
     _atomic_write(results_path, json.dumps({"meta": meta, "episodes": results}, indent=1))

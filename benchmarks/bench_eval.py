@@ -1,0 +1,81 @@
+"""Evaluation throughput: environment steps per second with N worker processes against one worker
+(target: at least 0.8 x N x one worker while CPU cores are free), and the per-step time breakdown.
+
+Builds a tiny pipeline on the spot (a recorded rollout -> vggt-tiny features -> a few training
+steps: random weights, a smoke policy) so that the numbers measure the loop, not the policy.
+
+    python -m benchmarks.bench_eval [--workers 2] [--episodes 4] [--max-steps 40]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _tiny_checkpoint(root: Path) -> Path:
+    from pipeline.features import FeaturesConfig, run
+    from pipeline.train import TrainConfig, train
+    from sims.demos import DemoWriter, demo_path
+    from sims.env import LiberoEnv
+    from sims.record import Recorder
+    rng = np.random.default_rng(0)
+    with LiberoEnv("object", 0) as env:
+        with DemoWriter(demo_path(root / "demos", env.task.name), env.task, image_size=128) as w:
+            for k in range(2):
+                obs = env.reset(k)
+                rec = Recorder(env)
+                rec.start(obs)
+                for _ in range(10):
+                    a = np.r_[rng.uniform(-0.5, 0.5, 6), -1.0]
+                    rec.add(obs, a)
+                    obs, _, _ = env.step(a)
+                w.add(rec.demo())
+    store = run(FeaturesConfig(suite="object", data=str(root / "demos"), backbone="vggt-tiny",
+                               out=str(root / "tiny.zarr")), progress=False).path
+    return train(TrainConfig(suite="object", store=str(store), steps=2, batch=4, artifacts=str(root), run_name="bench"),
+                 progress=False)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 2)
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--max-steps", type=int, default=40)
+    a = p.parse_args(argv)
+    from pipeline.eval import EvalConfig, evaluate
+    base = ROOT / "artifacts" / "bench"
+    base.mkdir(parents=True, exist_ok=True)
+    root = Path(tempfile.mkdtemp(dir=base))
+    try:
+        ckpt = _tiny_checkpoint(root)
+        rows = {}
+        for n in (1, a.workers):
+            t = time.perf_counter()
+            out = evaluate(EvalConfig(suite="object", ckpt=str(ckpt), views="original", episodes=a.episodes,
+                                      max_steps=a.max_steps, workers=n, name=f"w{n}"), progress=False)
+            wall = time.perf_counter() - t
+            eps = json.loads((out / "eval.json").read_text())
+            steps = sum(e["steps"] for e in eps["episodes"].values())
+            rows[n] = (steps / wall, eps["meta"]["timing"])
+        one = rows[1][0]
+        print(f"\neval throughput, LIBERO-Object task 0, {a.episodes} episodes x {a.max_steps} steps, 2 cams 128 px, "
+              f"vggt-tiny (random weights), {os.cpu_count()} CPU cores")
+        print("| workers | env steps/s | vs N x one worker |\n|---|---|---|")
+        for n, (sps, _) in rows.items():
+            print(f"| {n} | {sps:.2f} | {sps / (n * one):.2f} |")
+        print("per-step breakdown, 1 worker: " + ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in rows[1][1].items()))
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
