@@ -133,24 +133,32 @@ def bench_extraction(root: Path, frames: int, backbone: str) -> dict:
         w.add(demo)
         w.add(demo)
     source = backbone if backbone != "vggt-1b-random" else "random:vggt-1b"
-    model = load_backbone(source, "even4", device="cpu")
+    model = load_backbone(source, "even4", device="cpu", seed=0)
     from pipeline.preprocess import prepare_views
     x = prepare_views(demo.agentview, demo.wrist)
     batch = 8
-    with torch.inference_mode():
-        model(x[:1])  # warm-up
-        t = time.perf_counter()
-        for _ in range(2):  # the same two demos the pipeline encodes
-            for s in range(0, T, batch):
-                model(x[s:s + batch]).float().cpu()
-        bare = time.perf_counter() - t
-    del model
-    res = {"timesteps": 2 * T, "bare_forward_s": bare}
-    for dtype in ("fp16", "int8"):
+
+    def bare_forward() -> float:
+        with torch.inference_mode():
+            model(x[:1])  # warm-up
+            t = time.perf_counter()
+            for _ in range(2):  # the same two demos the pipeline encodes
+                for s in range(0, T, batch):
+                    model(x[s:s + batch]).float().cpu()
+            return time.perf_counter() - t
+
+    res = {"timesteps": 2 * T}
+    bare = []
+    for dtype in ("fp16", "int8"):  # interleaved with bare passes: machine noise hits both alike
+        bare.append(bare_forward())
         r = run(FeaturesConfig(suite="object", data=str(data), backbone=source, dtype=dtype, batch=batch,
                                out=str(root / f"{dtype}.zarr")), progress=False)
         res[f"{dtype}_encode_s"] = r.wall_s
         res[f"{dtype}_bytes_per_timestep"] = FeatureStore(r.path).disk_bytes() / (2 * T)
+    bare.append(bare_forward())
+    res["bare_forward_s"] = float(np.mean(bare))
+    res["bare_forward_range"] = (min(bare), max(bare))
+    del model
     a = FeatureStore(root / "fp16.zarr").read_demo_tokens(0)
     b = FeatureStore(root / "int8.zarr").read_demo_tokens(0)
     ra, rb = a.reshape(-1, a.shape[-1]).astype(np.float64), b.reshape(-1, b.shape[-1]).astype(np.float64)
@@ -183,7 +191,8 @@ def main(argv=None) -> None:
             r = bench_extraction(root / "extraction", a.frames, a.backbone)
             print(f"extraction: {a.backbone}, {r['timesteps']} timesteps (2 demos), batch 8, CPU")
             print(f"| | seconds | ratio to bare forward | bytes/timestep |\n|---|---|---|---|")
-            print(f"| bare backbone forward | {r['bare_forward_s']:.1f} | 1.00 | |")
+            lo, hi = r["bare_forward_range"]
+            print(f"| bare backbone forward (mean of 3 interleaved passes, {lo:.1f}-{hi:.1f}) | {r['bare_forward_s']:.1f} | 1.00 | |")
             for dt in ("fp16", "int8"):
                 print(f"| make features, {dt} | {r[f'{dt}_encode_s']:.1f} | {r[f'{dt}_encode_s'] / r['bare_forward_s']:.2f} "
                       f"| {r[f'{dt}_bytes_per_timestep']:.0f} |")
