@@ -2,6 +2,7 @@
 # Every generated file goes under $(ARTIFACTS) (default: ./artifacts, git-ignored).
 
 SHELL := /bin/bash
+.DEFAULT_GOAL := help
 PYTHON_BASE ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -41,9 +42,13 @@ VIDEO ?=
 EXEC ?=
 opt = $(if $(strip $(2)),--$(1) $(2))
 
-.PHONY: setup sysdeps test demos coverage features features-verify train eval render views bench bench-sim bench-backbone bench-cache bench-train clean-venv help
+.PHONY: setup sysdeps test demo demos coverage features features-verify train eval render views bench bench-sim bench-backbone bench-cache bench-train clean-venv help
+
+demo: setup
+	$(PY) -m pipeline demo
 
 help:
+	@echo "make demo                        the whole pipeline small (random-weight backbone: a smoke run)"
 	@echo "make setup                       create .venv and install everything (idempotent)"
 	@echo "make test                        run the test suite (sets up first if needed)"
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"

@@ -8,14 +8,16 @@ import sys
 STAGES = {
     "render": ("pipeline.render", "re-render stored demos at other camera views (from their states)"),
     "views": ("pipeline.views_sheet", "contact sheet PNG of every named view, first task of each suite"),
+    "demos": ("pipeline.demos", "scripted-expert demos in the official LIBERO HDF5 layout"),
     "features": ("pipeline.features", "frozen VGGT tokens of every demo frame into a zarr feature store"),
     "features-verify": ("pipeline.features_verify", "report on a feature store: completeness, size, int8 error"),
     "train": ("pipeline.train", "train projector + trunk + head from the feature store alone"),
     "eval": ("pipeline.eval", "rollouts in LIBERO with the live backbone on the training and unseen views"),
+    "coverage": ("pipeline.coverage", "scripted-expert success rate per task over the fixed init states"),
+    "demo": ("pipeline.demo", "the whole pipeline small: demos, vggt-tiny features, short training, eval"),
 }
 # Stages whose issue has not landed yet: they say so instead of pretending.
 PLANNED = {
-    "demos": (3, "scripted-expert demos in the official LIBERO HDF5 layout"),
 }
 
 

@@ -42,7 +42,7 @@ def test_render_writes_views_next_to_the_demos_and_is_resumable(demo_file):
     (["render", "--suite", "object", "--tasks", "12", "--data", "{demos}"], "error: task index 12 out of range"),
     (["render", "--suite", "object", "--data", "/nonexistent/dir"], "error: demo folder /nonexistent/dir does not exist"),
     (["frobnicate"], "error: unknown stage 'frobnicate'"),
-    (["demos"], "not implemented yet: it is issue #3"),
+    (["demos", "--suite", "object", "--tasks", "0", "--n", "0"], "error: --n must be at least 1"),
 ])
 def test_bad_input_gives_one_line_error_and_nonzero_exit(args, needle, demo_file):
     args = [a.replace("{demos}", str(demo_file.parent)) for a in args]

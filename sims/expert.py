@@ -1,0 +1,755 @@
+"""A scripted expert for LIBERO driven by the task's BDDL goal, using privileged simulator state.
+
+    env = LiberoEnv("object", 0)
+    ok, steps, demo, reason = run_episode(env, init_state=3, noise=0.0, rng=np.random.default_rng(0))
+
+    expert = Expert(env); obs = env.reset(3); expert.reset()
+    while not done: obs, success, done = env.step(expert.act(obs))
+
+Design: the goal predicates (sims.bddl_goals) are ordered (open, then pick-and-place, then close,
+then switch on/off) and each becomes a skill written as a Python generator that yields one 7-D
+OSC_POSE delta action per step and re-reads the live scene after every step (closed loop, so action
+noise is corrected). Pick-and-place: the grasp comes from the object's collision geometry (AABB and
+horizontal principal axes of its geom points): fingers close across the narrow horizontal side, at
+a height that keeps the finger tips above the support (flat boxes) and below the palm (bottles);
+containers too wide for the hand (bowls, mugs) are grasped at the rim wall. Lift, carry at a height
+that clears the target, lower until the object's bottom is just above the surface a ray finds
+under the target, release, retreat. A grasp that did not lift the object, or an object dropped in
+transit, is retried from its new pose (also when it toppled); a sub-goal that still fails after
+the retries ends the episode with a reason.
+
+Action convention (sims.conventions): xyz in [-1, 1] (x 0.05 m commanded; the arm moves about
+1 cm per step at 1.0), axis-angle in [-1, 1] (x 0.5 rad), gripper -1 open / +1 close.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .bddl_goals import Goal, Scene, order_goals
+from .conventions import GRIPPER_OPEN
+
+GRIP_CLOSE = 1.0
+
+# Gripper geometry (Panda, robosuite), relative to the end-effector site `robot0_eef_pos`.
+FINGER_BELOW_EEF = 0.012   # finger tips reach this far below the eef site
+PALM_ABOVE_EEF = 0.03      # the palm's underside is this far above it
+# Footprint in the gripper frame (a: along the closing axis, b: across it), measured on the model.
+PALM_A, PALM_B = (-0.10, 0.10), (-0.03, 0.037)
+FINGER_A = (0.039, 0.065)  # open fingers, either side of the centre
+FINGER_B = 0.01
+MAX_OPENING = 0.075        # usable finger opening (m)
+
+# Controller gains (tuned on the OSC_POSE controller LIBERO uses: ~1.1 cm/step at action 1.0).
+KP, KD = 40.0, 40.0        # position: action = KP * error - KD * velocity(m/step)
+KR = 1.0 / 0.065           # rotation: full action for 0.065 rad error (~ one step of rotation)
+# Far from the base the arm cannot hold the hand vertical (elbow at its limit): lean the hand's top
+# back toward the robot by up to TILT_MAX, starting at TILT_FROM metres (horizontal, base to target).
+TILT_FROM, TILT_GAIN, TILT_MAX = 0.62, 2.0, 0.4
+
+
+class ExpertFailure(Exception):
+    """The expert gave up on a sub-goal (the message says which and why)."""
+
+
+# ---- small rotation helpers ------------------------------------------------------------------
+def _quat_xyzw_to_mat(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _mat_to_axis_angle(R: np.ndarray) -> np.ndarray:
+    cos = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+    angle = np.arccos(cos)
+    if angle < 1e-6:
+        return np.zeros(3)
+    if np.pi - angle < 1e-4:  # 180 deg: axis from the symmetric part
+        axis = np.sqrt(np.maximum((np.diag(R) + 1) / 2, 0))
+        i = int(np.argmax(axis))
+        axis[(i + 1) % 3] *= np.sign(R[i, (i + 1) % 3] + 1e-12)
+        axis[(i + 2) % 3] *= np.sign(R[i, (i + 2) % 3] + 1e-12)
+        return axis / np.linalg.norm(axis) * angle
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(angle))
+    return axis * angle
+
+
+def _axis_angle_to_mat(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+R_DOWN = np.diag([1.0, -1.0, -1.0])  # gripper pointing down, fingers closing along world y (yaw 0)
+
+
+def _wrap_half_pi(a: float) -> float:
+    """Angle modulo pi into (-pi/2, pi/2]: a parallel gripper is symmetric under a half turn."""
+    return float((a + np.pi / 2) % np.pi - np.pi / 2)
+
+
+@dataclass
+class Grasp:
+    pos: np.ndarray        # eef target at the grasp
+    yaw: float             # gripper yaw (closing axis = world direction (-sin yaw, cos yaw))
+    kind: str              # "across" (fingers span the object) or "rim" (one finger inside a wall)
+
+
+class Expert:
+    """Closed-loop scripted policy for one LiberoEnv. Call `reset()` after every `env.reset()`."""
+
+    def __init__(self, env, max_retries: int = 3):
+        self.env = env
+        self.max_retries = max_retries
+        self.scene: Scene | None = None
+        self.phase = "idle"
+        self.failure: str | None = None
+        self._plan = None
+        self._prev_pos: np.ndarray | None = None
+
+    # ---- public interface -------------------------------------------------------------------
+    def reset(self) -> None:
+        self.scene = Scene(self.env)
+        unsupported = [g for g in self.scene.goals if g.predicate not in ("in", "on", "open", "close", "turnon", "turnoff")]
+        if unsupported:
+            raise ExpertFailure(f"unsupported goal predicate(s): {', '.join(map(str, unsupported))}")
+        self.goals = self._with_implicit_opens(order_goals(self.scene.goals))
+        self.phase = "start"
+        self.failure = None
+        self._prev_pos = None
+        self.log: list[tuple[int, str]] = []
+        self._plan = self._run()
+
+    def act(self, obs: dict | None = None) -> np.ndarray:
+        """Next action (7,) in [-1, 1]. After the plan ends (or fails) it holds still."""
+        if self._plan is None:
+            self.reset()
+        try:
+            action = next(self._plan)
+        except StopIteration:
+            self._plan = iter(())
+            action = self._hold()
+        except ExpertFailure as e:
+            self.failure = str(e)
+            self._plan = iter(())
+            action = self._hold()
+        except Exception as e:  # noqa: BLE001 - a bug in one plan must not kill a long generation run
+            self.failure = f"expert error in {self.phase}: {type(e).__name__}: {e}"
+            self._plan = iter(())
+            action = self._hold()
+        return np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+
+    def _with_implicit_opens(self, goals: list[Goal]) -> list[Goal]:
+        """Put an `open` sub-goal before placing something into a closed drawer region."""
+        sc, out = self.scene, []
+        for g in goals:
+            tgt = g.target
+            if g.predicate in ("in", "on") and tgt and sc.is_region(tgt) and sc.joints(tgt):
+                opener = Goal("open", (tgt,))
+                if sc.articulation_range(opener) is not None and opener not in goals and opener not in out \
+                        and not sc.holds(opener):
+                    out.append(opener)
+            out.append(g)
+        return out
+
+    def _note(self, msg: str) -> None:
+        self.log.append((self.env.steps, msg))
+
+    # ---- robot state ------------------------------------------------------------------------
+    @property
+    def raw(self) -> dict:
+        return self.env.raw_obs
+
+    @property
+    def eef(self) -> np.ndarray:
+        return np.array(self.raw["robot0_eef_pos"], np.float64)
+
+    @property
+    def eef_rot(self) -> np.ndarray:
+        return _quat_xyzw_to_mat(np.asarray(self.raw["robot0_eef_quat"], np.float64))
+
+    @property
+    def eef_yaw(self) -> float:
+        R = self.eef_rot @ R_DOWN.T
+        return float(np.arctan2(R[1, 0], R[0, 0]))
+
+    @property
+    def opening(self) -> float:
+        q = self.raw["robot0_gripper_qpos"]
+        return float(q[0] - q[1])
+
+    def _hold(self) -> np.ndarray:
+        return np.r_[np.zeros(6), self._grip]
+
+    _grip = GRIPPER_OPEN
+
+    # ---- motion primitives ------------------------------------------------------------------
+    def _servo(self, target: np.ndarray, yaw, grip: float, speed: float = 1.0) -> np.ndarray:
+        """One action toward eef position `target` and orientation `yaw` (hand pointing down, this
+        yaw; None = keep the current one; or a full 3x3 world rotation)."""
+        p = self.eef
+        v = np.zeros(3) if self._prev_pos is None else p - self._prev_pos
+        self._prev_pos = p
+        a = KP * (target - p) - KD * v
+        n = np.abs(a).max()
+        if n > speed:
+            a = a * speed / n
+        if isinstance(yaw, np.ndarray) and yaw.shape == (3, 3):
+            R = yaw
+        else:
+            R = self._target_rot(target, self.eef_yaw if yaw is None else yaw)
+        err = _mat_to_axis_angle(R @ self.eef_rot.T)
+        r = np.clip(KR * err, -1, 1)
+        self._grip = grip
+        return np.r_[a, r, grip]
+
+    def _target_rot(self, target: np.ndarray, yaw: float) -> np.ndarray:
+        R = _rot_z(yaw) @ R_DOWN
+        radial = self.eef[:2] - self.base_xy   # from where the hand is: the lean grows smoothly
+        dist = float(np.linalg.norm(radial))
+        tilt = float(np.clip(TILT_GAIN * (dist - TILT_FROM), 0.0, TILT_MAX))
+        if tilt <= 0:
+            return R
+        r = radial / dist
+        # rotating about z x r tips the approach direction (-z) outward, away from the base
+        return _axis_angle_to_mat(np.r_[-r[1], r[0], 0.0], -tilt) @ R
+
+    @property
+    def base_xy(self) -> np.ndarray:
+        m = self.env.sim.model
+        return np.array(self.env.sim.data.body_xpos[m.body_name2id("robot0_base")][:2])
+
+    def move(self, target, grip: float, yaw: float | None = None, tol: float = 0.006, speed: float = 1.0,
+             max_steps: int = 120, stall: bool = True):
+        """Servo the eef to `target` (and yaw). Returns True within tol (position) and 0.05 rad (yaw),
+        False after max_steps or, with `stall`, when the hand has stopped short (blocked)."""
+        target = np.asarray(target, np.float64)
+        trail = []
+        for _ in range(max_steps):
+            if yaw is None:
+                yaw_err = 0.0
+            elif isinstance(yaw, np.ndarray):
+                yaw_err = float(np.linalg.norm(_mat_to_axis_angle(yaw @ self.eef_rot.T)))
+            else:
+                yaw_err = abs(_wrap_half_pi(yaw - self.eef_yaw))
+            if np.linalg.norm(target - self.eef) < tol and yaw_err < 0.05:
+                return True
+            if stall and self._stalled(trail):
+                self._note(f"stalled {1000 * np.linalg.norm(target - self.eef):.0f} mm short of {np.round(target, 3)}")
+                return False
+            yield self._servo(target, yaw, grip, speed)
+        return False
+
+    def _stalled(self, trail: list, window: int = 10, eps: float = 0.0015) -> bool:
+        """Track the hand; True when it moved less than eps over the last `window` steps."""
+        trail.append(self.eef)
+        return len(trail) > window and np.linalg.norm(trail[-1] - trail[-1 - window]) < eps
+
+    def carry(self, obj: str, xy, eef_z: float, yaw: float | None, tol: float = 0.008, speed: float = 1.0,
+              max_steps: int = 120):
+        """Closed loop on the held object: move the hand so that the object's body reaches `xy` (the
+        grasp may slip or swing) with the hand at height eef_z."""
+        xy = np.asarray(xy, np.float64)
+        held = self.scene.pos(obj) - self.eef
+        trail = []
+        for _ in range(max_steps):
+            if not self._in_hand(obj, held) or self._stalled(trail):
+                return False
+            err = xy - self.scene.pos(obj)[:2]
+            if np.linalg.norm(err) < tol and abs(self.eef[2] - eef_z) < tol:
+                return True
+            yield self._servo(np.r_[self.eef[:2] + err, eef_z], yaw, GRIP_CLOSE, speed)
+        return False
+
+    def wait(self, steps: int, grip: float):
+        target, rot = self.eef, self.eef_rot   # hold the pose as it is (also a turned hand)
+        for _ in range(steps):
+            yield self._servo(target, rot, grip, speed=0.3)
+
+    def close_gripper(self, max_steps: int = 14):
+        target, rot = self.eef, self.eef_rot
+        prev = self.opening
+        for i in range(max_steps):
+            yield self._servo(target, rot, GRIP_CLOSE, speed=0.3)
+            o = self.opening
+            if i >= 5 and abs(prev - o) < 0.0005:
+                break
+            prev = o
+
+    def open_gripper(self, max_steps: int = 10):
+        target, rot = self.eef, self.eef_rot
+        for _ in range(max_steps):
+            yield self._servo(target, rot, GRIPPER_OPEN, speed=0.3)
+            if self.opening > 0.07:
+                break
+
+    # ---- plan -------------------------------------------------------------------------------
+    def _run(self):
+        for goal in self.goals:
+            self.phase = str(goal)
+            if goal.predicate in ("in", "on"):
+                yield from self._pick_place(goal)
+            else:
+                yield from self._articulate(goal)
+        self.phase = "done"
+        yield from self.wait(1000, self._grip)
+
+    # ---- articulated objects -----------------------------------------------------------------
+    def _articulate(self, goal: Goal):
+        sc = self.scene
+        joints = sc.joints(goal.subject)
+        rng = sc.articulation_range(goal)
+        if not joints or rng is None:
+            raise ExpertFailure(f"{goal}: {goal.subject} has no joint / range to move")
+        for attempt in range(self.max_retries + 1):
+            if sc.holds(goal):
+                return
+            j = sc.joints(goal.subject)[0]
+            target = self._joint_target(j, rng)
+            self._note(f"{goal}: joint {j.name} ({j.kind}) {j.qpos:.3f} -> {target:.3f}")
+            if j.kind == "slide":
+                yield from self._slide(goal, j, target)
+            elif abs(j.axis[2]) > 0.9 and goal.predicate in ("turnon", "turnoff"):
+                yield from self._twist(goal, j, target)
+            else:
+                raise ExpertFailure(f"{goal}: {j.kind} joint {j.name} (doors) is not supported")
+            for _ in range(5):
+                if sc.holds(goal):
+                    return
+                yield self._hold()
+            self.phase = f"{goal}: retry {attempt + 1}"
+        raise ExpertFailure(f"{goal}: not reached after {self.max_retries + 1} attempts")
+
+    @staticmethod
+    def _joint_target(j, rng: tuple[float, float]) -> float:
+        """A qpos a little inside the goal's interval, on the side nearest to the current one."""
+        lo, hi = max(rng[0], j.limits[0]), min(rng[1], j.limits[1])
+        margin = min(0.3 * (hi - lo), 0.25)
+        return lo + margin if abs(j.qpos - lo) <= abs(j.qpos - hi) else hi - margin
+
+    def _slide(self, goal: Goal, j, target: float):
+        """Push a drawer along its axis with the closed fingers against the face that leads away
+        from the motion (closing: the front). Pulling a closed drawer needs its handle: not done."""
+        sc = self.scene
+        dq = target - j.qpos
+        m = np.sign(dq) * j.axis[:2]
+        if np.linalg.norm(m) < 0.5:
+            raise ExpertFailure(f"{goal}: joint {j.name} does not move horizontally")
+        m = m / np.linalg.norm(m)
+        s = sc.body_shape(self._owner(goal), j.body)
+        face = float((s.points[:, :2] @ m).min())          # the face the fingers push on
+        lateral = np.r_[-m[1], m[0]]
+        mid = float((s.points[:, :2] @ lateral).mean())
+        base_xy = face * m + mid * lateral
+        if float(m @ (self.base_xy - base_xy)) > 0:         # the face looks away from the robot: pull
+            yield from self._pull_handle(goal, j, target, s, m)
+            return
+        z = max(s.lo[2] + FINGER_BELOW_EEF + 0.01, s.hi[2] - 0.022)
+        start = np.r_[base_xy - 0.025 * m, z]
+        yaw = _wrap_half_pi(np.arctan2(m[1], m[0]))          # closing axis across the push: thin palm
+        yield from self.transit(np.r_[start[:2], s.hi[2] + 0.06], yaw, GRIP_CLOSE)
+        yield from self.move(start, GRIP_CLOSE, yaw, tol=0.006, speed=0.6, max_steps=60)
+        push = abs(dq) + 0.02
+        yield from self.move(start + np.r_[m * (push + 0.025), 0.0], GRIP_CLOSE, yaw, tol=0.005, speed=0.5,
+                             max_steps=80)
+        yield from self.move(self.eef - np.r_[m * 0.04, 0.0], GRIP_CLOSE, yaw, tol=0.01, max_steps=20)
+        yield from self.move(self.eef + np.r_[0, 0, 0.06], GRIP_CLOSE, None, tol=0.01, max_steps=30)
+
+    def _pull_handle(self, goal: Goal, j, target: float, s, m: np.ndarray):
+        """Open a drawer by its handle: the hand turned horizontal, pointing into the drawer front,
+        fingers closing vertically around the handle bar, then pulled out along the slide."""
+        c = s.points[:, :2] @ m
+        handle = s.points[c > c.max() - 0.017]              # what stands out of the front: the bar
+        hc = (handle.min(0) + handle.max(0)) / 2
+        depth = float(c.max() - (handle[:, :2] @ m).min())
+        approach = np.r_[-m, 0.0]                            # gripper z axis: into the drawer
+        closing = np.r_[0.0, 0.0, 1.0]
+        R = np.c_[np.cross(closing, approach), closing, approach]
+        grasp = hc + np.r_[m * 0.004, 0.0]                   # pads centred on the bar
+        pre = grasp + np.r_[m * 0.09, 0.0]
+        self._note(f"{goal}: handle at {np.round(hc, 3)} (bar {1000 * depth:.0f} mm deep)")
+        yield from self.transit(np.r_[pre[:2], max(pre[2], s.hi[2] + 0.03)], None)
+        yield from self.move(pre, GRIPPER_OPEN, R, tol=0.01, max_steps=80)
+        yield from self.move(grasp, GRIPPER_OPEN, R, tol=0.005, speed=0.5, max_steps=60)
+        yield from self.close_gripper()
+        pull = abs(target - j.qpos) + 0.01
+        yield from self.move(grasp + np.r_[m * pull, 0.0], GRIP_CLOSE, R, tol=0.006, speed=0.5, max_steps=80)
+        yield from self.open_gripper()
+        yield from self.move(self.eef + np.r_[m * 0.06, 0.0], GRIPPER_OPEN, R, tol=0.01, max_steps=30)
+        yield from self.move(self.eef + np.r_[0, 0, 0.08], GRIPPER_OPEN, None, tol=0.015, max_steps=40)
+
+    def _twist(self, goal: Goal, j, target: float):
+        """Turn a knob about its vertical axis: grasp its raised bar over the axis, turn the wrist."""
+        sc = self.scene
+        s = sc.body_shape(self._owner(goal), j.body)
+        bar = s.points[s.points[:, 2] > s.lo[2] + 0.55 * s.height]
+        from .bddl_goals import Shape
+        bar_shape = Shape(bar, bar.min(0), bar.max(0))
+        long_ax, _, _ = bar_shape.axes()
+        short_ax = np.array([-long_ax[1], long_ax[0]])
+        yaw0 = _wrap_half_pi(np.arctan2(short_ax[1], short_ax[0]) - np.pi / 2)
+        z = max(bar_shape.lo[2] + 0.004, s.hi[2] - 0.012)
+        p = np.r_[j.anchor[:2], z]
+        yield from self.transit(np.r_[p[:2], s.hi[2] + 0.05], yaw0)
+        yield from self.move(p, GRIPPER_OPEN, yaw0, tol=0.004, speed=0.6, max_steps=60)
+        yield from self.close_gripper()
+        turn = (target - j.qpos) * np.sign(j.axis[2])        # world yaw change that moves the joint
+        yaw_goal = self.eef_yaw + turn + np.sign(turn) * 0.15
+        for _ in range(80):
+            q = sc.joints(goal.subject)[0].qpos
+            if (target - q) * np.sign(target - j.qpos) <= 0 or abs(yaw_goal - self.eef_yaw) < 0.03:
+                break
+            step_yaw = self.eef_yaw + np.clip(yaw_goal - self.eef_yaw, -0.08, 0.08)
+            yield self._servo(p, step_yaw, GRIP_CLOSE, speed=0.5)
+        yield from self.open_gripper()
+        yield from self.move(self.eef + np.r_[0, 0, 0.06], GRIPPER_OPEN, None, tol=0.01, max_steps=30)
+
+    def _owner(self, goal: Goal) -> str:
+        sc = self.scene
+        return sc.region(goal.subject).parent if sc.is_region(goal.subject) else goal.subject
+
+    # ---- pick and place ---------------------------------------------------------------------
+    def _grasp_for(self, name: str, place_xy: np.ndarray | None = None) -> Grasp:
+        sc = self.scene
+        s = sc.shape(name)
+        long_ax, ext_long, ext_short = s.axes()
+        support = s.lo[2]
+        h = s.height
+        center = s.center
+        short_ax = np.array([-long_ax[1], long_ax[0]])
+        if ext_short <= MAX_OPENING:
+            # close across the short side; a round footprint (cans) may take any yaw: keep the current one
+            if ext_long - ext_short < 0.01:
+                yaw = _wrap_half_pi(self.eef_yaw)
+            else:
+                yaw = _wrap_half_pi(np.arctan2(short_ax[1], short_ax[0]) - np.pi / 2)
+            z = max(support + FINGER_BELOW_EEF + 0.002, s.hi[2] - min(0.035, 0.55 * h))
+            return Grasp(np.r_[center[:2], z], yaw, "across")
+        return self._rim_grasp(name, s, place_xy)
+
+    def _rim_grasp(self, name: str, s, place_xy: np.ndarray | None) -> Grasp:
+        """Containers wider than the hand (bowls): one finger inside, one outside the wall, closing
+        radially. The side is the one with room for the outer finger, nearest the robot, needing the
+        least wrist rotation."""
+        sc = self.scene
+        top = s.points[s.points[:, 2] > s.hi[2] - 0.012]
+        c = (top[:, :2].min(0) + top[:, :2].max(0)) / 2
+        r = float(np.median(np.linalg.norm(top[:, :2] - c, axis=1))) - 0.003
+        base = self.base_xy
+        place = c if place_xy is None else place_xy
+        best, best_cost = None, np.inf
+        for depth in (0.016, 0.011):      # a shallower grasp lifts the palm over nearby walls
+            z = max(s.lo[2] + FINGER_BELOW_EEF + 0.004, s.hi[2] - depth)
+            for ang in np.linspace(-np.pi, np.pi, 24, endpoint=False):
+                u = np.r_[np.cos(ang), np.sin(ang)]
+                yaw = _wrap_half_pi(np.arctan2(u[1], u[0]) - np.pi / 2)
+                p = np.r_[c + r * u, z]
+                collide = self._hand_collision(p, yaw, name)
+                # reach: the hand sits r*u off the bowl centre, at the pick and at the place
+                reach = np.linalg.norm(p[:2] - base) + np.linalg.norm(place + r * u - base)
+                cost = (0.5 * abs(_wrap_half_pi(yaw - self.eef_yaw)) + 10.0 * reach + 1000.0 * collide
+                        + 20.0 * (0.016 - depth))
+                if cost < best_cost:
+                    best, best_cost = (u, yaw, collide, z), cost
+            if best[2] == 0.0:
+                break
+        u, yaw, collide, z = best
+        self._note(f"rim grasp {name}: side {np.degrees(np.arctan2(u[1], u[0])):.0f} deg, yaw {yaw:.2f}, "
+                   f"depth {s.hi[2] - z:.3f}, hand overlap {1000 * collide:.0f} mm")
+        return Grasp(np.r_[c + r * u, z], yaw, "rim")
+
+    def _hand_collision(self, p: np.ndarray, yaw: float, obj: str) -> float:
+        """How deep (m) the open hand at eef position p / yaw would sink into anything but `obj`
+        (obstacle tops from vertical rays under the palm and finger footprints); 0 when clear."""
+        a_dir = np.r_[-np.sin(yaw), np.cos(yaw)]     # closing axis (world y at yaw 0)
+        b_dir = np.r_[np.cos(yaw), np.sin(yaw)]
+        sc = self.scene
+        worst = 0.0
+        # dense enough (<= 1 cm) not to slip past thin walls (drawer sides)
+        probes = [(a, b, p[2] + PALM_ABOVE_EEF) for a in np.linspace(*PALM_A, 21) for b in (PALM_B[0], 0.0, PALM_B[1])]
+        probes += [(sgn * a, b, p[2] - FINGER_BELOW_EEF) for sgn in (-1, 1)
+                   for a in np.linspace(FINGER_A[0] - 0.003, FINGER_A[1] + 0.003, 5)
+                   for b in (-FINGER_B, 0.0, FINGER_B)]
+        for a, b, bottom in probes:
+            xy = p[:2] + a * a_dir + b * b_dir
+            top = sc.surface_z(xy, p[2] + 0.5, exclude=(obj,), depth=1.0)
+            if top is not None:
+                worst = max(worst, top - bottom + 0.004)
+        return worst
+
+    def _carry_height(self, obj: str, target_xy: np.ndarray, target_top: float) -> float:
+        return target_top
+
+    def _pushable(self, goal: Goal) -> bool:
+        """Wide, flat things (plates) going to a spot on the same surface are pushed, not lifted."""
+        sc = self.scene
+        s = sc.shape(goal.subject)
+        _, _, ext_short = s.axes()
+        if ext_short <= MAX_OPENING or s.height > 0.03 or not sc.is_region(goal.target):
+            return False
+        return abs(sc.region(goal.target).center[2] - s.lo[2]) < 0.03
+
+    def _push(self, goal: Goal):
+        """Slide the object over the surface with the closed fingers held low behind it, steering
+        so that the pushing point stays on the line from the target through the object."""
+        sc = self.scene
+        obj = goal.subject
+        for attempt in range(self.max_retries + 1):
+            if sc.holds(goal):
+                return
+            s = sc.shape(obj)
+            radius = 0.5 * float(np.max(s.hi[:2] - s.lo[:2]))
+            z = s.lo[2] + FINGER_BELOW_EEF + 0.006
+            tgt = sc.region(goal.target).center[:2]
+            pos = sc.pos(obj)[:2]
+            u = (tgt - pos) / max(1e-6, np.linalg.norm(tgt - pos))
+            yaw = _wrap_half_pi(np.arctan2(u[1], u[0]))      # fingers side by side across the push
+            start = pos - u * (radius + 0.03)
+            yield from self.transit(np.r_[start, s.hi[2] + 0.05], yaw, GRIP_CLOSE)
+            yield from self.move(np.r_[start, z], GRIP_CLOSE, yaw, tol=0.006, speed=0.6, max_steps=50)
+            trail = []
+            for _ in range(150):
+                pos = sc.pos(obj)[:2]
+                err = tgt - pos
+                if sc.holds(goal) or np.linalg.norm(err) < 0.01:
+                    break
+                u = err / np.linalg.norm(err)
+                behind = pos - u * (radius + 0.004)          # contact point, slightly pressing
+                rel = self.eef[:2] - pos
+                if float(rel @ u) > -0.6 * radius or abs(float(rel @ np.r_[-u[1], u[0]])) > 0.03:
+                    break                                     # lost the object: set up again
+                if self._stalled(trail, window=12, eps=0.001):
+                    break
+                step = behind + u * min(0.03, float(np.linalg.norm(err)))
+                yield self._servo(np.r_[step, z], yaw, GRIP_CLOSE, speed=0.5)
+            yield from self.move(self.eef + np.r_[0, 0, 0.06], GRIP_CLOSE, None, tol=0.01, max_steps=30)
+            for _ in range(3):
+                if sc.holds(goal):
+                    return
+                yield self._hold()
+            self.phase = f"{goal}: push again {attempt + 1}"
+        raise ExpertFailure(f"{goal}: not reached after {self.max_retries + 1} pushes")
+
+    def _pick_place(self, goal: Goal):
+        sc = self.scene
+        obj, target = goal.subject, goal.target
+        if self._pushable(goal):
+            yield from self._push(goal)
+            return
+        for attempt in range(self.max_retries + 1):
+            if sc.holds(goal):
+                return
+            # -- approach and grasp
+            place_xy = self._target_xy(goal)
+            g = self._grasp_for(obj, place_xy)
+            top = sc.shape(obj).hi[2]
+            hover = np.r_[g.pos[:2], max(top + 0.05, g.pos[2] + 0.06)]
+            yield from self.transit(hover, g.yaw)
+            yield from self.move(hover, GRIPPER_OPEN, g.yaw, tol=0.008)
+            g = self._grasp_for(obj, place_xy)  # re-read: the object may have been nudged
+            yield from self.move(np.r_[g.pos[:2], hover[2]], GRIPPER_OPEN, g.yaw, tol=0.004, max_steps=30)
+            yield from self.move(g.pos, GRIPPER_OPEN, g.yaw, tol=0.004, speed=0.6, max_steps=60)
+            yield from self.close_gripper()
+            obj_z0 = sc.pos(obj)[2]
+            # -- lift
+            lift_to = self.eef + np.r_[0, 0, 0.06]
+            yield from self.move(lift_to, GRIP_CLOSE, None, tol=0.01, speed=0.7, max_steps=40)
+            if sc.pos(obj)[2] - obj_z0 < 0.03 or self.opening < 0.002:
+                self.phase = f"{goal}: regrasp {attempt + 1}"
+                yield from self.open_gripper()
+                yield from self.move(self.eef + np.r_[0, 0, 0.05], GRIPPER_OPEN, None, tol=0.01, max_steps=20)
+                continue
+            # -- carry over the target
+            bottom_off = sc.shape(obj).lo[2] - self.eef[2]
+            tgt_xy = self._target_xy(goal)
+            surf = self._surface_below(tgt_xy, obj)
+            held = sc.shape(obj)
+            radius = 0.5 * float(np.linalg.norm(held.hi[:2] - held.lo[:2])) + 0.01
+            obstacle = max(self._obstacle_top(sc.pos(obj)[:2], tgt_xy, obj, radius), self._container_top(goal))
+            carry_z = max(self.eef[2], surf + 0.06 - bottom_off, obstacle + 0.03 - bottom_off)
+            self._note(f"carry: obstacle {obstacle:.3f} surface {surf:.3f} bottom_off {bottom_off:.3f} -> z {carry_z:.3f}")
+            yield from self.move(np.r_[self.eef[:2], carry_z], GRIP_CLOSE, g.yaw, tol=0.015)
+            held = yield from self.carry(obj, tgt_xy, carry_z, g.yaw, tol=0.008)
+            if not held and not self._in_hand(obj):
+                self.phase = f"{goal}: dropped, retry {attempt + 1}"
+                yield from self.open_gripper()
+                continue
+            # -- lower and release
+            surf = self._surface_below(tgt_xy, obj)
+            release_z = surf + 0.015 - bottom_off
+            self._note(f"release: surface {surf:.3f} bottom_off {bottom_off:.3f} -> eef z {release_z:.3f}")
+            # down with the object kept over the target (a swinging bowl drifts); a blocked descent
+            # (stall) means the object already rests on something: release there
+            yield from self.carry(obj, tgt_xy, release_z, g.yaw, tol=0.006, speed=0.6, max_steps=60)
+            yield from self.open_gripper()
+            # retreat straight up until the finger tips clear the container's rim
+            up = max(self.eef[2] + 0.06, self._container_top(goal) + FINGER_BELOW_EEF + 0.03)
+            yield from self.move(np.r_[self.eef[:2], up], GRIPPER_OPEN, None, tol=0.01, max_steps=40)
+            for _ in range(5):
+                if sc.holds(goal):
+                    return
+                yield self._hold()
+        if not sc.holds(goal):
+            raise ExpertFailure(f"{goal}: not reached after {self.max_retries + 1} attempts")
+
+    def _in_hand(self, obj: str, held: np.ndarray | None = None) -> bool:
+        """The object still moves with the hand (within 4 cm of where it was held) and the fingers are
+        not closed on nothing."""
+        rel = self.scene.pos(obj) - self.eef
+        near = np.linalg.norm(rel) < 0.12 if held is None else np.linalg.norm(rel - held) < 0.04
+        return bool(near and self.opening > 0.0015)
+
+    def _target_xy(self, goal: Goal) -> np.ndarray:
+        """Where the object's body should end up: the target object's centre, or the point of the
+        target region nearest its centre whose column above is open (a drawer under a closed one)."""
+        sc = self.scene
+        if not sc.is_region(goal.target):
+            return sc.pos(goal.target)[:2]
+        reg = sc.region(goal.target)
+        half = reg.half_extent_world()
+        s = sc.shape(goal.subject)
+        floor = sc.surface_z(reg.center[:2], reg.center[2] + half[2], exclude=(goal.subject,), depth=0.5)
+        floor = reg.center[2] - half[2] if floor is None else floor
+        # the object's own footprint (points around its body position, as it is held now)
+        rel = s.points[:, :2] - sc.pos(goal.subject)[:2]
+        pick = np.linspace(0, len(rel) - 1, min(len(rel), 40)).astype(int)
+        rel = np.r_[np.zeros((1, 2)), rel[pick]]
+
+        def blocked(xy, margin) -> int:
+            pts = rel * (1.0 + margin / max(1e-3, float(np.linalg.norm(rel, axis=1).max()))) + xy
+            return sum(sc.surface_z(q, floor + 0.005, exclude=(goal.subject,), depth=1.0, up=True) is not None
+                       for q in pts)
+
+        # several objects go onto one region (two moka pots on a stove): give each its own slot
+        # along the region's longer side, so the first does not take the middle
+        sharing = [g for g in self.goals if g.predicate == "on" and g.target == goal.target]
+        prefer = reg.center[:2].copy()
+        if goal.predicate == "on" and len(sharing) > 1:
+            k, K = sharing.index(goal), len(sharing)
+            ax = 0 if half[0] >= half[1] else 1
+            prefer[ax] += -0.6 * half[ax] + 1.2 * half[ax] * k / (K - 1)
+        cands = [prefer] + [reg.center[:2] + np.r_[fx * half[0], fy * half[1]] * 0.8
+                            for fx in np.linspace(-1, 1, 7) for fy in np.linspace(-1, 1, 7)]
+        cands.sort(key=lambda c: float(np.linalg.norm(c - prefer)))
+        for margin in (0.015, 0.008, 0.0):   # room around the object, as much as the region allows
+            for c in cands:
+                if blocked(c, margin) == 0:
+                    if np.linalg.norm(c - reg.center[:2]) > 1e-6:
+                        self._note(f"{goal}: placing at {np.round(c, 3)} (region centre "
+                                   f"{np.round(reg.center[:2], 3)}, margin {1000 * margin:.0f} mm)")
+                    return c
+        best = min(cands, key=lambda c: blocked(c, 0.0))
+        self._note(f"{goal}: no open spot in the region; least covered {np.round(best, 3)}")
+        return best
+
+    def _surface_below(self, xy: np.ndarray, obj: str) -> float:
+        z = self.scene.surface_z(xy, 2.0, exclude=(obj,), depth=3.0)
+        return 0.0 if z is None else z
+
+    def transit(self, target: np.ndarray, yaw: float | None, grip: float = GRIPPER_OPEN, obj: str | None = None):
+        """Go to `target` over whatever lies between: rise to a height at which the hand (and a held
+        `obj`) clears the obstacles under the straight path, cross, then descend to the target."""
+        start = self.eef
+        below = 0.0 if obj is None else self.eef[2] - self.scene.shape(obj).lo[2]
+        clear = self._obstacle_top(start[:2], target[:2], obj or "", 0.10, end_disc=False)
+        safe_z = max(target[2], clear + FINGER_BELOW_EEF + 0.02 + below)
+        if start[2] < safe_z - 0.01:
+            yield from self.move(np.r_[start[:2], safe_z], grip, None, tol=0.015)
+        if np.linalg.norm(self.eef[:2] - target[:2]) > 0.02:
+            yield from self.move(np.r_[target[:2], safe_z], grip, yaw, tol=0.01)
+        yield from self.move(target, grip, yaw, tol=0.008)
+
+    def _container_top(self, goal: Goal) -> float:
+        """Top of the movable object that owns the target region (a basket's rim), else -inf."""
+        sc = self.scene
+        owner = sc.region(goal.target).parent if sc.is_region(goal.target) else goal.target
+        if owner is None or not sc.is_object(owner):
+            return -np.inf
+        return float(sc.shape(owner).hi[2])
+
+    def _obstacle_top(self, start_xy: np.ndarray, end_xy: np.ndarray, obj: str, radius: float,
+                      end_disc: bool = True) -> float:
+        """Highest collision surface (robot and `obj` excluded) under the band swept by a footprint of
+        `radius` moving from start_xy to end_xy, and in a disc of that radius around end_xy."""
+        sc = self.scene
+        d = end_xy - start_xy
+        L = float(np.linalg.norm(d))
+        u = d / L if L > 1e-6 else np.array([1.0, 0.0])
+        n = np.array([-u[1], u[0]])
+        pts = [start_xy + u * t + n * o for t in np.arange(0.0, L + 1e-9, 0.01)
+               for o in (-radius, -radius / 2, 0.0, radius / 2, radius)]
+        if end_disc:
+            ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+            for r in (radius * 0.5, radius, radius + 0.03, radius + 0.06):
+                pts += [end_xy + r * np.r_[np.cos(a), np.sin(a)] for a in ang]
+        exclude = (obj,) if obj else ()
+        tops = [sc.surface_z(p, 2.0, exclude=exclude, depth=3.0) for p in pts]
+        tops = [t for t in tops if t is not None]
+        return max(tops) if tops else 0.0
+
+
+def reset_env(env, init_state: int, reset_seed: int) -> dict:
+    """`env.reset(init_state)` with numpy's global RNG seeded for the reset only.
+
+    LIBERO re-samples fixture placements (cabinets, stoves: model body poses, which the flat state
+    does not hold) from numpy's global RNG on every reset, so an unseeded reset moves them by up to a
+    centimetre or two. Seeding makes an episode a pure function of (init state, reset seed, actions).
+    """
+    saved = np.random.get_state()
+    np.random.seed(reset_seed)
+    try:
+        return env.reset(init_state)
+    finally:
+        np.random.set_state(saved)
+
+
+def run_episode(env, init_state: int, noise: float = 0.0, rng: np.random.Generator | None = None,
+                record: bool = True, max_steps: int | None = None):
+    """One expert rollout from fixed init state `init_state`.
+
+    Returns (success, steps, demo or None, failure reason or None). `rng` (default: seeded by the
+    init state) draws the reset seed (see reset_env, kept in the demo as `expert_reset_seed`) and the
+    Gaussian noise of std `noise` added to the xyz/rotation actions; the executed, clipped action is
+    what is recorded.
+    """
+    from .record import Recorder
+
+    rng = rng if rng is not None else np.random.default_rng(init_state)
+    reset_seed = int(rng.integers(2**31 - 1))
+    expert = Expert(env)
+    obs = reset_env(env, init_state, reset_seed)
+    expert.reset()
+    rec = None
+    if record:
+        rec = Recorder(env)
+        rec.start(obs)
+    limit = max_steps or env.max_steps
+    success = False
+    steps = 0
+    for steps in range(1, limit + 1):
+        action = expert.act(obs)
+        if noise > 0:
+            action[:6] += rng.normal(0.0, noise, 6)
+            action = np.clip(action, -1.0, 1.0)
+        if rec is not None:
+            rec.add(obs, action)
+        obs, success, done = env.step(action)
+        if success:
+            break
+        if expert.failure is not None:
+            break
+    reason = None
+    if not success:
+        reason = expert.failure or f"timeout after {steps} steps in phase {expert.phase}"
+    demo = None
+    if rec is not None and success:
+        demo = rec.demo()
+        demo.extra_attrs["expert_reset_seed"] = reset_seed
+    return success, steps, demo, reason

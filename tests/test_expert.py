@@ -1,0 +1,163 @@
+"""Scripted expert and the demos stage: real demos of a LIBERO-Object task, the official layout key by
+key, LIBERO's own reader, resumability, and the error for a task the expert cannot solve."""
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from sims.bddl_goals import Goal, Scene, order_goals, parse_goals
+
+TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"   # LIBERO-Object task 0
+
+
+def test_goal_predicates_parsed_and_ordered(object_env):
+    scene = Scene(object_env)
+    assert scene.goals == [Goal("in", ("alphabet_soup_1", "basket_1_contain_region"))]
+    goals = parse_goals({"goal_state": [["close", "microwave_1"], ["in", "mug_1", "microwave_1_heating_region"],
+                                        ["turnon", "flat_stove_1"], ["open", "cabinet_1_top_region"]]})
+    assert [g.predicate for g in order_goals(goals)] == ["open", "in", "close", "turnon"]
+
+
+def test_object_geometry_from_collision_geoms(object_env):
+    object_env.reset(0)
+    scene = Scene(object_env)
+    can, basket = scene.shape("alphabet_soup_1"), scene.shape("basket_1")
+    assert abs(can.lo[2]) < 0.003 and 0.07 < can.hi[2] < 0.08          # resting on the floor, 7.6 cm tall
+    assert np.allclose(can.center[:2], scene.pos("alphabet_soup_1")[:2], atol=0.005)
+    assert 0.13 < basket.hi[2] < 0.15
+    region = scene.region("basket_1_contain_region")
+    assert region.parent == "basket_1" and np.allclose(region.center[:2], scene.pos("basket_1")[:2], atol=0.002)
+    floor = scene.surface_z(scene.pos("alphabet_soup_1")[:2] + [0.1, 0.0], 1.0)
+    assert floor is not None and abs(floor) < 0.002
+
+
+def test_expert_solves_object_task_without_rendering(object_env):
+    from sims.env import LiberoEnv
+    from sims.expert import run_episode
+    with LiberoEnv("object", 0, render=False, hard_reset=False) as env:
+        ok, steps, demo, reason = run_episode(env, 1, record=False)
+        assert ok and reason is None and demo is None
+        assert 60 < steps < 200
+        assert env.check_success()
+
+
+def _demos(tmp_path, n, workers=2, **kw):
+    from pipeline.demos import main
+    main(["--suite", "object", "--tasks", "0", "--n", str(n), "--workers", str(workers),
+          "--data", str(tmp_path / "demos"), *sum(([f"--{k.replace('_', '-')}", str(v)] for k, v in kw.items()), [])])
+    return tmp_path / "demos" / f"{TASK}_demo.hdf5"
+
+
+@pytest.fixture(scope="module")
+def two_demos(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("expert")
+    return _demos(tmp, 2), tmp
+
+
+def test_demos_stage_writes_official_layout(two_demos, capsys):
+    path, _ = two_demos
+    with h5py.File(path) as f:
+        data = f["data"]
+        assert data.attrs["num_demos"] == 2 and sorted(data.keys()) == ["demo_0", "demo_1"]
+        assert json.loads(data.attrs["problem_info"])["language_instruction"] == \
+            "pick up the alphabet soup and place it in the basket"
+        assert data.attrs["macros_image_convention"] == "opengl"
+        assert json.loads(data.attrs["env_args"])["env_kwargs"]["controller"] == "OSC_POSE"
+        total = 0
+        for i, key in enumerate(("demo_0", "demo_1")):
+            g = data[key]
+            T = g["actions"].shape[0]
+            total += T
+            assert 60 < T < 280 and g.attrs["num_samples"] == T
+            assert g.attrs["expert_try"] == i and g.attrs["expert_init_state"] == i   # init states cycled
+            assert sorted(g.keys()) == ["actions", "dones", "obs", "rewards", "robot_states", "states"]
+            assert {k: g["obs"][k].shape for k in g["obs"]} == {
+                "agentview_rgb": (T, 128, 128, 3), "eye_in_hand_rgb": (T, 128, 128, 3), "ee_ori": (T, 3),
+                "ee_pos": (T, 3), "ee_states": (T, 6), "gripper_states": (T, 2), "joint_states": (T, 7)}
+            assert g["obs/agentview_rgb"].dtype == np.uint8
+            assert g["states"].shape == (T, 110) and g["robot_states"].shape == (T, 9)
+            assert g["dones"][-1] == 1 and g["dones"][()].sum() == 1 and g["rewards"][-1] == 1
+            a = g["actions"][()]
+            assert a.shape == (T, 7) and a.min() >= -1.0 and a.max() <= 1.0
+            assert set(np.unique(a[:, 6])) <= {-1.0, 1.0} and (a[:, 6] == 1.0).sum() > 5   # it grasped
+            assert np.allclose(g.attrs["init_state"], g["states"][0])
+            assert g.attrs["model_file"].startswith("<mujoco")
+        assert data.attrs["total"] == total
+    from libero.libero.utils.dataset_utils import get_dataset_info
+    get_dataset_info(str(path), verbose=False)
+    out = capsys.readouterr().out
+    assert f"total transitions: {total}" in out and "total trajectories: 2" in out
+
+
+def test_replaying_recorded_actions_reaches_the_goal_at_the_last_step(two_demos):
+    from sims.demos import DemoFile
+    from sims.env import LiberoEnv
+    path, _ = two_demos
+    with DemoFile(path) as f:
+        d = f.demo(1, images=False)
+    with LiberoEnv("object", 0, render=False, hard_reset=False) as env:
+        obs = env.reset(1)
+        assert np.allclose(obs["state"], d.states[0], atol=1e-6)
+        hits = []
+        for t, a in enumerate(d.actions):
+            obs, success, _ = env.step(a)
+            hits.append(success)
+    assert hits[-1] and not any(hits[:-1])    # demos end at the first successful step
+    assert np.abs(obs["state"] - d.states[-1]).max() < 0.05
+
+
+def test_demos_stage_is_resumable(two_demos):
+    path, tmp = two_demos
+    with h5py.File(path) as f:
+        before = {k: {n: f[f"data/{k}/{n}"][()] for n in ("actions", "states", "obs/agentview_rgb")}
+                  for k in ("demo_0", "demo_1")}
+    mtime = path.stat().st_mtime_ns
+    _demos(tmp, 2)                                   # complete: skipped, untouched
+    assert path.stat().st_mtime_ns == mtime
+    _demos(tmp, 3)
+    with h5py.File(path) as f:
+        assert f["data"].attrs["num_demos"] == 3 and sorted(f["data"].keys()) == ["demo_0", "demo_1", "demo_2"]
+        for k, arrays in before.items():
+            for n, arr in arrays.items():
+                assert np.array_equal(f[f"data/{k}/{n}"][()], arr), (k, n)
+        assert f["data/demo_2"].attrs["expert_try"] == 2
+    ledger = [json.loads(line) for line in (path.parent / ".parts" / TASK / "ledger.jsonl").read_text().splitlines()]
+    assert sorted(r["try"] for r in ledger)[:3] == [0, 1, 2] and all(r["success"] for r in ledger[:3])
+    assert not list((path.parent / ".parts" / TASK).glob("try_0000[0-2].hdf5"))   # used parts removed
+
+
+def test_unsolvable_task_names_task_and_failed_tries(tmp_path, monkeypatch):
+    import pipeline.demos as demos
+    calls = []
+
+    def never(job):
+        calls.append(job["try"])
+        return {"try": job["try"], "init_state": job["init_state"], "success": False, "steps": 280,
+                "reason": "timeout after 280 steps in phase (in alphabet_soup_1 basket_1_contain_region)",
+                "seconds": 0.0, "episode_seconds": 0.0}
+
+    monkeypatch.setattr(demos, "_attempt", never)
+    with pytest.raises(ValueError) as e:
+        _demos(tmp_path, 2, workers=1, max_tries=4)
+    msg = str(e.value)
+    assert "\n" not in msg and TASK in msg and "failed all 4 tries" in msg
+    assert calls == [0, 1, 2, 3]
+    assert not (tmp_path / "demos" / f"{TASK}_demo.hdf5").exists()
+
+
+def test_unsolvable_task_gives_up_after_ten_tries_and_cli_exits_2(tmp_path, monkeypatch, capsys):
+    import pipeline.__main__ as cli
+    import pipeline.demos as demos
+    monkeypatch.setattr(demos, "_attempt", lambda job: {"try": job["try"], "init_state": job["init_state"],
+                                                        "success": False, "steps": 9, "reason": "grasp failed",
+                                                        "seconds": 0.0, "episode_seconds": 0.0})
+    assert demos.GIVE_UP_AFTER == 10
+    if "demos" in getattr(cli, "STAGES", {}):
+        rc = cli.main(["demos", "--suite", "object", "--tasks", "0", "--n", "5", "--workers", "1",
+                       "--data", str(tmp_path)])
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert rc == 2 and err.startswith("error: task") and "failed all 10 tries" in err
+    else:  # stage not wired into the CLI yet: the stage itself raises the one-line error
+        with pytest.raises(ValueError, match=f"task '{TASK}': the expert failed all 10 tries"):
+            demos.main(["--suite", "object", "--tasks", "0", "--n", "5", "--workers", "1", "--data", str(tmp_path)])
