@@ -71,7 +71,8 @@ def sha256_file(path: Path, block: int = 1 << 22) -> str:
 
 
 def store_name(backbone_fp: dict, layers: tuple[int, ...], image_size: int, dtype: str) -> str:
-    weights = backbone_fp["weights"].replace("sha256:", "")[:12].replace(":", "-")
+    w = backbone_fp["weights"]  # "sha256:<hex>" or "random:<config>:<seed>"
+    weights = f"random-s{w.rsplit(':', 1)[1]}" if w.startswith("random:") else w.replace("sha256:", "")[:12]
     presets = {(4, 11, 17, 23): "even4", (20, 21, 22, 23): "last4", tuple(range(24)): "all"}
     ltag = presets.get(tuple(layers), "L" + "-".join(map(str, layers)))
     return f"{backbone_fp['config']}-{weights}_{ltag}_{image_size}px_{dtype}.zarr"
