@@ -9,6 +9,8 @@ A batch (numpy; `to_torch` converts):
     tokens  [B, V, L, P, C]  storage dtype (float16 | uint16 bf16 bits | int8), `scales` for int8
     proprio [B, 8]  lang [B, 384]  task [B]  demo [B]  t [B]
     actions [B, K, 7]  (actions t .. t+K-1, zero past the episode end)  mask [B, K] (True = real)
+    state   [B, S]  privileged object state, when the store has it (the POLICY=state control)
+With `tokens=False` the token shards are not read at all (the state control needs none).
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from .store import FeatureStore
 class TimestepBatches(torch.utils.data.IterableDataset):
     def __init__(self, store: str | Path | FeatureStore, demos: list[int] | np.ndarray | None = None,
                  batch_size: int = 64, chunk: int = 10, seed: int = 0, start_step: int = 0,
-                 num_steps: int | None = None, threads: int = 16):
+                 num_steps: int | None = None, threads: int = 16, tokens: bool = True):
         super().__init__()
         self.store = store if isinstance(store, FeatureStore) else FeatureStore(store)
         done = self.store.done_flags()
@@ -39,6 +41,7 @@ class TimestepBatches(torch.utils.data.IterableDataset):
         self.batch_size, self.chunk, self.seed = batch_size, chunk, seed
         self.start_step, self.num_steps = start_step, num_steps
         self.threads = threads
+        self.with_tokens = tokens
         self._reader: TokenReader | None = None
         s = self.store
         self.lengths = s.lengths
@@ -46,6 +49,7 @@ class TimestepBatches(torch.utils.data.IterableDataset):
         self.actions = np.asarray(s.root["actions"][:], dtype=np.float32)
         self.proprio = np.asarray(s.root["proprio"][:], dtype=np.float32)
         self.lang = np.asarray(s.root["lang_emb"][:], dtype=np.float32)
+        self.state = np.asarray(s.root["object_state"][:], dtype=np.float32) if s.state_dim else None
         tasks = s.task_index[ids]
         self.task_ids = np.unique(tasks)
         self.by_task = [ids[tasks == k] for k in self.task_ids]
@@ -77,12 +81,15 @@ class TimestepBatches(torch.utils.data.IterableDataset):
         return self.batch_at(demos, ts)
 
     def batch_at(self, demos: np.ndarray, ts: np.ndarray) -> dict:
-        tokens, scales = self.reader.read(demos, ts)
         actions, mask = self.targets(demos, ts)
-        out = {"tokens": tokens, "proprio": self.proprio[demos, ts], "lang": self.lang[self.store.task_index[demos]],
+        out = {"proprio": self.proprio[demos, ts], "lang": self.lang[self.store.task_index[demos]],
                "task": self.store.task_index[demos], "demo": demos, "t": ts, "actions": actions, "mask": mask}
-        if scales is not None:
-            out["scales"] = scales
+        if self.state is not None:
+            out["state"] = self.state[demos, ts]
+        if self.with_tokens:
+            out["tokens"], scales = self.reader.read(demos, ts)
+            if scales is not None:
+                out["scales"] = scales
         return out
 
     def __iter__(self):
@@ -100,6 +107,8 @@ def to_torch(batch: dict, device: str | torch.device = "cpu", dtype: torch.dtype
             continue
         t = torch.from_numpy(np.ascontiguousarray(v)).to(device, non_blocking=True)
         out[k] = t.to(dtype) if t.is_floating_point() else t
+    if "tokens" not in batch:
+        return out
     tok = torch.from_numpy(batch["tokens"]).to(device, non_blocking=True)
     if batch["tokens"].dtype == np.uint16:  # bf16 bit patterns
         tok = tok.view(torch.bfloat16)

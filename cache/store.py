@@ -7,6 +7,8 @@ Layout (D demos, T = longest demo, V views, L layers, P tokens per view, C chann
                one shard per demo, one inner chunk per timestep; raw bytes (fp16/bf16) or zstd (int8)
     scales     [D, T, V, L, C]     float16, int8 only: per-channel absmax / 127 per (timestep, view, layer)
     actions    [D, T, 7]  float32  proprio [D, T, 8] float32   (one chunk per demo)
+    object_state [D, T, S] float32 privileged object poses (sims/privileged.py), zero-padded to the
+               widest task; only for the diagnostic POLICY=state control (absent when S = 0)
     lengths    [D] int32   task_index [D] int32   done [D] bool   (one chunk per demo)
     lang_emb   [n_tasks, 384] float32   (all-MiniLM-L6-v2 of each task's instruction)
     attrs: fingerprint (what the store was built from), demos (file, key per row), tasks (name,
@@ -113,10 +115,11 @@ class FeatureStore:
     # ---- creation -------------------------------------------------------------------------------
     @classmethod
     def create_or_open(cls, path: str | Path, fingerprint: dict, demos: list[DemoRef], tasks: list[dict],
-                       lang_emb: np.ndarray, shape: tuple[int, int, int, int]) -> "FeatureStore":
+                       lang_emb: np.ndarray, shape: tuple[int, int, int, int],
+                       state_dim: int = 0) -> "FeatureStore":
         """Open the store at `path` if it matches `fingerprint`, else create it (atomically).
 
-        `shape` = (V, L, P, C) of one timestep's tokens.
+        `shape` = (V, L, P, C) of one timestep's tokens; `state_dim` the object-state width (0: none).
         """
         path = Path(path)
         fingerprint = {"schema": SCHEMA, **fingerprint}
@@ -126,7 +129,7 @@ class FeatureStore:
             tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
             shutil.rmtree(tmp, ignore_errors=True)
             try:
-                cls._create(tmp, fingerprint, demos, tasks, lang_emb, shape)
+                cls._create(tmp, fingerprint, demos, tasks, lang_emb, shape, state_dim)
                 path.parent.mkdir(parents=True, exist_ok=True)
                 os.rename(tmp, path)  # atomic; fails if another process got there first
             except OSError:
@@ -140,7 +143,7 @@ class FeatureStore:
 
     @staticmethod
     def _create(path: Path, fp: dict, demos: list[DemoRef], tasks: list[dict], lang_emb: np.ndarray,
-                shape: tuple[int, int, int, int]) -> None:
+                shape: tuple[int, int, int, int], state_dim: int = 0) -> None:
         V, L, P, C = shape
         D, T = len(demos), max(d.length for d in demos)
         root = zarr.open_group(str(path), mode="w")
@@ -152,7 +155,7 @@ class FeatureStore:
         if dtype == "int8":
             root.create_array("scales", shape=(D, T, V, L, C), dtype="float16", chunks=(1, 1, V, L, C),
                               shards=(1, T, V, L, C), compressors=None, **kw)
-        for name, width in (("actions", 7), ("proprio", 8)):
+        for name, width in (("actions", 7), ("proprio", 8)) + ((("object_state", state_dim),) if state_dim else ()):
             root.create_array(name, shape=(D, T, width), dtype="float32", chunks=(1, T, width), compressors=None, **kw)
         for name, dt, values in (("lengths", "int32", [d.length for d in demos]),
                                  ("task_index", "int32", [d.task_index for d in demos])):
@@ -188,7 +191,13 @@ class FeatureStore:
     def done_flags(self) -> np.ndarray:
         return np.asarray(self.root["done"][:], dtype=bool)
 
-    def write_demo(self, i: int, tokens: np.ndarray, actions: np.ndarray, proprio: np.ndarray) -> None:
+    @property
+    def state_dim(self) -> int:
+        """Width of the privileged object state (0 when the store has none)."""
+        return int(self.root["object_state"].shape[-1]) if "object_state" in self.root else 0
+
+    def write_demo(self, i: int, tokens: np.ndarray, actions: np.ndarray, proprio: np.ndarray,
+                   object_state: np.ndarray | None = None) -> None:
         """Write demo `i` whole (tokens [T, V, L, P, C] float32/float16), then set its done flag."""
         T = int(self.lengths[i])
         if tokens.shape != (T, self.V, self.L, self.P, self.C):
@@ -207,6 +216,11 @@ class FeatureStore:
             self.scales[i, :T] = s
         self.root["actions"][i, :T] = np.asarray(actions, np.float32)
         self.root["proprio"][i, :T] = np.asarray(proprio, np.float32)
+        if self.state_dim:
+            if object_state is None or object_state.shape != (T, self.state_dim):
+                got = None if object_state is None else object_state.shape
+                raise ValueError(f"demo {i}: object_state {got} != expected {(T, self.state_dim)}")
+            self.root["object_state"][i, :T] = np.asarray(object_state, np.float32)
         self.root["done"][i] = True  # last: the demo is served only once everything above landed
 
     def read_demo_tokens(self, i: int) -> np.ndarray:

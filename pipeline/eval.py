@@ -31,6 +31,7 @@ import torch
 from tqdm import tqdm
 
 from cache.store import storage_roundtrip
+from sims.privileged import object_state
 from sims.suites import get_suite, parse_tasks
 from sims.views import resolve_views
 
@@ -82,6 +83,16 @@ class LivePolicy:
     """Checkpoint + the backbone it was trained on: observations -> action chunks, batched."""
 
     def __init__(self, ckpt: dict, device: torch.device, backbone_source: str | None = None):
+        self.model = build_from_checkpoint(ckpt).to(device)
+        self.device = device
+        self.lang = {t["name"]: torch.as_tensor(ckpt["lang_emb"][i]) for i, t in enumerate(ckpt["tasks"])}
+        self.chunk = self.model.cfg.chunk
+        self.timings = {"backbone": 0.0, "policy": 0.0}
+        self.privileged = self.model.obs_key == "state"
+        if self.privileged:  # the diagnostic control observes object poses read from the simulator state
+            print("NOTE: POLICY=state - a DIAGNOSTIC control on privileged object poses, not a vision policy")
+            self.state_index = {t["name"]: t["object_state_index"] for t in ckpt["tasks"]}
+            return
         from policy.backbones import load_backbone
         fp = ckpt["backbone"]
         weights = fp["weights"]
@@ -99,13 +110,8 @@ class LivePolicy:
                                  f"pass the backbone the policy was trained on")
         if mine["precision"] != fp["precision"]:
             print(f"note: backbone precision {mine['precision']} here, {fp['precision']} when the features were cached")
-        self.model = build_from_checkpoint(ckpt).to(device)
-        self.device = device
         self.image_size = ckpt["image_size"]
         self.dtype = ckpt["store_fingerprint"]["dtype"]
-        self.lang = {t["name"]: torch.as_tensor(ckpt["lang_emb"][i]) for i, t in enumerate(ckpt["tasks"])}
-        self.chunk = self.model.cfg.chunk
-        self.timings = {"backbone": 0.0, "policy": 0.0}
 
     @torch.inference_mode()
     def tokens(self, agentview: np.ndarray, wrist: np.ndarray) -> torch.Tensor:
@@ -118,7 +124,12 @@ class LivePolicy:
     def act(self, obs: list[dict], task_names: list[str]) -> np.ndarray:
         """Chunks [N, K, 7] for N observations."""
         t0 = time.perf_counter()
-        tok = self.tokens(np.stack([o["agentview"] for o in obs]), np.stack([o["wrist"] for o in obs]))
+        if self.privileged:
+            width = self.model.cfg.state_dim
+            tok = torch.from_numpy(np.stack([object_state(o["state"], self.state_index[n], width)
+                                             for o, n in zip(obs, task_names)]))
+        else:
+            tok = self.tokens(np.stack([o["agentview"] for o in obs]), np.stack([o["wrist"] for o in obs]))
         t1 = time.perf_counter()
         lang = torch.stack([self.lang[n] for n in task_names]).to(self.device)
         proprio = torch.from_numpy(np.stack([o["proprio"] for o in obs])).float().to(self.device)
@@ -135,7 +146,8 @@ def _import(spec: str):
     return getattr(importlib.import_module(module), attr)
 
 
-def _worker(suite: str, max_steps: int | None, inbox, outbox, env_factory: str = "sims.env:LiberoEnv") -> None:
+def _worker(suite: str, max_steps: int | None, inbox, outbox, env_factory: str = "sims.env:LiberoEnv",
+            render: bool = True) -> None:
     """Runs episodes on request: ('reset', task, view, init) -> obs; ('step', action) -> obs, success, done."""
     torch.set_num_threads(1)  # the worker simulates and renders; it never computes with torch
     LiberoEnv = _import(env_factory)
@@ -151,7 +163,7 @@ def _worker(suite: str, max_steps: int | None, inbox, outbox, env_factory: str =
                 if key != task:
                     if env is not None:
                         env.close()
-                    env, key = LiberoEnv(suite, task, max_steps=max_steps), task
+                    env, key = LiberoEnv(suite, task, max_steps=max_steps, render=render), task
                 env.set_view(view)
                 obs = env.reset(init)
                 env.timings = {"sim": 0.0, "render": 0.0, "reset": time.perf_counter() - t0}
@@ -201,6 +213,8 @@ def write_reports(out: Path, results: dict, tasks: list[str], views: list[str], 
     lines = [f"# Evaluation: {meta['suite']}, {meta['run']}", ""]
     if meta.get("random_weights"):
         lines += ["**Random backbone weights: a smoke run, not a result.**", ""]
+    if meta.get("policy") == "state":
+        lines += ["**POLICY=state: a diagnostic control on privileged object poses, not a vision policy.**", ""]
     lines += [f"Checkpoint `{meta['ckpt']}` (step {meta['step']}), exec {meta['exec']}, "
               f"{meta['episodes']} episodes per task and view (init states 0..{meta['episodes'] - 1}), "
               f"max steps {meta['max_steps']}.", ""]
@@ -309,17 +323,19 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str = "sims.en
     policy = LivePolicy(ckpt, device, cfg.backbone)
     meta = {"suite": suite.name, "run": ckpt_path.parent.name, "ckpt": str(ckpt_path), "step": ckpt["step"],
             "exec": cfg.exec, "episodes": cfg.episodes, "max_steps": max_steps, "views": view_names,
-            "random_weights": ckpt["backbone"]["weights"].startswith("random:"), "config": asdict(cfg)}
+            "random_weights": not policy.privileged and ckpt["backbone"]["weights"].startswith("random:"),
+            "policy": policy.model.cfg.name, "head": policy.model.cfg.head, "config": asdict(cfg)}
     timing = {"sim": 0.0, "render": 0.0, "reset": 0.0, "backbone": 0.0, "policy": 0.0}
     if device.type == "cpu":  # leave the workers their cores: oversubscribed OpenMP threads spin and stall
         torch.set_num_threads(max(1, (os.cpu_count() or 1) - min(cfg.workers, len(todo) or 1)))
     n_steps = 0
 
+    render = not policy.privileged or cfg.video   # the state control needs no images (10x faster steps)
     ctx = mp.get_context("spawn")
     workers = []
     for _ in range(min(cfg.workers, max(1, len(todo)))):
         inbox, outbox = ctx.Queue(), ctx.Queue()
-        p = ctx.Process(target=_worker, args=(suite.name, max_steps, inbox, outbox, env_factory), daemon=True)
+        p = ctx.Process(target=_worker, args=(suite.name, max_steps, inbox, outbox, env_factory, render), daemon=True)
         p.start()
         workers.append({"proc": p, "inbox": inbox, "outbox": outbox, "job": None})
     bar = tqdm(total=len(todo), unit="ep", desc="eval", disable=not progress)

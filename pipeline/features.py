@@ -25,6 +25,7 @@ from tqdm import tqdm
 from cache.store import DemoRef, FeatureStore, code_version, now_iso
 from sims.conventions import VIEW_ORDER
 from sims.demos import DemoFile, list_demo_files
+from sims.privileged import object_state, task_layout
 from sims.suites import get_suite, list_tasks, parse_tasks
 
 from .config import parse
@@ -120,8 +121,8 @@ def collect_demos(suite: str, data: Path, tasks_spec: str) -> SourceDemos:
     return SourceDemos(chosen, refs, task_meta, size)
 
 
-def _load_demo(folder: Path, ref: DemoRef, image_size: int, source_size: int):
-    """Read and validate one demo; returns (frames [T,2,3,S,S] float32, actions, proprio)."""
+def _load_demo(folder: Path, ref: DemoRef, image_size: int, source_size: int, task: dict, state_dim: int):
+    """Read and validate one demo; returns (frames [T,2,3,S,S] float32, actions, proprio, object state)."""
     path = folder / ref.file
     with DemoFile(path) as df:
         d = df.demo(ref.key)
@@ -138,7 +139,11 @@ def _load_demo(folder: Path, ref: DemoRef, image_size: int, source_size: int):
                              f"({source_size}, {source_size}, 3)")
     if not np.isfinite(d.proprio).all():
         raise ValueError(f"{where}/obs/ee_states or gripper_states contains NaN or inf")
-    return prepare_views(d.agentview, d.wrist, image_size), d.actions, d.proprio
+    if d.states.shape[1] != task["state_size"]:
+        raise ValueError(f"{where}/states has {d.states.shape[1]} values per step, but task {task['name']}'s "
+                         f"MuJoCo model has {task['state_size']} (1 + nq + nv): recorded with another model?")
+    obj = object_state(d.states, task["object_state_index"], state_dim)
+    return prepare_views(d.agentview, d.wrist, image_size), d.actions, d.proprio, obj
 
 
 @torch.inference_mode()
@@ -192,7 +197,11 @@ def run(cfg: FeaturesConfig, progress: bool = True) -> FeaturesResult:
     out = Path(cfg.out) if cfg.out else (artifacts_root(cfg.artifacts) / "features" / suite /
                                          store_name(bfp, model.layers, cfg.image_size, cfg.dtype))
     lang = embed_instructions([t["instruction"] for t in src.tasks])
-    store = FeatureStore.create_or_open(out, fingerprint, src.demos, src.tasks, lang, (V, L, P, C))
+    for t in src.tasks:  # privileged object-state layout, for the POLICY=state control (sims/privileged.py)
+        index, size = task_layout(suite, t["suite_index"])
+        t["object_state_index"], t["state_size"] = list(index), size
+    state_dim = max(len(t["object_state_index"]) for t in src.tasks)
+    store = FeatureStore.create_or_open(out, fingerprint, src.demos, src.tasks, lang, (V, L, P, C), state_dim)
 
     done = store.done_flags()
     mine = [i for i in range(len(src.demos)) if i % world == rank]
@@ -213,7 +222,9 @@ def run(cfg: FeaturesConfig, progress: bool = True) -> FeaturesResult:
             for i in todo:
                 if stop.is_set():
                     break
-                to_encode.put((i, *_load_demo(data, src.demos[i], cfg.image_size, src.source_image_size)))
+                ref = src.demos[i]
+                to_encode.put((i, *_load_demo(data, ref, cfg.image_size, src.source_image_size,
+                                              src.tasks[ref.task_index], store.state_dim)))
         except BaseException as e:  # noqa: BLE001 - re-raised in the main thread
             errors.append(e)
         finally:
@@ -238,11 +249,11 @@ def run(cfg: FeaturesConfig, progress: bool = True) -> FeaturesResult:
         while (item := to_encode.get()) is not None:
             if stop.is_set():  # the writer failed
                 break
-            i, frames, actions, proprio = item
+            i, frames, actions, proprio, obj = item
             tf = time.perf_counter()
             tokens = encode_frames(model, frames, cfg.batch, device)
             forward_s += time.perf_counter() - tf
-            to_write.put((i, tokens, actions, proprio))
+            to_write.put((i, tokens, actions, proprio, obj))
             n_done += 1
             bar.update(len(frames))
             bar.set_postfix(demos=f"{n_done}/{len(todo)}")

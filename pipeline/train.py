@@ -41,7 +41,7 @@ class TrainConfig:
     """Train a GeoAware policy from a feature store."""
     suite: str = field(default="object", metadata={"help": "suite whose feature store to train on"})
     store: str | None = field(default=None, metadata={"help": "feature store path (default: the only/newest store of the suite)"})
-    policy: str = field(default="geoaware", metadata={"help": "policy name"})
+    policy: str = field(default="geoaware", metadata={"help": "geoaware, or state (a DIAGNOSTIC control: privileged object poses instead of vision tokens)"})
     head: str = field(default="mlp", metadata={"help": "action head: " + ", ".join(HEADS)})
     steps: int = field(default=150_000, metadata={"help": "optimiser steps"})
     batch: int = field(default=64, metadata={"help": "batch size (per rank)"})
@@ -110,6 +110,11 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Opti
 
 def policy_config(cfg: TrainConfig, store: FeatureStore) -> PolicyConfig:
     pc = PolicyConfig(name=cfg.policy, head=cfg.head, chunk=cfg.chunk, num_views=store.V)
+    if cfg.policy == "state":
+        if not store.state_dim:
+            raise ValueError(f"feature store {store.path} has no object_state (written before the state control "
+                             f"existed); rebuild it with `make features` to train POLICY=state")
+        pc.state_dim = store.state_dim
     pc.projector.in_dim, pc.projector.num_layers = store.C, store.L
     pc.projector.d_conv, pc.projector.conv_layers = cfg.d_conv, cfg.conv_layers
     pc.projector.shared = cfg.shared_projector
@@ -206,18 +211,23 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
 
     train_ids, val_ids = split_demos(store, cfg.val_frac, cfg.seed)
     stream = cfg.seed * 1000 + rank
-    batches = TimestepBatches(store, train_ids, cfg.batch, cfg.chunk, seed=stream, threads=cfg.threads)
+    pcfg = policy_config(cfg, store)
+    tokens = cfg.policy != "state"   # the state control reads no token shards
+    batches = TimestepBatches(store, train_ids, cfg.batch, cfg.chunk, seed=stream, threads=cfg.threads, tokens=tokens)
     val_batches = TimestepBatches(store, val_ids, cfg.batch, cfg.chunk, seed=cfg.seed + 99991,
-                                  threads=cfg.threads) if len(val_ids) else None
+                                  threads=cfg.threads, tokens=tokens) if len(val_ids) else None
 
     torch.manual_seed(cfg.seed)
-    pcfg = policy_config(cfg, store)
     model = build_policy(pcfg).to(device)
-    prop = batches.proprio[train_ids][np.arange(batches.proprio.shape[1])[None] < store.lengths[train_ids][:, None]]
+    valid = np.arange(store.T_max)[None] < store.lengths[train_ids][:, None]     # real (demo, t) of the split
+    prop = batches.proprio[train_ids][valid]
     stats = {"proprio_mean": prop.mean(0).tolist(), "proprio_std": prop.std(0).tolist(),
              "action_min": batches.actions[train_ids].min(axis=(0, 1)).tolist(),
              "action_max": batches.actions[train_ids].max(axis=(0, 1)).tolist()}
-    model.set_normalization(stats["proprio_mean"], stats["proprio_std"])
+    if cfg.policy == "state":
+        st = batches.state[train_ids][valid]
+        stats.update(state_mean=st.mean(0).tolist(), state_std=st.std(0).tolist())
+    model.set_normalization(**{k: v for k, v in stats.items() if k.endswith(("_mean", "_std"))})
     opt = make_optimizer(model, cfg)
     start = 0
     if cfg.resume:

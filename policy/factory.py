@@ -3,9 +3,9 @@ from __future__ import annotations
 
 from torch import nn
 
-from .geoaware import GeoAwarePolicy, PolicyConfig
+from .geoaware import GeoAwarePolicy, PolicyConfig, StatePolicy
 
-POLICIES = {"geoaware": GeoAwarePolicy}
+POLICIES = {"geoaware": GeoAwarePolicy, "state": StatePolicy}   # state: a diagnostic control
 
 
 def build_policy(cfg: PolicyConfig) -> nn.Module:

@@ -28,6 +28,8 @@ class PolicyConfig:
     encoders: EncoderConfig = field(default_factory=EncoderConfig)
     trunk: TrunkConfig = field(default_factory=TrunkConfig)
     head_hidden: int = 256
+    head_options: dict = field(default_factory=dict)   # extra fields of the head's config (e.g. VQ-BeT's)
+    state_dim: int = 0       # POLICY=state only: width of the privileged object state
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -40,6 +42,8 @@ class PolicyConfig:
 
 
 class GeoAwarePolicy(nn.Module):
+    obs_key = "tokens"   # the batch entry this policy observes (besides language and proprio)
+
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         if cfg.head not in HEADS:
@@ -47,7 +51,7 @@ class GeoAwarePolicy(nn.Module):
         if cfg.projector.d_repr != cfg.encoders.d_repr or cfg.trunk.d_in != cfg.encoders.d_repr:
             raise ValueError("projector, encoders and trunk input must share d_repr")
         self.cfg = cfg
-        self.projector = Projector(cfg.projector, cfg.num_views)
+        self.build_observation_encoder(cfg)
         self.lang = lang_encoder(cfg.encoders)
         self.proprio = proprio_encoder(cfg.encoders)
         self.action_token = nn.Parameter(torch.zeros(1, 1, cfg.encoders.d_repr))
@@ -55,30 +59,63 @@ class GeoAwarePolicy(nn.Module):
         self.trunk = GPTTrunk(cfg.trunk)
         head_cfg_cls, head_cls = HEADS[cfg.head]
         self.head = head_cls(head_cfg_cls(d_in=cfg.trunk.width, hidden=cfg.head_hidden, chunk=cfg.chunk,
-                                          action_dim=cfg.action_dim))
+                                          action_dim=cfg.action_dim, **cfg.head_options))
         # proprio normalisation (z-score), statistics of the training split; saved with the weights
         self.register_buffer("proprio_mean", torch.zeros(cfg.encoders.proprio_dim))
         self.register_buffer("proprio_std", torch.ones(cfg.encoders.proprio_dim))
 
-    def set_normalization(self, proprio_mean, proprio_std) -> None:
+    def build_observation_encoder(self, cfg: PolicyConfig) -> None:
+        self.projector = Projector(cfg.projector, cfg.num_views)
+
+    def observation(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Backbone tokens [B, V, L, P, C] -> one trunk token per view [B, V, D_repr]."""
+        return self.projector(tokens)
+
+    def set_normalization(self, proprio_mean, proprio_std, **extra) -> None:
         self.proprio_mean.copy_(torch.as_tensor(proprio_mean, dtype=torch.float32))
         self.proprio_std.copy_(torch.as_tensor(proprio_std, dtype=torch.float32).clamp(min=1e-6))
 
-    def sequence(self, tokens: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        """[B, 2 + V + 1, D_repr] trunk input: [lang, view_1..view_V, proprio, ACTION]."""
-        B = tokens.shape[0]
-        views = self.projector(tokens)                                        # [B, V, D]
+    def sequence(self, obs: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """[B, 2 + n_obs + 1, D_repr] trunk input: [lang, obs tokens (one per view), proprio, ACTION]."""
+        B = obs.shape[0]
+        views = self.observation(obs)                                         # [B, V, D]
         p = self.proprio((proprio - self.proprio_mean) / self.proprio_std)
         return torch.cat([self.lang(lang)[:, None], views, p[:, None], self.action_token.expand(B, 1, -1)], dim=1)
 
-    def encode(self, tokens: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        return self.trunk(self.sequence(tokens, lang, proprio))[:, -1]      # ACTION output [B, width]
+    def encode(self, obs: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        return self.trunk(self.sequence(obs, lang, proprio))[:, -1]         # ACTION output [B, width]
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        h = self.encode(batch["tokens"], batch["lang"], batch["proprio"])
+        h = self.encode(batch[self.obs_key], batch["lang"], batch["proprio"])
         return self.head.loss(h, batch["actions"], batch["mask"])
 
     @torch.no_grad()
-    def predict(self, tokens: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        """Action chunk [B, K, 7]."""
-        return self.head.predict(self.encode(tokens, lang, proprio))
+    def predict(self, obs: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """Action chunk [B, K, 7] from the observation (`obs_key`), language and proprio."""
+        return self.head.predict(self.encode(obs, lang, proprio))
+
+
+class StatePolicy(GeoAwarePolicy):
+    """DIAGNOSTIC CONTROL, never a baseline: the same trunk, head, language and proprio, with the
+    vision tokens replaced by one token of the simulator's privileged object state (sims/privileged.py).
+    If this learns and the vision policy does not, the pipeline is sound and the features are weak."""
+
+    obs_key = "state"
+    STATE_STD_FLOOR = 1e-2   # metres / quaternion units: a near-constant coordinate is not blown up
+
+    def build_observation_encoder(self, cfg: PolicyConfig) -> None:
+        if cfg.state_dim < 1:
+            raise ValueError("policy 'state' needs state_dim >= 1 (the store's object_state width)")
+        e = cfg.encoders
+        self.state_encoder = nn.Sequential(nn.Linear(cfg.state_dim, e.hidden), nn.ReLU(), nn.Linear(e.hidden, e.d_repr))
+        self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
+        self.register_buffer("state_std", torch.ones(cfg.state_dim))
+
+    def observation(self, state: torch.Tensor) -> torch.Tensor:
+        return self.state_encoder((state - self.state_mean) / self.state_std)[:, None]   # [B, 1, D]
+
+    def set_normalization(self, proprio_mean, proprio_std, state_mean=None, state_std=None, **extra) -> None:
+        super().set_normalization(proprio_mean, proprio_std)
+        if state_mean is not None:
+            self.state_mean.copy_(torch.as_tensor(state_mean, dtype=torch.float32))
+            self.state_std.copy_(torch.as_tensor(state_std, dtype=torch.float32).clamp(min=self.STATE_STD_FLOOR))

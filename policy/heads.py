@@ -38,4 +38,6 @@ class MLPHead(nn.Module):
         return self(h)
 
 
-HEADS = {"mlp": (MLPHeadConfig, MLPHead)}
+from .vqbet import VQBeTHead, VQBeTHeadConfig  # noqa: E402
+
+HEADS = {"mlp": (MLPHeadConfig, MLPHead), "vqbet": (VQBeTHeadConfig, VQBeTHead)}

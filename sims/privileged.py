@@ -1,0 +1,55 @@
+"""Privileged simulator state for the diagnostic `POLICY=state` control (never a baseline).
+
+The object state of a LIBERO scene is the qpos of every joint that is not the robot's: 7 numbers
+(position, wxyz quaternion) per free object, 1 per hinge/slide of an articulated fixture (drawer,
+door, knob). It is read straight out of the flat MuJoCo state that demos store as `states` and that
+the environment returns as `obs["state"]`:
+
+    flat state = [time, qpos (nq), qvel (nv)]          (robosuite MjSimState.flatten)
+
+so the feature stage (from the HDF5 `states`) and evaluation (from the live `obs["state"]`) apply
+the same index. The index is a property of the task's MuJoCo model; it is computed once per task from
+a non-rendering environment and stored with the feature store and the checkpoint.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+ROBOT_PREFIXES = ("robot0_", "gripper0_", "mount0_")
+QPOS_WIDTH = {0: 7, 1: 4, 2: 1, 3: 1}     # mjJNT_FREE, BALL, SLIDE, HINGE
+
+
+def object_state_layout(model) -> tuple[list[int], list[str]]:
+    """(indices into the flat state, names 'joint[i]') of every non-robot joint's qpos."""
+    index, names = [], []
+    for j in range(model.njnt):
+        name = model.joint_id2name(j) or f"joint{j}"
+        if name.startswith(ROBOT_PREFIXES):
+            continue
+        adr, width = int(model.jnt_qposadr[j]), QPOS_WIDTH[int(model.jnt_type[j])]
+        index += [1 + adr + k for k in range(width)]      # +1: the flat state starts with time
+        names += [f"{name}[{k}]" for k in range(width)]
+    return index, names
+
+
+@lru_cache(maxsize=None)
+def task_layout(suite: str, task: int) -> tuple[tuple[int, ...], int]:
+    """(object-state index, flat state length) of a LIBERO task, from a non-rendering environment."""
+    from .env import LiberoEnv
+    env = LiberoEnv(suite, task, render=False)
+    try:
+        model = env.sim.model
+        index, _ = object_state_layout(model)
+        return tuple(index), 1 + model.nq + model.nv
+    finally:
+        env.close()
+
+
+def object_state(states: np.ndarray, index, width: int) -> np.ndarray:
+    """Flat MuJoCo states [..., S] -> object state [..., width] float32, zero-padded past len(index)."""
+    states = np.asarray(states)
+    out = np.zeros(states.shape[:-1] + (width,), dtype=np.float32)
+    out[..., :len(index)] = states[..., list(index)]
+    return out
