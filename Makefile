@@ -31,6 +31,8 @@ BATCH ?=
 SHARD ?=
 STORE ?=
 HEAD ?=
+POLICY ?=
+STATE_STEPS ?=
 STEPS ?=
 LR ?=
 RESUME ?=
@@ -42,13 +44,18 @@ VIDEO ?=
 EXEC ?=
 opt = $(if $(strip $(2)),--$(1) $(2))
 
-.PHONY: setup sysdeps test demo demos coverage features features-verify train eval render views bench bench-sim bench-backbone bench-cache bench-train clean-venv help
+.PHONY: setup sysdeps test demo learn-check demos coverage features features-verify train eval render views bench bench-sim bench-backbone bench-cache bench-train clean-venv help
 
 demo: setup
 	$(PY) -m pipeline demo
 
+# ~75 min on 2 CPU cores: demos, features, vision + state-control training, evaluation (issue 9)
+learn-check: setup
+	$(PY) -m pipeline learn-check $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS))
+
 help:
 	@echo "make demo                        the whole pipeline small (random-weight backbone: a smoke run)"
+	@echo "make learn-check [POLICY=geoaware,state] [STEPS=..] [SEED=0]   does the loop learn? (~75 min on 2 cores)"
 	@echo "make setup                       create .venv and install everything (idempotent)"
 	@echo "make test                        run the test suite (sets up first if needed)"
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
@@ -58,7 +65,7 @@ help:
 	@echo "make coverage SUITE=object [EPISODES=50]   expert success rate per task"
 	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path] [LAYERS=even4] [DTYPE=fp16|bf16|int8] [SHARD=i/n]"
 	@echo "make features-verify [STORE=path | SUITE=object]   completeness, size, fidelity of feature stores"
-	@echo "make train SUITE=object [HEAD=mlp] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N]"
+	@echo "make train SUITE=object [POLICY=geoaware|state] [HEAD=mlp|vqbet] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N]"
 	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk]"
 
 setup: sysdeps $(STAMP)
@@ -115,7 +122,7 @@ features: setup
 features-verify: setup
 	$(PY) -m pipeline features-verify $(call opt,store,$(STORE)) $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,backbone,$(BACKBONE))
 
-TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,head,$(HEAD)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run-name,$(RUN))
+TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,policy,$(POLICY)) $(call opt,head,$(HEAD)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run-name,$(RUN))
 train: setup
 ifeq ($(NPROC),1)
 	$(PY) -m pipeline train $(TRAIN_ARGS)

@@ -20,6 +20,7 @@ STAGES = {
     "eval": ("pipeline.eval", "rollouts in LIBERO with the live backbone on the training and unseen views"),
     "coverage": ("pipeline.coverage", "scripted-expert success rate per task over the fixed init states"),
     "demo": ("pipeline.demo", "the whole pipeline small: demos, vggt-tiny features, short training, eval"),
+    "learn-check": ("pipeline.learn_check", "does the loop learn? two Object tasks, vision policy + state control"),
 }
 # Stages whose issue has not landed yet: they say so instead of pretending.
 PLANNED = {
@@ -28,7 +29,7 @@ PLANNED = {
 
 def usage() -> str:
     lines = ["usage: python -m pipeline <stage> [options]", "", "stages:"]
-    lines += [f"  {k:<9} {v[1]}" for k, v in STAGES.items()]
+    lines += [f"  {k:<12} {v[1]}" for k, v in STAGES.items()]
     lines += [f"  {k:<9} {v[1]} (not implemented yet: issue #{v[0]})" for k, v in PLANNED.items()]
     return "\n".join(lines)
 

@@ -1,0 +1,71 @@
+"""The privileged-state control and the learn-check path (one task, a handful of steps)."""
+import json
+import shutil
+
+import numpy as np
+import torch
+
+from cache.store import FeatureStore
+from pipeline.train import TrainConfig, build_from_checkpoint, load_checkpoint, train
+from sims.demos import DemoFile, list_demo_files
+from sims.privileged import object_state, object_state_layout
+
+
+def test_object_state_layout_reads_object_poses_from_the_flat_state(object_env):
+    env = object_env
+    index, names = object_state_layout(env.sim.model)
+    # LIBERO-Object task 0: 7 free objects x (pos 3 + quat 4), no robot joint among them
+    assert len(index) == 49 and not any(n.startswith(("robot0_", "gripper0_")) for n in names)
+    state = env.sim_state()
+    obj = object_state(state[None], index, 52)[0]
+    body = env.sim.model.body_name2id("alphabet_soup_1_main")
+    assert np.allclose(obj[:3], env.sim.data.body_xpos[body], atol=1e-6)        # first object's position
+    assert np.allclose(obj[3:7], env.sim.data.body_xquat[body], atol=1e-6)      # and orientation (wxyz)
+    assert np.all(obj[49:] == 0)                                                 # zero padding
+
+
+def test_store_holds_the_object_state_of_every_step(tiny_store, cache_demo_dir):
+    store = FeatureStore(tiny_store)
+    assert store.state_dim == 49
+    index = store.tasks[0]["object_state_index"]
+    with DemoFile(list_demo_files(cache_demo_dir)[0]) as df:
+        d = df.demo(store.demos[2].key)
+    got = np.asarray(store.root["object_state"][2, :store.lengths[2]])
+    assert np.allclose(got, d.states[:, index].astype(np.float32))
+    assert np.all(np.asarray(store.root["object_state"][2, store.lengths[2]:]) == 0)
+
+
+def test_state_policy_trains_without_tokens_and_normalises_its_input(tiny_store, tmp_path):
+    cfg = TrainConfig(suite="object", store=str(tiny_store), policy="state", steps=150, batch=16, val_frac=0.0,
+                      log_every=10, val_every=1000, ckpt_every=1000, artifacts=str(tmp_path), run_name="st", threads=2)
+    ckpt = train(cfg, progress=False)
+    rows = [json.loads(x) for x in (ckpt.parent / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["train_loss"] < rows[0]["train_loss"] / 5, (rows[0], rows[-1])
+    ck = load_checkpoint(ckpt)
+    assert ck["policy_config"]["name"] == "state" and ck["policy_config"]["state_dim"] == 49
+    model = build_from_checkpoint(ck)
+    st = np.asarray(FeatureStore(tiny_store).root["object_state"][0, :12])
+    assert torch.allclose(model.state_mean, torch.tensor(ck["normalization"]["state_mean"]))
+    assert float(model.state_std.min()) >= model.STATE_STD_FLOOR * 0.999  # constant coordinates are not blown up
+    assert np.allclose(ck["normalization"]["state_mean"], st.mean(0), atol=0.05)
+
+
+def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
+    from pipeline.learn_check import LearnCheckConfig, run_check
+    root = tmp_path / "learn-check"
+    shutil.copytree(cache_demo_dir, root / "demos" / "object")   # six short real demos of task 0: reused
+    cfg = LearnCheckConfig(tasks="0", n=6, steps=3, state_steps=3, batch=4, episodes=1, max_steps=3, workers=1,
+                           artifacts=str(tmp_path))
+    report = run_check(cfg, ["--tasks", "0"], progress=False)
+    text = report.read_text()
+    assert "RANDOM WEIGHTS" in text and "DIAGNOSTIC" in text
+    summary = json.loads((root / "summary.json").read_text())
+    assert set(summary["policies"]) == {"geoaware", "state"}
+    for p in summary["policies"].values():
+        assert p["steps"] == 3 and set(p["success"]) == {"original", "unseen_left"}
+        assert all(0.0 <= v <= 1.0 for v in p["success"].values())
+    eps = json.loads((tmp_path / "learn-check" / "runs" / "learncheck_state_mlp_s0_3" / "eval" / "learncheck_1ep"
+                      / "eval.json").read_text())["episodes"]
+    assert len(eps) == 2 and all(e["steps"] == 3 for e in eps.values())        # 1 episode x 2 views, step limit 3
+    assert (root / "curves.png").stat().st_size > 1000
+    assert text.count("| GeoAware") == 1 and text.count("| state control") == 1  # one task row per policy
