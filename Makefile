@@ -42,6 +42,10 @@ CKPT ?=
 MAX_STEPS ?=
 VIDEO ?=
 EXEC ?=
+SAMPLE ?=
+TEMPERATURE ?=
+HEAD_OPTIONS ?=
+VQ_STEPS ?=
 opt = $(if $(strip $(2)),--$(1) $(2))
 
 .PHONY: setup sysdeps test demo learn-check demos coverage features features-verify train eval render views bench bench-sim bench-backbone bench-cache bench-train clean-venv help
@@ -65,8 +69,8 @@ help:
 	@echo "make coverage SUITE=object [EPISODES=50]   expert success rate per task"
 	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path] [LAYERS=even4] [DTYPE=fp16|bf16|int8] [SHARD=i/n]"
 	@echo "make features-verify [STORE=path | SUITE=object]   completeness, size, fidelity of feature stores"
-	@echo "make train SUITE=object [POLICY=geoaware|state] [HEAD=mlp|vqbet] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N]"
-	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk]"
+	@echo "make train SUITE=object [POLICY=geoaware|state] [HEAD=mlp|vqbet [VQ_STEPS=5000] [HEAD_OPTIONS=k=v,..]] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N]"
+	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk] [SAMPLE=1 TEMPERATURE=1.0]"
 
 setup: sysdeps $(STAMP)
 
@@ -122,7 +126,7 @@ features: setup
 features-verify: setup
 	$(PY) -m pipeline features-verify $(call opt,store,$(STORE)) $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,backbone,$(BACKBONE))
 
-TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,policy,$(POLICY)) $(call opt,head,$(HEAD)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run-name,$(RUN))
+TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,policy,$(POLICY)) $(call opt,head,$(HEAD)) $(call opt,head-options,$(HEAD_OPTIONS)) $(call opt,vq-steps,$(VQ_STEPS)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run-name,$(RUN))
 train: setup
 ifeq ($(NPROC),1)
 	$(PY) -m pipeline train $(TRAIN_ARGS)
@@ -131,7 +135,7 @@ else
 endif
 
 eval: setup
-	$(PY) -m pipeline eval $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,max-steps,$(MAX_STEPS)) $(call opt,workers,$(WORKERS)) $(call opt,video,$(VIDEO)) $(call opt,exec,$(EXEC)) $(call opt,backbone,$(BACKBONE))
+	$(PY) -m pipeline eval $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,max-steps,$(MAX_STEPS)) $(call opt,workers,$(WORKERS)) $(call opt,video,$(VIDEO)) $(call opt,exec,$(EXEC)) $(call opt,sample,$(SAMPLE)) $(call opt,temperature,$(TEMPERATURE)) $(call opt,backbone,$(BACKBONE))
 
 # ---- benchmarks ------------------------------------------------------------------------------
 bench: bench-sim bench-backbone bench-cache bench-train

@@ -53,6 +53,8 @@ class EvalConfig:
     workers: int = field(default=1, metadata={"help": "environment worker processes"})
     exec: str = field(default="aggregate", metadata={"help": "aggregate (temporal aggregation) or chunk (open loop)"})
     video: bool = field(default=False, metadata={"help": "MP4 of the first episode per task and view"})
+    sample: bool = field(default=False, metadata={"help": "VQ-BeT head: sample the codes (default: argmax)"})
+    temperature: float = field(default=1.0, metadata={"help": "VQ-BeT head: softmax temperature when sampling"})
     backbone: str | None = field(default=None, metadata={"help": "checkpoint path of the real backbone weights (default: vggt-1b from the hub cache)"})
     device: str = field(default="auto", metadata={"help": "auto, cpu or cuda (the model's device)"})
     name: str | None = field(default=None, metadata={"help": "results folder name under <run>/eval (default: from views and exec)"})
@@ -321,6 +323,12 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str = "sims.en
     print(f"eval: {ckpt_path} -> {out}\n  {len(tasks)} tasks x {len(views)} views x {cfg.episodes} episodes, "
           f"{len(results)} already done, {len(todo)} to run, {cfg.workers} worker(s), model on {device}")
     policy = LivePolicy(ckpt, device, cfg.backbone)
+    if cfg.sample or cfg.temperature != 1.0:
+        if not hasattr(policy.model.head.cfg, "sample"):
+            raise ValueError(f"sample/temperature apply to the VQ-BeT head; {ckpt_path} has head {policy.model.cfg.head!r}")
+        if not cfg.temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {cfg.temperature}")
+        policy.model.head.cfg.sample, policy.model.head.cfg.temperature = cfg.sample, cfg.temperature
     meta = {"suite": suite.name, "run": ckpt_path.parent.name, "ckpt": str(ckpt_path), "step": ckpt["step"],
             "exec": cfg.exec, "episodes": cfg.episodes, "max_steps": max_steps, "views": view_names,
             "random_weights": not policy.privileged and ckpt["backbone"]["weights"].startswith("random:"),

@@ -50,6 +50,10 @@ class TrainConfig:
     warmup: int = field(default=0, metadata={"help": "linear warm-up steps"})
     cosine: bool = field(default=False, metadata={"help": "cosine decay to 0 after warm-up"})
     clip: float = field(default=0.0, metadata={"help": "gradient-norm clipping (0 = off)"})
+    head_options: str = field(default="", metadata={"help": "head settings, key=value,... (e.g. VQ-BeT's primary_weight=5,offset_weight=100)"})
+    vq_steps: int = field(default=5000, metadata={"help": "VQ-BeT stage 1: VQ-VAE steps on the training action chunks"})
+    vq_lr: float = field(default=1e-3, metadata={"help": "VQ-BeT stage 1: Adam learning rate (reference: 1e-3)"})
+    vq_batch: int = field(default=512, metadata={"help": "VQ-BeT stage 1: chunks per step"})
     chunk: int = field(default=10, metadata={"help": "action chunk length K"})
     d_conv: int = field(default=256, metadata={"help": "projector conv channels"})
     conv_layers: int = field(default=1, metadata={"help": "projector conv layers per backbone layer"})
@@ -108,6 +112,23 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Opti
                               {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
 
 
+def parse_head_options(head: str, spec: str) -> dict:
+    """'a=1,b=0.5' -> {'a': 1, 'b': 0.5}, each key a field of the head's config, cast to its type."""
+    import dataclasses
+    cfg_cls = HEADS[head][0]
+    fields = {f.name: f for f in dataclasses.fields(cfg_cls)} if head in HEADS else {}
+    fixed = ("d_in", "hidden", "chunk", "action_dim")   # set from the policy config
+    out = {}
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        key, sep, value = item.partition("=")
+        if not sep or key not in fields or key in fixed:
+            valid = ", ".join(k for k in fields if k not in fixed) or "none"
+            raise ValueError(f"head option {item!r} for head {head!r}: expected key=value with key one of: {valid}")
+        typ = type(fields[key].default)
+        out[key] = value.lower() in ("1", "true", "yes") if typ is bool else typ(value)
+    return out
+
+
 def policy_config(cfg: TrainConfig, store: FeatureStore) -> PolicyConfig:
     pc = PolicyConfig(name=cfg.policy, head=cfg.head, chunk=cfg.chunk, num_views=store.V)
     if cfg.policy == "state":
@@ -115,6 +136,7 @@ def policy_config(cfg: TrainConfig, store: FeatureStore) -> PolicyConfig:
             raise ValueError(f"feature store {store.path} has no object_state (written before the state control "
                              f"existed); rebuild it with `make features` to train POLICY=state")
         pc.state_dim = store.state_dim
+    pc.head_options = parse_head_options(cfg.head, cfg.head_options)
     pc.projector.in_dim, pc.projector.num_layers = store.C, store.L
     pc.projector.d_conv, pc.projector.conv_layers = cfg.d_conv, cfg.conv_layers
     pc.projector.shared = cfg.shared_projector
@@ -147,6 +169,76 @@ def build_from_checkpoint(ckpt: dict) -> torch.nn.Module:
     return model.eval()
 
 
+def fit_vqvae(model, cfg: TrainConfig, batches: TimestepBatches, val_batches: TimestepBatches | None, ck: dict | None,
+              device: torch.device, world: int, save, log_path: Path | None, progress: bool) -> dict:
+    """VQ-BeT stage 1: fit the head's residual VQ-VAE on training action chunks (no tokens read),
+    checkpointing every `ckpt_every` steps (resumable), then freeze it. Under DDP the gradients are
+    averaged over ranks by hand (this runs before the DDP wrapper); the library syncs the EMA codebooks.
+    Returns {'steps', 'train_recon_l1', 'val_recon_l1'}: the held-out reconstruction error is reported."""
+    head = model.head
+    params = list(head.vqvae_parameters())
+    opt = torch.optim.Adam(params, lr=cfg.vq_lr, weight_decay=1e-4)   # the reference VQ-VAE optimiser
+    start = 0
+    if ck is not None and ck.get("stage") == 1:
+        opt.load_state_dict(ck["vq_optimizer"])
+        start = ck["vq_step"]
+    sampler = TimestepBatches(batches.store, batches.ids, cfg.vq_batch, cfg.chunk, seed=batches.seed + 7_000_003,
+                              tokens=False)
+
+    def chunks(src: TimestepBatches, step: int):
+        acts, mask = src.targets(*src.sample(step))
+        return torch.from_numpy(acts).to(device), torch.from_numpy(mask).to(device)
+
+    def held_out() -> float | None:
+        if val_batches is None:
+            return None
+        head.vqvae.eval()
+        with torch.no_grad():
+            errs = [float(head.vqvae_loss(*chunks(val_batches, j))[1]["recon_l1"]) for j in range(8)]
+        head.vqvae.train()
+        return float(np.mean(errs))
+
+    if log_path is not None:   # keep the rows up to the step we resume from
+        keep = [ln for ln in log_path.read_text().splitlines() if ln.strip() and json.loads(ln)["vq_step"] <= start] \
+            if start and log_path.exists() else []
+        log_path.write_text("".join(ln + "\n" for ln in keep))
+    head.vqvae.train()
+    bar = tqdm(total=cfg.vq_steps, initial=start, unit="step", desc="VQ-BeT stage 1: VQ-VAE", disable=not progress)
+    recon = float("nan")
+    with open(log_path, "a") if log_path is not None else open(os.devnull, "w") as log:
+        for step in range(start, cfg.vq_steps):
+            loss, info = head.vqvae_loss(*chunks(sampler, step))
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"VQ-BeT stage 1: non-finite VQ-VAE loss at step {step}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if world > 1:
+                for p in params:
+                    if p.grad is not None:
+                        torch.distributed.all_reduce(p.grad)
+                        p.grad /= world
+            opt.step()
+            s = step + 1
+            recon = float(info["recon_l1"])
+            bar.update(1)
+            if s % cfg.log_every == 0 or s == cfg.vq_steps:
+                row = {"vq_step": s, "loss": loss.item(), "recon_l1": recon, "codes_used": float(info["codes_used"])}
+                if s % cfg.val_every == 0 or s == cfg.vq_steps:
+                    row["val_recon_l1"] = held_out()
+                log.write(json.dumps(row) + "\n")
+                log.flush()
+                bar.set_postfix(recon=f"{recon:.4f}")
+            if s % cfg.ckpt_every == 0 and s < cfg.vq_steps:
+                save({"vq_step": s, "vq_optimizer": opt.state_dict()})
+    bar.close()
+    info = {"steps": cfg.vq_steps, "train_recon_l1": recon, "val_recon_l1": held_out()}
+    head.freeze_vqvae()
+    print(f"VQ-BeT stage 1 done: {cfg.vq_steps} steps, reconstruction L1 train {recon:.4f}, held-out "
+          + ("-" if info["val_recon_l1"] is None else f"{info['val_recon_l1']:.4f}") + " (actions in [-1, 1])")
+    save({"vq_step": cfg.vq_steps, "vq_optimizer": opt.state_dict(), "vqvae": info})
+    return info
+
+
 def _dist() -> tuple[int, int]:
     world = int(os.environ.get("WORLD_SIZE", 1))
     rank = int(os.environ.get("RANK", 0))
@@ -170,7 +262,7 @@ def plot_losses(metrics_path: Path, out: Path) -> None:
         ax.plot(*zip(*va), "o-", label="validation")
     ax.set_yscale("log")
     ax.set_xlabel("step")
-    ax.set_ylabel("masked MSE over the action chunk")
+    ax.set_ylabel("training loss (the head's objective)")
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -228,8 +320,19 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
         st = batches.state[train_ids][valid]
         stats.update(state_mean=st.mean(0).tolist(), state_std=st.std(0).tolist())
     model.set_normalization(**{k: v for k, v in stats.items() if k.endswith(("_mean", "_std"))})
-    opt = make_optimizer(model, cfg)
-    start = 0
+
+    def common() -> dict:
+        """Everything a checkpoint carries besides weights and optimiser: what eval needs to rebuild it."""
+        return {"format": CKPT_FORMAT, "train_config": asdict(cfg), "policy_config": pcfg.to_dict(),
+                "rng": {"torch": torch.get_rng_state(),
+                        "cuda": torch.cuda.get_rng_state() if device.type == "cuda" else None},
+                "normalization": stats, "store": str(store_path), "store_fingerprint": store.fingerprint,
+                "backbone": store.fingerprint["backbone"], "layers": store.fingerprint["layers"],
+                "image_size": store.fingerprint["image_size"], "views": list(VIEW_ORDER),
+                "preprocess": store.fingerprint["preprocess"], "tasks": store.tasks,
+                "lang_emb": np.asarray(store.root["lang_emb"][:]), "code_version": code_version(), "suite": suite}
+
+    start, ck = 0, None
     if cfg.resume:
         if not ckpt_path.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
@@ -237,16 +340,29 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
         if ck["store_fingerprint"]["backbone"] != store.fingerprint["backbone"] or ck["layers"] != store.fingerprint["layers"]:
             raise ValueError(f"--resume: {ckpt_path} was trained on another feature store")
         model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
         torch.set_rng_state(ck["rng"]["torch"])
         if device.type == "cuda" and ck["rng"].get("cuda") is not None:
             torch.cuda.set_rng_state(ck["rng"]["cuda"])
-        start = ck["step"]
+        if ck.get("stage", 2) == 2:   # a stage-1 checkpoint (VQ-BeT) resumes inside fit_vqvae
+            start = ck["step"]
         if start >= cfg.steps:
             print(f"train: {ckpt_path} already has {start} >= {cfg.steps} steps")
             return ckpt_path
     elif rank == 0 and ckpt_path.exists():
         raise ValueError(f"run {run_dir} already has a checkpoint; pass --resume 1 to continue or --run-name <new name>")
+    if rank == 0:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    vq_info = ck.get("vqvae") if ck else None
+    if getattr(model.head, "needs_stage1", False) and not bool(model.head.vq_trained):
+        def save_stage1(state: dict) -> None:
+            if rank == 0:
+                _atomic_save({**common(), "stage": 1, "step": 0, "model": model.state_dict(), "optimizer": None,
+                              **state}, ckpt_path)
+        vq_info = fit_vqvae(model, cfg, batches, val_batches, ck, device, world, save_stage1,
+                            run_dir / "vqvae.jsonl" if rank == 0 else None, progress and rank == 0)
+    opt = make_optimizer(model, cfg)   # after stage 1: a frozen VQ-VAE is not in it
+    if ck is not None and ck.get("stage", 2) == 2:
+        opt.load_state_dict(ck["optimizer"])
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     core = model.module if world > 1 else model
@@ -265,18 +381,9 @@ def train(cfg: TrainConfig, progress: bool = True) -> Path:
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
 
     def checkpoint(step: int) -> None:
-        if rank != 0:
-            return
-        _atomic_save({
-            "format": CKPT_FORMAT, "step": step, "model": core.state_dict(), "optimizer": opt.state_dict(),
-            "rng": {"torch": torch.get_rng_state(), "cuda": torch.cuda.get_rng_state() if device.type == "cuda" else None},
-            "policy_config": pcfg.to_dict(), "train_config": asdict(cfg), "normalization": stats,
-            "store": str(store_path), "store_fingerprint": store.fingerprint,
-            "backbone": store.fingerprint["backbone"], "layers": store.fingerprint["layers"],
-            "image_size": store.fingerprint["image_size"], "views": list(VIEW_ORDER),
-            "preprocess": store.fingerprint["preprocess"], "tasks": store.tasks,
-            "lang_emb": np.asarray(store.root["lang_emb"][:]), "code_version": code_version(), "suite": suite,
-        }, ckpt_path)
+        if rank == 0:
+            _atomic_save({**common(), "stage": 2, "step": step, "model": core.state_dict(),
+                          "optimizer": opt.state_dict(), "vqvae": vq_info}, ckpt_path)
 
     def validate() -> float | None:
         if val_batches is None:
