@@ -48,7 +48,7 @@ HEAD_OPTIONS ?=
 VQ_STEPS ?=
 opt = $(if $(strip $(2)),--$(1) $(2))
 
-.PHONY: setup sysdeps test demo learn-check demos coverage features features-verify train eval render views bench bench-sim bench-backbone bench-cache bench-train clean-venv help
+.PHONY: setup sysdeps test demo learn-check demos coverage features features-verify train eval render views bench bench-sim bench-backbone bench-cache bench-train bench-heads clean-venv help
 
 demo: setup
 	$(PY) -m pipeline demo
@@ -59,7 +59,7 @@ learn-check: setup
 
 help:
 	@echo "make demo                        the whole pipeline small (random-weight backbone: a smoke run)"
-	@echo "make learn-check [POLICY=geoaware,state] [STEPS=..] [SEED=0]   does the loop learn? (~75 min on 2 cores)"
+	@echo "make learn-check [POLICY=state,geoaware] [STEPS=..] [SEED=0]   does the loop learn? (~75 min on 2 cores)"
 	@echo "make setup                       create .venv and install everything (idempotent)"
 	@echo "make test                        run the test suite (sets up first if needed)"
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
@@ -138,7 +138,7 @@ eval: setup
 	$(PY) -m pipeline eval $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,max-steps,$(MAX_STEPS)) $(call opt,workers,$(WORKERS)) $(call opt,video,$(VIDEO)) $(call opt,exec,$(EXEC)) $(call opt,sample,$(SAMPLE)) $(call opt,temperature,$(TEMPERATURE)) $(call opt,backbone,$(BACKBONE))
 
 # ---- benchmarks ------------------------------------------------------------------------------
-bench: bench-sim bench-backbone bench-cache bench-train
+bench: bench-sim bench-backbone bench-cache bench-train bench-heads
 
 bench-sim: setup
 	$(PY) -m benchmarks.bench_sim $(call opt,suite,$(SUITE))
@@ -151,6 +151,9 @@ bench-cache: setup
 
 bench-train: setup
 	$(PY) -m benchmarks.bench_train
+
+bench-heads: setup
+	$(PY) -m benchmarks.bench_heads
 
 clean-venv:
 	rm -rf $(VENV)

@@ -1,4 +1,4 @@
-"""`make learn-check [POLICY=geoaware,state] [STEPS=..] [SEED=0] [EPISODES=20] [WORKERS=2]`
+"""`make learn-check [POLICY=state,geoaware] [STEPS=..] [SEED=0] [EPISODES=20] [WORKERS=2]`
 
 Does the whole loop learn? Unit tests prove the parts; a misaligned observation/action index, a flip
 or resize that differs between the cache and the live path, a normalisation saved but not applied,
@@ -41,8 +41,8 @@ class LearnCheckConfig:
     """Learning check: demos -> features -> train -> eval on two LIBERO-Object tasks, plus the state control."""
     tasks: str = field(default="0,1", metadata={"help": "LIBERO-Object tasks"})
     n: int = field(default=50, metadata={"help": "scripted demos per task"})
-    policies: str = field(default="geoaware,state", metadata={"help": "geoaware and/or state (the diagnostic control)"})
-    steps: int = field(default=4000, metadata={"help": "training steps of the vision policy"})
+    policies: str = field(default="state,geoaware", metadata={"help": "state (the diagnostic control, run first: it is quick) and/or geoaware"})
+    steps: int = field(default=6000, metadata={"help": "training steps of the vision policy (~25 min on 2 CPU cores)"})
     state_steps: int = field(default=4000, metadata={"help": "training steps of the state control"})
     batch: int = field(default=64, metadata={"help": "training batch"})
     lr: float = field(default=1e-4, metadata={"help": "learning rate"})
