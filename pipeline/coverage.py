@@ -128,7 +128,7 @@ def _span(states: list[int]) -> str:
 
 def markdown(suite: str, rows: list[dict], threshold: float = 0.8) -> str:
     rows = sorted(rows, key=lambda r: r["index"])
-    lines = [f"| # | task | success | mean steps | init states | main failure |",
+    lines = ["| # | task | success | mean steps | init states | main failure |",
              "|---|---|---|---|---|---|"]
     for r in rows:
         steps = f"{r['mean_steps']:.0f}" if r["mean_steps"] is not None else "-"

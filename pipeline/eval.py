@@ -18,7 +18,6 @@ skips finished episodes), results.md, bars.png, sweep.png (for sweeps), videos/*
 from __future__ import annotations
 
 import json
-import math
 import multiprocessing as mp
 import os
 import time

@@ -59,38 +59,13 @@ def _rows(path: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
 
 
-def plot_curves(runs: dict[str, Path], out: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    for name, run_dir in runs.items():
-        rows = _rows(run_dir / "metrics.jsonl")
-        tr = [(r["step"], r["train_loss"]) for r in rows if r.get("train_loss") is not None]
-        va = [(r["step"], r["val_loss"]) for r in rows if r.get("val_loss") is not None]
-        line, = ax.plot(*zip(*tr), label=f"{name} train", lw=1)
-        if va:
-            ax.plot(*zip(*va), "o--", color=line.get_color(), ms=3, label=f"{name} validation")
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_ylabel("masked MSE over the action chunk")
-    ax.set_title("learn-check training curves")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = out.with_name(out.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, out)
-
-
 def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bool = True) -> Path:
     from sims.suites import parse_tasks
 
     from .demos import DemosConfig, generate
     from .eval import EvalConfig, evaluate, summarize
     from .features import FeaturesConfig, run
-    from .train import TrainConfig, train
+    from .train import TrainConfig, plot_losses, train
 
     policies = [p.strip() for p in cfg.policies.split(",") if p.strip()]
     bad = [p for p in policies if p not in TARGETS]
@@ -126,7 +101,7 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
         ec = EvalConfig(suite="object", ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=cfg.episodes,
                         max_steps=cfg.max_steps, workers=cfg.workers, name=f"learncheck_{cfg.episodes}ep")
         evals[policy] = stage(f"eval {policy}", lambda: evaluate(ec, progress=progress))
-    plot_curves(runs, root / "curves.png")
+    plot_losses({p: d / "metrics.jsonl" for p, d in runs.items()}, root / "curves.png", "learn-check training curves")
     return write_report(cfg, root, store, runs, evals, times, argv, summarize, parse_tasks)
 
 

@@ -248,22 +248,29 @@ def _dist() -> tuple[int, int]:
     return rank, world
 
 
-def plot_losses(metrics_path: Path, out: Path) -> None:
+def plot_losses(metrics: dict[str, Path] | Path, out: Path, title: str | None = None) -> None:
+    """Training (and validation) loss against step; `metrics` is one metrics.jsonl or {label: path}."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    tr = [(r["step"], r["train_loss"]) for r in rows if r.get("train_loss") is not None]
-    va = [(r["step"], r["val_loss"]) for r in rows if r.get("val_loss") is not None]
-    if tr:
-        ax.plot(*zip(*tr), label="train")
-    if va:
-        ax.plot(*zip(*va), "o-", label="validation")
+    runs = metrics if isinstance(metrics, dict) else {"": metrics}
+    fig, ax = plt.subplots(figsize=(6.5, 3.8) if len(runs) > 1 else (6, 3.5))
+    for label, path in runs.items():
+        rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+        tr = [(r["step"], r["train_loss"]) for r in rows if r.get("train_loss") is not None]
+        va = [(r["step"], r["val_loss"]) for r in rows if r.get("val_loss") is not None]
+        prefix = f"{label} " if label else ""
+        color = None
+        if tr:
+            color = ax.plot(*zip(*tr), lw=1, label=prefix + "train")[0].get_color()
+        if va:
+            ax.plot(*zip(*va), "o--", ms=3, color=color, label=prefix + "validation")
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("training loss (the head's objective)")
-    ax.legend()
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     tmp = out.with_name(out.name + ".tmp.png")
