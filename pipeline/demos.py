@@ -43,7 +43,7 @@ class DemosConfig:
     n: int = field(default=50, metadata={"help": "successful demos per task"})
     seed: int = field(default=0, metadata={"help": "seed of the action noise streams"})
     workers: int = field(default=2, metadata={"help": "parallel simulator processes (1 = in this process)"})
-    noise: float = field(default=0.0, metadata={"help": "std of Gaussian noise on the xyz/rotation actions"})
+    noise: float = field(default=0.0, metadata={"help": "std of Gaussian noise on the executed xyz/rotation actions; the expert's own action is recorded (DART)"})
     data: str | None = field(default=None, metadata={"help": "output folder (default $ARTIFACTS/demos/<suite>)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
     # Optional[...] rather than `int | None`: pipeline.config casts only typing.Union optionals to int

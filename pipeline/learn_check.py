@@ -41,6 +41,7 @@ class LearnCheckConfig:
     """Learning check: demos -> features -> train -> eval on two LIBERO-Object tasks, plus the state control."""
     tasks: str = field(default="0,1", metadata={"help": "LIBERO-Object tasks"})
     n: int = field(default=50, metadata={"help": "scripted demos per task"})
+    noise: float = field(default=0.1, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label)"})
     policies: str = field(default="state,geoaware", metadata={"help": "state (the diagnostic control, run first: it is quick) and/or geoaware"})
     steps: int = field(default=6000, metadata={"help": "training steps of the vision policy (~25 min on 2 CPU cores)"})
     state_steps: int = field(default=4000, metadata={"help": "training steps of the state control"})
@@ -83,7 +84,7 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
         print(f"learn-check: {name} took {times[name] / 60:.1f} min")
         return out
 
-    stage("demos", lambda: generate(DemosConfig(suite="object", tasks=cfg.tasks, n=cfg.n, workers=cfg.workers,
+    stage("demos", lambda: generate(DemosConfig(suite="object", tasks=cfg.tasks, n=cfg.n, noise=cfg.noise, workers=cfg.workers,
                                                 artifacts=str(root))))
     store = stage("features", lambda: run(FeaturesConfig(suite="object", tasks=cfg.tasks, backbone=cfg.backbone,
                                                          artifacts=str(root)), progress=progress).path)

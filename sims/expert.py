@@ -716,8 +716,9 @@ def run_episode(env, init_state: int, noise: float = 0.0, rng: np.random.Generat
 
     Returns (success, steps, demo or None, failure reason or None). `rng` (default: seeded by the
     init state) draws the reset seed (see reset_env, kept in the demo as `expert_reset_seed`) and the
-    Gaussian noise of std `noise` added to the xyz/rotation actions; the executed, clipped action is
-    what is recorded.
+    Gaussian noise of std `noise` added to the xyz/rotation actions that are executed; the recorded
+    action is the expert's own (DART, Laskey et al. 2017): the noise pushes the robot off the expert's
+    path and the expert's correction is the label, so behaviour cloning sees how to recover.
     """
     from .record import Recorder
 
@@ -735,12 +736,14 @@ def run_episode(env, init_state: int, noise: float = 0.0, rng: np.random.Generat
     steps = 0
     for steps in range(1, limit + 1):
         action = expert.act(obs)
+        executed = action
         if noise > 0:
-            action[:6] += rng.normal(0.0, noise, 6)
-            action = np.clip(action, -1.0, 1.0)
+            executed = action.copy()
+            executed[:6] += rng.normal(0.0, noise, 6)
+            executed = np.clip(executed, -1.0, 1.0)
         if rec is not None:
-            rec.add(obs, action)
-        obs, success, done = env.step(action)
+            rec.add(obs, action)       # the label: the expert's action (equal to the executed one without noise)
+        obs, success, done = env.step(executed)
         if success:
             break
         if expert.failure is not None:

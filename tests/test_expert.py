@@ -42,6 +42,23 @@ def test_expert_solves_object_task_without_rendering(object_env):
         assert env.check_success()
 
 
+def test_noisy_demos_execute_the_noise_and_record_the_expert_label(env, monkeypatch):
+    """DART: the executed action carries the noise, the recorded label is the expert's own action."""
+    from sims.expert import run_episode
+    executed = []
+    step = env.step
+    monkeypatch.setattr(env, "step", lambda a: (executed.append(np.array(a)), step(a))[1])
+    ok, steps, demo, reason = run_episode(env, 2, noise=0.1, rng=np.random.default_rng(3), record=True)
+    assert ok, reason
+    executed = np.stack(executed)
+    assert executed.shape == demo.actions.shape
+    diff = executed - demo.actions
+    assert np.all(diff[:, 6] == 0)                                   # the gripper is not perturbed
+    free = np.abs(demo.actions[:, :6]) < 0.7                         # away from the clip at +-1
+    assert 0.07 < diff[:, :6][free].std() < 0.13                     # the noise (std 0.1) was executed...
+    assert np.abs(demo.actions).max() <= 1.0                         # ...and the labels are the expert's
+
+
 def _demos(tmp_path, n, workers=2, **kw):
     from pipeline.demos import main
     main(["--suite", "object", "--tasks", "0", "--n", str(n), "--workers", str(workers),
