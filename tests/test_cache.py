@@ -86,11 +86,12 @@ def test_chunk_targets_and_masks_at_episode_end(fp16_store, demo_dir):
 def test_sigkill_then_rerun_gives_the_uninterrupted_store(demo_dir, fp16_store, tmp_path):
     out = tmp_path / "killed.zarr"
     p = subprocess.Popen(features_cmd(demo_dir, out), cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
+    deadline = time.time() + 600   # generous: on a loaded 2-core machine start-up alone can take minutes
     while time.time() < deadline and p.poll() is None:
         if (out / "done" / "c").is_dir() and any((out / "done" / "c").iterdir()):
             break
         time.sleep(0.01)
+    assert p.poll() is None, "the features process ended before it could be killed mid-run"
     p.send_signal(signal.SIGKILL)
     p.wait()
     s = FeatureStore(out)
