@@ -198,8 +198,8 @@ def run(cfg: FeaturesConfig, progress: bool = True) -> FeaturesResult:
                                          store_name(bfp, model.layers, cfg.image_size, cfg.dtype))
     lang = embed_instructions([t["instruction"] for t in src.tasks])
     for t in src.tasks:  # privileged object-state layout, for the POLICY=state control (sims/privileged.py)
-        index, size = task_layout(suite, t["suite_index"])
-        t["object_state_index"], t["state_size"] = list(index), size
+        index, size, pos = task_layout(suite, t["suite_index"])
+        t["object_state_index"], t["state_size"], t["object_pos_offsets"] = list(index), size, list(pos)
     state_dim = max(len(t["object_state_index"]) for t in src.tasks)
     store = FeatureStore.create_or_open(out, fingerprint, src.demos, src.tasks, lang, (V, L, P, C), state_dim)
 

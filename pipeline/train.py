@@ -129,6 +129,19 @@ def parse_head_options(head: str, spec: str) -> dict:
     return out
 
 
+def state_pos_offsets(store: FeatureStore) -> list[int]:
+    """Offsets of free-object positions shared by all the store's tasks. Stores written before the
+    offsets were recorded: derived from the index (7 consecutive qpos entries = one free joint)."""
+    common = None
+    for t in store.tasks:
+        offs = t.get("object_pos_offsets")
+        if offs is None:
+            idx = t["object_state_index"]
+            offs = [i for i in range(0, len(idx) - 6, 7) if idx[i + 6] - idx[i] == 6]
+        common = set(offs) if common is None else common & set(offs)
+    return sorted(common or [])
+
+
 def policy_config(cfg: TrainConfig, store: FeatureStore) -> PolicyConfig:
     pc = PolicyConfig(name=cfg.policy, head=cfg.head, chunk=cfg.chunk, num_views=store.V)
     if cfg.policy == "state":
@@ -136,6 +149,8 @@ def policy_config(cfg: TrainConfig, store: FeatureStore) -> PolicyConfig:
             raise ValueError(f"feature store {store.path} has no object_state (written before the state control "
                              f"existed); rebuild it with `make features` to train POLICY=state")
         pc.state_dim = store.state_dim
+        # free objects' positions common to every task (same offsets): also given relative to the hand
+        pc.state_pos_offsets = state_pos_offsets(store)
     pc.head_options = parse_head_options(cfg.head, cfg.head_options)
     pc.projector.in_dim, pc.projector.num_layers = store.C, store.L
     pc.projector.d_conv, pc.projector.conv_layers = cfg.d_conv, cfg.conv_layers

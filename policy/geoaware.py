@@ -30,6 +30,7 @@ class PolicyConfig:
     head_hidden: int = 256
     head_options: dict = field(default_factory=dict)   # extra fields of the head's config (e.g. VQ-BeT's)
     state_dim: int = 0       # POLICY=state only: width of the privileged object state
+    state_pos_offsets: list = field(default_factory=list)  # POLICY=state: where free objects' xyz start in it
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -67,7 +68,7 @@ class GeoAwarePolicy(nn.Module):
     def build_observation_encoder(self, cfg: PolicyConfig) -> None:
         self.projector = Projector(cfg.projector, cfg.num_views)
 
-    def observation(self, tokens: torch.Tensor) -> torch.Tensor:
+    def observation(self, tokens: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         """Backbone tokens [B, V, L, P, C] -> one trunk token per view [B, V, D_repr]."""
         return self.projector(tokens)
 
@@ -78,7 +79,7 @@ class GeoAwarePolicy(nn.Module):
     def sequence(self, obs: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         """[B, 2 + n_obs + 1, D_repr] trunk input: [lang, obs tokens (one per view), proprio, ACTION]."""
         B = obs.shape[0]
-        views = self.observation(obs)                                         # [B, V, D]
+        views = self.observation(obs, proprio)                                # [B, V, D]
         p = self.proprio((proprio - self.proprio_mean) / self.proprio_std)
         return torch.cat([self.lang(lang)[:, None], views, p[:, None], self.action_token.expand(B, 1, -1)], dim=1)
 
@@ -102,17 +103,27 @@ class StatePolicy(GeoAwarePolicy):
 
     obs_key = "state"
     STATE_STD_FLOOR = 1e-2   # metres / quaternion units: a near-constant coordinate is not blown up
+    REL_SCALE = 0.1          # metres: object-to-hand offsets enter the network in units of 10 cm
 
     def build_observation_encoder(self, cfg: PolicyConfig) -> None:
         if cfg.state_dim < 1:
             raise ValueError("policy 'state' needs state_dim >= 1 (the store's object_state width)")
         e = cfg.encoders
-        self.state_encoder = nn.Sequential(nn.Linear(cfg.state_dim, e.hidden), nn.ReLU(), nn.Linear(e.hidden, e.d_repr))
+        n_in = cfg.state_dim + 3 * len(cfg.state_pos_offsets)
+        self.state_encoder = nn.Sequential(nn.Linear(n_in, e.hidden), nn.ReLU(), nn.Linear(e.hidden, e.d_repr))
         self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
         self.register_buffer("state_std", torch.ones(cfg.state_dim))
+        self.register_buffer("pos_index", torch.tensor([o + k for o in cfg.state_pos_offsets for k in range(3)],
+                                                       dtype=torch.long), persistent=False)
 
-    def observation(self, state: torch.Tensor) -> torch.Tensor:
-        return self.state_encoder((state - self.state_mean) / self.state_std)[:, None]   # [B, 1, D]
+    def observation(self, state: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """Object state, z-scored, plus every free object's position relative to the hand (robosuite's
+        `<obj>_to_eef_pos` idea, scaled by 1/REL_SCALE): grasp and release depend on that difference."""
+        x = [(state - self.state_mean) / self.state_std]
+        if len(self.pos_index):
+            rel = state[:, self.pos_index].view(len(state), -1, 3) - proprio[:, None, :3]
+            x.append(rel.flatten(1) / self.REL_SCALE)
+        return self.state_encoder(torch.cat(x, dim=-1))[:, None]                          # [B, 1, D]
 
     def set_normalization(self, proprio_mean, proprio_std, state_mean=None, state_std=None, **extra) -> None:
         super().set_normalization(proprio_mean, proprio_std)

@@ -21,6 +21,12 @@ ROBOT_PREFIXES = ("robot0_", "gripper0_", "mount0_")
 QPOS_WIDTH = {0: 7, 1: 4, 2: 1, 3: 1}     # mjJNT_FREE, BALL, SLIDE, HINGE
 
 
+def position_offsets(names: list[str]) -> list[int]:
+    """Offsets in the object state where a free joint's xyz position starts (its 'joint[0]')."""
+    return [i for i, n in enumerate(names) if n.endswith("[0]") and i + 6 < len(names) and names[i + 6].endswith("[6]")
+            and names[i + 6][:-3] == n[:-3]]
+
+
 def object_state_layout(model) -> tuple[list[int], list[str]]:
     """(indices into the flat state, names 'joint[i]') of every non-robot joint's qpos."""
     index, names = [], []
@@ -35,14 +41,15 @@ def object_state_layout(model) -> tuple[list[int], list[str]]:
 
 
 @lru_cache(maxsize=None)
-def task_layout(suite: str, task: int) -> tuple[tuple[int, ...], int]:
-    """(object-state index, flat state length) of a LIBERO task, from a non-rendering environment."""
+def task_layout(suite: str, task: int) -> tuple[tuple[int, ...], int, tuple[int, ...]]:
+    """(object-state index, flat state length, free-object position offsets) of a LIBERO task, from a
+    non-rendering environment."""
     from .env import LiberoEnv
     env = LiberoEnv(suite, task, render=False)
     try:
         model = env.sim.model
-        index, _ = object_state_layout(model)
-        return tuple(index), 1 + model.nq + model.nv
+        index, names = object_state_layout(model)
+        return tuple(index), 1 + model.nq + model.nv, tuple(position_offsets(names))
     finally:
         env.close()
 

@@ -8,7 +8,7 @@ import torch
 from cache.store import FeatureStore
 from pipeline.train import TrainConfig, build_from_checkpoint, load_checkpoint, train
 from sims.demos import DemoFile, list_demo_files
-from sims.privileged import object_state, object_state_layout
+from sims.privileged import object_state, object_state_layout, position_offsets
 
 
 def test_object_state_layout_reads_object_poses_from_the_flat_state(object_env):
@@ -16,6 +16,7 @@ def test_object_state_layout_reads_object_poses_from_the_flat_state(object_env):
     index, names = object_state_layout(env.sim.model)
     # LIBERO-Object task 0: 7 free objects x (pos 3 + quat 4), no robot joint among them
     assert len(index) == 49 and not any(n.startswith(("robot0_", "gripper0_")) for n in names)
+    assert position_offsets(names) == [0, 7, 14, 21, 28, 35, 42]
     state = env.sim_state()
     obj = object_state(state[None], index, 52)[0]
     body = env.sim.model.body_name2id("alphabet_soup_1_main")
@@ -43,7 +44,9 @@ def test_state_policy_trains_without_tokens_and_normalises_its_input(tiny_store,
     assert rows[-1]["train_loss"] < rows[0]["train_loss"] / 5, (rows[0], rows[-1])
     ck = load_checkpoint(ckpt)
     assert ck["policy_config"]["name"] == "state" and ck["policy_config"]["state_dim"] == 49
+    assert ck["policy_config"]["state_pos_offsets"] == [0, 7, 14, 21, 28, 35, 42]
     model = build_from_checkpoint(ck)
+    assert model.state_encoder[0].in_features == 49 + 7 * 3        # + each object's offset to the hand
     st = np.asarray(FeatureStore(tiny_store).root["object_state"][0, :12])
     assert torch.allclose(model.state_mean, torch.tensor(ck["normalization"]["state_mean"]))
     assert float(model.state_std.min()) >= model.STATE_STD_FLOOR * 0.999  # constant coordinates are not blown up
