@@ -152,7 +152,8 @@ def write_report(cfg, root: Path, store: Path, runs: dict, evals: dict, times: d
                      + f"; run `{s['run']}`")
     lines += ["", "Unseen-view numbers are reported as they come: random weights carry no geometric prior, so no "
               "view invariance is expected from them.", "",
-              "Stage times: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in times.items())
+              "Stage times of this invocation (a finished stage is skipped and takes ~0): "
+              + ", ".join(f"{k} {v / 60:.1f} min" for k, v in times.items())
               + f" (total {sum(times.values()) / 60:.1f} min, {os.cpu_count()} CPU cores, no GPU).", "",
               "Training curves: `curves.png`.", ""]
     for name, text in (("report.md", "\n".join(lines)), ("summary.json", json.dumps(summary, indent=1))):
