@@ -53,13 +53,13 @@ opt = $(if $(strip $(2)),--$(1) $(2))
 demo: setup
 	$(PY) -m pipeline demo
 
-# ~75 min on 2 CPU cores: demos, features, vision + state-control training, evaluation (issue 9)
+# ~90 min on 2 CPU cores: demos, features, vision + state-control training, evaluation (issue 9)
 learn-check: setup
 	$(PY) -m pipeline learn-check $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS))
 
 help:
 	@echo "make demo                        the whole pipeline small (random-weight backbone: a smoke run)"
-	@echo "make learn-check [POLICY=state,geoaware] [STEPS=..] [SEED=0]   does the loop learn? (~75 min on 2 cores)"
+	@echo "make learn-check [POLICY=state,geoaware] [STEPS=..] [SEED=0]   does the loop learn? (~90 min on 2 cores)"
 	@echo "make setup                       create .venv and install everything (idempotent)"
 	@echo "make test                        run the test suite (sets up first if needed)"
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
