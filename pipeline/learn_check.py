@@ -61,10 +61,8 @@ def _rows(path: Path) -> list[dict]:
 
 
 def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bool = True) -> Path:
-    from sims.suites import parse_tasks
-
     from .demos import DemosConfig, generate
-    from .eval import EvalConfig, evaluate, summarize
+    from .eval import EvalConfig, evaluate
     from .features import FeaturesConfig, run
     from .train import TrainConfig, plot_losses, train
 
@@ -103,11 +101,14 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
                         max_steps=cfg.max_steps, workers=cfg.workers, name=f"learncheck_{cfg.episodes}ep")
         evals[policy] = stage(f"eval {policy}", lambda: evaluate(ec, progress=progress))
     plot_losses({p: d / "metrics.jsonl" for p, d in runs.items()}, root / "curves.png", "learn-check training curves")
-    return write_report(cfg, root, store, runs, evals, times, argv, summarize, parse_tasks)
+    return write_report(cfg, root, store, runs, evals, times, argv)
 
 
-def write_report(cfg, root: Path, store: Path, runs: dict, evals: dict, times: dict, argv, summarize,
-                 parse_tasks) -> Path:
+def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, evals: dict, times: dict,
+                 argv: list[str] | None) -> Path:
+    from sims.suites import parse_tasks
+
+    from .eval import summarize
     tasks = [t.name for t in parse_tasks("object", cfg.tasks)]
     summary = {"config": asdict(cfg), "store": str(store), "minutes": {k: round(v / 60, 2) for k, v in times.items()},
                "policies": {}}

@@ -77,31 +77,31 @@ def train_stage1(head: VQBeTHead, chunks_fn, steps: int, batch: int = 64) -> Non
     head.freeze_vqvae()
 
 
+def fit(enc: nn.Module, head: nn.Module, data: "Bimodal", gen: torch.Generator, steps: int) -> dict:
+    """Train encoder + head with the head's own loss (AdamW 1e-3, batch 64); the last step's info."""
+    opt = torch.optim.AdamW([*enc.parameters(), *(p for p in head.parameters() if p.requires_grad)], lr=1e-3)
+    for _ in range(steps):
+        i, y = data.batch(64, gen)
+        loss, info = head.loss(enc(data.obs[i]), y, full(64))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return info
+
+
 @pytest.fixture(scope="module")
 def bimodal():
     """Both heads trained on the bimodal data (MLP: 300 steps; VQ-BeT: 500 stage-1 + 400 stage-2)."""
     data, gen = Bimodal(), torch.Generator().manual_seed(1)
     torch.manual_seed(0)
     enc_mlp, mlp = obs_encoder(), MLPHead(MLPHeadConfig(d_in=D, hidden=64))
-    opt = torch.optim.AdamW([*enc_mlp.parameters(), *mlp.parameters()], lr=1e-3)
-    for _ in range(300):
-        i, y = data.batch(64, gen)
-        loss, _ = mlp.loss(enc_mlp(data.obs[i]), y, full(64))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    fit(enc_mlp, mlp, data, gen, 300)
 
     torch.manual_seed(0)
     enc_vq, head = obs_encoder(), VQBeTHead(VQBeTHeadConfig(d_in=D, hidden=64))
     train_stage1(head, lambda n: data.batch(n, gen)[1], steps=500)
     head.train()
-    opt = torch.optim.AdamW([*enc_vq.parameters(), *(p for p in head.parameters() if p.requires_grad)], lr=1e-3)
-    for _ in range(400):
-        i, y = data.batch(64, gen)
-        loss, info = head.loss(enc_vq(data.obs[i]), y, full(64))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    info = fit(enc_vq, head, data, gen, 400)
     return data, (enc_mlp.eval(), mlp.eval()), (enc_vq.eval(), head.eval()), info
 
 
