@@ -46,6 +46,13 @@ SAMPLE ?=
 TEMPERATURE ?=
 HEAD_OPTIONS ?=
 VQ_STEPS ?=
+PLACEMENT ?=
+FIRST ?=
+ABLATE ?=
+PROTOCOL ?=
+IMAGES ?=
+POLICY_IMAGE_SIZE ?=
+AUG ?=
 opt = $(if $(strip $(2)),--$(1) $(2))
 
 .PHONY: setup sysdeps test demo learn-check demos coverage features features-verify train eval render views bench bench-sim bench-backbone bench-cache bench-train bench-heads clean-venv help
@@ -55,22 +62,22 @@ demo: setup
 
 # ~90 min on 2 CPU cores: demos, features, vision + state-control training, evaluation (issue 9)
 learn-check: setup
-	$(PY) -m pipeline learn-check $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS))
+	$(PY) -m pipeline learn-check $(call opt,protocol,$(PROTOCOL)) $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS))
 
 help:
 	@echo "make demo                        the whole pipeline small (random-weight backbone: a smoke run)"
-	@echo "make learn-check [POLICY=state,geoaware] [STEPS=..] [SEED=0]   does the loop learn? (~90 min on 2 cores)"
+	@echo "make learn-check [PROTOCOL=wide|fixed] [POLICY=state,blind,geoaware] [STEPS=..] [SEED=0]   does the loop learn, does it see? (~2 h on 2 cores)"
 	@echo "make setup                       create .venv and install everything (idempotent)"
 	@echo "make test                        run the test suite (sets up first if needed)"
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
 	@echo "make views                       contact sheet of every named view (docs/views.png)"
 	@echo "make bench                       benchmarks (simulator wrapper overhead, backbone speed)"
-	@echo "make demos SUITE=object [TASKS=0,3] [N=50] [SEED=0] [WORKERS=2] [NOISE=0.0]   scripted-expert demos"
-	@echo "make coverage SUITE=object [EPISODES=50]   expert success rate per task"
-	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path] [LAYERS=even4] [DTYPE=fp16|bf16|int8] [SHARD=i/n]"
+	@echo "make demos SUITE=object [TASKS=0,3] [N=50] [SEED=0] [WORKERS=2] [NOISE=0.0] [PLACEMENT=fixed|sampled|wide]   scripted-expert demos"
+	@echo "make coverage SUITE=object [EPISODES=50] [PLACEMENT=fixed|sampled|wide FIRST=0]   expert success rate per task"
+	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path|none] [LAYERS=even4|last1] [DTYPE=fp16|bf16|int8] [IMAGES=1 [POLICY_IMAGE_SIZE=128]] [SHARD=i/n]"
 	@echo "make features-verify [STORE=path | SUITE=object]   completeness, size, fidelity of feature stores"
-	@echo "make train SUITE=object [POLICY=geoaware|state] [HEAD=mlp|vqbet [VQ_STEPS=5000] [HEAD_OPTIONS=k=v,..]] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N]"
-	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk] [SAMPLE=1 TEMPERATURE=1.0]"
+	@echo "make train SUITE=object [POLICY=geoaware|baku|evo0|state|blind] [HEAD=mlp|vqbet [VQ_STEPS=5000] [HEAD_OPTIONS=k=v,..]] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N]"
+	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk] [SAMPLE=1 TEMPERATURE=1.0] [PLACEMENT=wide [FIRST=100000]] [ABLATE=zero:agentview|shuffle:wrist|..]"
 
 setup: sysdeps $(STAMP)
 
@@ -100,6 +107,7 @@ $(STAMP): requirements.txt pyproject.toml
 	@if $(PIP) show -q opencv-python >/dev/null 2>&1; then \
 	  $(PIP) uninstall -q -y opencv-python && \
 	  $(PIP) install -q --force-reinstall --no-deps $$(grep '^opencv-python-headless==' requirements.txt); fi
+	$(PY) -m sims.calvin_install --if-available
 	$(PIP) install -q --no-deps --no-build-isolation -e .
 	$(PY) -c "import torch, cv2, zarr, h5py, robosuite, mujoco, libero.libero; print('setup: torch', torch.__version__, '| cv2', cv2.__version__, '| zarr', zarr.__version__, '| mujoco', mujoco.__version__)"
 	@touch $(STAMP)
@@ -115,18 +123,18 @@ views: setup
 	$(PY) -m pipeline views $(call opt,suites,$(SUITE)) $(call opt,out,$(OUT))
 
 demos: setup
-	$(PY) -m pipeline demos $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,seed,$(SEED)) $(call opt,workers,$(WORKERS)) $(call opt,noise,$(NOISE)) $(call opt,data,$(DATA))
+	$(PY) -m pipeline demos $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,seed,$(SEED)) $(call opt,workers,$(WORKERS)) $(call opt,noise,$(NOISE)) $(call opt,placement,$(PLACEMENT)) $(call opt,data,$(DATA))
 
 coverage: setup
-	$(PY) -m pipeline coverage $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS))
+	$(PY) -m pipeline coverage $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,placement,$(PLACEMENT)) $(call opt,first,$(FIRST))
 
 features: setup
-	$(PY) -m pipeline features $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,tasks,$(TASKS)) $(call opt,backbone,$(BACKBONE)) $(call opt,layers,$(LAYERS)) $(call opt,dtype,$(DTYPE)) $(call opt,batch,$(BATCH)) $(call opt,shard,$(SHARD))
+	$(PY) -m pipeline features $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,tasks,$(TASKS)) $(call opt,backbone,$(BACKBONE)) $(call opt,layers,$(LAYERS)) $(call opt,dtype,$(DTYPE)) $(call opt,batch,$(BATCH)) $(call opt,shard,$(SHARD)) $(call opt,images,$(IMAGES)) $(call opt,policy-image-size,$(POLICY_IMAGE_SIZE))
 
 features-verify: setup
 	$(PY) -m pipeline features-verify $(call opt,store,$(STORE)) $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,backbone,$(BACKBONE))
 
-TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,policy,$(POLICY)) $(call opt,head,$(HEAD)) $(call opt,head-options,$(HEAD_OPTIONS)) $(call opt,vq-steps,$(VQ_STEPS)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run-name,$(RUN))
+TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,policy,$(POLICY)) $(call opt,head,$(HEAD)) $(call opt,head-options,$(HEAD_OPTIONS)) $(call opt,vq-steps,$(VQ_STEPS)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run-name,$(RUN)) $(call opt,aug,$(AUG))
 train: setup
 ifeq ($(NPROC),1)
 	$(PY) -m pipeline train $(TRAIN_ARGS)
@@ -135,7 +143,7 @@ else
 endif
 
 eval: setup
-	$(PY) -m pipeline eval $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,max-steps,$(MAX_STEPS)) $(call opt,workers,$(WORKERS)) $(call opt,video,$(VIDEO)) $(call opt,exec,$(EXEC)) $(call opt,sample,$(SAMPLE)) $(call opt,temperature,$(TEMPERATURE)) $(call opt,backbone,$(BACKBONE))
+	$(PY) -m pipeline eval $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,max-steps,$(MAX_STEPS)) $(call opt,workers,$(WORKERS)) $(call opt,video,$(VIDEO)) $(call opt,exec,$(EXEC)) $(call opt,sample,$(SAMPLE)) $(call opt,temperature,$(TEMPERATURE)) $(call opt,backbone,$(BACKBONE)) $(call opt,placement,$(PLACEMENT)) $(call opt,first,$(FIRST)) $(call opt,ablate,$(ABLATE))
 
 # ---- benchmarks ------------------------------------------------------------------------------
 bench: bench-sim bench-backbone bench-cache bench-train bench-heads

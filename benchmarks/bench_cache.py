@@ -5,12 +5,17 @@ reader:     random-batch throughput (timesteps/s, batches of 64 random timesteps
             on the same disk (same thread count), cold (pages dropped with posix_fadvise) and warm;
             plus zarr's own per-timestep read path for reference. Synthetic fp16 tokens at the real
             size: 2 views x 4 layers x 86 tokens x 2048 channels = 2.8 MB per timestep.
+images:     random-batch throughput of image batches (64 random timesteps, uint8 frames of 2 views
+            x 128 x 128 x 3 = 96 KiB per timestep, the `images` array of `make features IMAGES=1`):
+            `cache.reader.ChunkReader(store, "images")` and the whole training batch
+            (`TimestepBatches(tokens=False, images=True).batch_at`) against raw `os.preadv` of the
+            same bytes from one flat file (same threads), cold (posix_fadvise) and warm; target >= 50%.
 extraction: `make features` (pipeline.features.run, encode phase: read + preprocess + forward +
             write) against the bare backbone forward over the same frames, and the store size per
             dtype with int8's error against fp16. Uses the architecture-exact VGGT-1B with random
             weights (no pretrained weights here) unless --backbone names a checkpoint.
 
-    python -m benchmarks.bench_cache [--part reader|extraction|all] [--frames 24]
+    python -m benchmarks.bench_cache [--part reader|images|extraction|all] [--frames 24]
 """
 from __future__ import annotations
 
@@ -24,10 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cache.reader import TokenReader
+from cache.dataset import TimestepBatches
+from cache.reader import ChunkReader, TokenReader
 from cache.store import DemoRef, FeatureStore
 
 SHAPE = (2, 4, 86, 2048)  # views, layers, tokens, channels (VGGT-1B, even4, 126 px)
+FRAMES = (2, 128, 128, 3)  # views, rows, columns, rgb: the stored frames at BAKU's 128 px
 
 
 def _drop_cache(paths) -> None:
@@ -58,6 +65,85 @@ def synthetic_store(root: Path, demos: int, steps: int, flat: Path | None = None
     if f:
         f.close()
     return store
+
+
+def synthetic_image_store(root: Path, demos: int, steps: int, flat: Path) -> FeatureStore:
+    """An image-only store (backbone none) of random uint8 frames, and the same bytes in one flat file."""
+    rng = np.random.default_rng(0)
+    refs = [DemoRef(0, "synthetic_demo.hdf5", f"demo_{i}", steps) for i in range(demos)]
+    fp = {"suite": "object", "backbone": None, "layers": None, "image_size": None, "views": ["agentview", "wrist"],
+          "dtype": None, "sources": {}, "preprocess": None,
+          "images": {"size": FRAMES[1], "views": ["agentview", "wrist"], "preprocess": "synthetic"}}
+    store = FeatureStore.create_or_open(root / "images.zarr", fp, refs, [{"name": "t", "instruction": "x"}],
+                                        np.zeros((1, 384), np.float32), None)
+    with open(flat, "wb") as f:
+        for i in range(demos):
+            x = rng.integers(0, 256, (steps, *FRAMES), dtype=np.uint8)
+            store.write_demo(i, None, rng.uniform(-1, 1, (steps, 7)), rng.standard_normal((steps, 8)), images=x)
+            f.write(x.tobytes())
+    return store
+
+
+def bench_images(root: Path, demos: int = 16, steps: int = 64, batches: int = 20, batch: int = 64,
+                 threads: int = 16, rounds: int = 5) -> dict:
+    """ts/s of image batches (median of `rounds` interleaved rounds; each round per path: drop the
+    pages, a cold pass over `batches` batches, then the same pass warm). Paths: raw preadv from a flat
+    file, one pool task per read and one task per slice of the batch (the limit is the faster);
+    ChunkReader; the whole TimestepBatches batch (images + actions, proprio, language)."""
+    rng = np.random.default_rng(0)
+    flat = root / "flat_images.bin"
+    root.mkdir(parents=True, exist_ok=True)
+    synthetic_image_store(root, demos, steps, flat)
+    chunk = int(np.prod(FRAMES))
+    shard_files = [p for p in (root / "images.zarr" / "images").rglob("*") if p.is_file() and p.name != "zarr.json"]
+    plan = [(rng.integers(demos, size=batch), rng.integers(steps, size=batch)) for _ in range(batches)]
+    store = FeatureStore(root / "images.zarr")
+    reader = ChunkReader(store, "images", threads=threads)
+    ds = TimestepBatches(store, batch_size=batch, tokens=False, images=True, threads=threads)
+    out = np.empty((batch, *FRAMES), np.uint8)
+    pool = ThreadPoolExecutor(threads)
+    fd = os.open(flat, os.O_RDONLY)
+    buf = np.empty((batch, chunk), np.uint8)
+    slices = [(j * batch // threads, (j + 1) * batch // threads) for j in range(min(threads, batch))]
+
+    def raw_per_read(d, s):
+        offs = ((d * steps + s) * chunk).tolist()
+        list(pool.map(lambda b: os.preadv(fd, [memoryview(buf[b])], offs[b]), range(batch)))
+
+    def raw_sliced(d, s):
+        offs = ((d * steps + s) * chunk).tolist()
+
+        def part(lh):
+            for b in range(*lh):
+                os.preadv(fd, [memoryview(buf[b])], offs[b])
+        list(pool.map(part, slices))
+
+    paths = {"raw_per_read": raw_per_read, "raw_sliced": raw_sliced,
+             "reader": lambda d, s: reader.read(d, s, out=out), "batch": lambda d, s: ds.batch_at(d, s)}
+    d0, s0 = plan[0]
+    assert np.array_equal(reader.read(d0, s0), np.stack([store.images[int(a), int(b)] for a, b in zip(d0, s0)]))
+
+    def one_pass(step) -> float:
+        t = time.perf_counter()
+        for d, s in plan:
+            step(d, s)
+        return batches * batch / (time.perf_counter() - t)
+
+    runs = {f"{name}_{mode}": [] for name in paths for mode in ("cold", "warm")}
+    for _ in range(rounds):
+        for name, step in paths.items():
+            _drop_cache(shard_files + [flat])
+            runs[f"{name}_cold"].append(one_pass(step))
+            runs[f"{name}_warm"].append(one_pass(step))
+    os.close(fd)
+    reader.close()
+    pool.shutdown()
+    res = {k: float(np.median(v)) for k, v in runs.items()}
+    for mode in ("cold", "warm"):
+        res[f"raw_{mode}"] = max(res[f"raw_per_read_{mode}"], res[f"raw_sliced_{mode}"])
+    res["kib_per_timestep"] = chunk / 1024
+    res["rounds"] = rounds
+    return res
 
 
 def bench_reader(root: Path, demos: int = 16, steps: int = 64, batches: int = 12, batch: int = 64,
@@ -134,7 +220,7 @@ def bench_extraction(root: Path, frames: int, backbone: str) -> dict:
         w.add(demo)
     source = backbone if backbone != "vggt-1b-random" else "random:vggt-1b"
     model = load_backbone(source, "even4", device="cpu", seed=0)
-    from pipeline.preprocess import prepare_views
+    from policy.preprocess import prepare_views
     x = prepare_views(demo.agentview, demo.wrist)
     batch = 8
 
@@ -170,7 +256,7 @@ def bench_extraction(root: Path, frames: int, backbone: str) -> dict:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--part", default="all", choices=("reader", "extraction", "all"))
+    p.add_argument("--part", default="all", choices=("reader", "images", "extraction", "all"))
     p.add_argument("--frames", type=int, default=16, help="timesteps per demo in the extraction benchmark (2 demos)")
     p.add_argument("--backbone", default="vggt-1b-random", help="vggt-1b-random (architecture-exact, random weights), vggt-tiny or a checkpoint")
     p.add_argument("--dir", default=None, help="scratch folder on the disk to measure (default: a temp dir under ./artifacts)")
@@ -187,6 +273,17 @@ def main(argv=None) -> None:
             print(f"| cache.reader.TokenReader | {r['ours_cold']:.0f} ({100 * r['ours_cold'] / r['raw_cold']:.0f}% of raw) "
                   f"| {r['ours_warm']:.0f} ({100 * r['ours_warm'] / r['raw_warm']:.0f}% of raw) |")
             print(f"| zarr, one timestep per call | - | {r['zarr_warm']:.0f} ({100 * r['zarr_warm'] / r['raw_warm']:.0f}% of raw) |")
+        if a.part in ("images", "all"):
+            r = bench_images(root / "images")
+            print(f"images: {r['kib_per_timestep']:.0f} KiB timesteps (2 views x 128 x 128 x 3 uint8), batches of 64 "
+                  f"random timesteps, 16 threads, median of {r['rounds']} interleaved rounds; target >= 50% of raw")
+            print("| path | cold ts/s | warm ts/s |\n|---|---|---|")
+            print(f"| raw os.preadv, flat file, one task per read | {r['raw_per_read_cold']:.0f} | {r['raw_per_read_warm']:.0f} |")
+            print(f"| raw os.preadv, flat file, one task per slice | {r['raw_sliced_cold']:.0f} | {r['raw_sliced_warm']:.0f} |")
+            for key, label in (("reader", "cache.reader.ChunkReader(store, 'images')"),
+                               ("batch", "TimestepBatches(tokens=False, images=True) batch")):
+                print(f"| {label} | {r[key + '_cold']:.0f} ({100 * r[key + '_cold'] / r['raw_cold']:.0f}% of raw) "
+                      f"| {r[key + '_warm']:.0f} ({100 * r[key + '_warm'] / r['raw_warm']:.0f}% of raw) |")
         if a.part in ("extraction", "all"):
             r = bench_extraction(root / "extraction", a.frames, a.backbone)
             print(f"extraction: {a.backbone}, {r['timesteps']} timesteps (2 demos), batch 8, CPU")

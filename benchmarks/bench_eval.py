@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def _tiny_checkpoint(root: Path) -> Path:
     from pipeline.features import FeaturesConfig, run
-    from pipeline.train import TrainConfig, train
+    from policy.training import TrainConfig, train
     from sims.demos import DemoWriter, demo_path
     from sims.env import LiberoEnv
     from sims.record import Recorder
@@ -41,7 +41,7 @@ def _tiny_checkpoint(root: Path) -> Path:
                 w.add(rec.demo())
     store = run(FeaturesConfig(suite="object", data=str(root / "demos"), backbone="vggt-tiny",
                                out=str(root / "tiny.zarr")), progress=False).path
-    return train(TrainConfig(suite="object", store=str(store), steps=2, batch=4, artifacts=str(root), run_name="bench"),
+    return train(TrainConfig(steps=2, batch=4), store, root / "runs" / "bench",
                  progress=False)
 
 

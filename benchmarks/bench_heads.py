@@ -19,7 +19,7 @@ from types import SimpleNamespace
 
 import torch
 
-from pipeline.train import TrainConfig, make_optimizer, policy_config
+from policy.training import TrainConfig, make_optimizer, policy_config
 from policy.factory import build_policy
 
 V, L, P, C = 2, 4, 86, 128  # vggt-tiny: out_dim 2 x 64, 1 camera + 4 register + 9 x 9 patch tokens at 126 px
@@ -72,7 +72,7 @@ def main(argv=None) -> None:
     def query(h, n):
         model = models[h][0].eval()
         q = queries[n]
-        model.predict(q["tokens"], q["lang"], q["proprio"])
+        model.predict(q)
 
     stage1 = VQBeTStage1(models["vqbet"][0].head.cfg, train_batch)
     cases = {"train step": (lambda h: train_step(h), a.iters),

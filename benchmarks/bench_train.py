@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _train_steps(store_path: Path, batch: int, steps: int, in_memory: bool) -> float:
-    from pipeline.train import TrainConfig, make_optimizer, policy_config
+    from policy.training import TrainConfig, make_optimizer, policy_config
     from cache.store import FeatureStore
     from policy.factory import build_policy
     store = FeatureStore(store_path)

@@ -10,7 +10,11 @@ A batch (numpy; `to_torch` converts):
     proprio [B, 8]  lang [B, 384]  task [B]  demo [B]  t [B]
     actions [B, K, 7]  (actions t .. t+K-1, zero past the episode end)  mask [B, K] (True = real)
     state   [B, S]  privileged object state, when the store has it (the POLICY=state control)
-With `tokens=False` the token shards are not read at all (the state control needs none).
+    images  [B, V, S, S, 3]  uint8 upright frames, views agentview first (only with `images=True`;
+            for baselines that train their own image encoder; `to_torch` keeps them uint8)
+With `tokens=False` the token shards are not read at all (the state control needs none; an
+image-only store, built with backbone none, has none). Asking for an array the store lacks is an
+error, never a silently missing key.
 """
 from __future__ import annotations
 
@@ -19,16 +23,22 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .reader import TokenReader
-from .store import FeatureStore
+from .reader import ChunkReader, TokenReader
+from .store import IMAGES, FeatureStore
 
 
 class TimestepBatches(torch.utils.data.IterableDataset):
     def __init__(self, store: str | Path | FeatureStore, demos: list[int] | np.ndarray | None = None,
                  batch_size: int = 64, chunk: int = 10, seed: int = 0, start_step: int = 0,
-                 num_steps: int | None = None, threads: int = 16, tokens: bool = True):
+                 num_steps: int | None = None, threads: int = 16, tokens: bool = True, images: bool = False):
         super().__init__()
         self.store = store if isinstance(store, FeatureStore) else FeatureStore(store)
+        if tokens and not self.store.has_tokens:
+            raise ValueError(f"{self.store.path}: tokens=True, but this image-only store (backbone none) has no "
+                             f"tokens; pass tokens=False")
+        if images and not self.store.has_images:
+            raise ValueError(f"{self.store.path}: images=True, but this store has no images; rebuild it with "
+                             f"`make features IMAGES=1` or pass images=False")
         done = self.store.done_flags()
         ids = np.arange(len(done)) if demos is None else np.asarray(demos, dtype=np.int64)
         not_done = ids[~done[ids]]
@@ -41,8 +51,9 @@ class TimestepBatches(torch.utils.data.IterableDataset):
         self.batch_size, self.chunk, self.seed = batch_size, chunk, seed
         self.start_step, self.num_steps = start_step, num_steps
         self.threads = threads
-        self.with_tokens = tokens
+        self.with_tokens, self.with_images = tokens, images
         self._reader: TokenReader | None = None
+        self._image_reader: ChunkReader | None = None
         s = self.store
         self.lengths = s.lengths
         # small per-step arrays live in memory: [D, T, 7] / [D, T, 8]
@@ -59,6 +70,12 @@ class TimestepBatches(torch.utils.data.IterableDataset):
         if self._reader is None:  # opened lazily: file descriptors and threads don't cross processes
             self._reader = TokenReader(self.store, threads=self.threads)
         return self._reader
+
+    @property
+    def image_reader(self) -> ChunkReader:
+        if self._image_reader is None:  # lazily, as `reader`
+            self._image_reader = ChunkReader(self.store, IMAGES, threads=self.threads)
+        return self._image_reader
 
     def sample(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """(demo ids, timesteps) of batch `step`: task uniform, then demo uniform, then timestep uniform."""
@@ -90,6 +107,8 @@ class TimestepBatches(torch.utils.data.IterableDataset):
             out["tokens"], scales = self.reader.read(demos, ts)
             if scales is not None:
                 out["scales"] = scales
+        if self.with_images:
+            out["images"] = self.image_reader.read(demos, ts)
         return out
 
     def __iter__(self):
@@ -100,13 +119,15 @@ class TimestepBatches(torch.utils.data.IterableDataset):
 
 
 def to_torch(batch: dict, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> dict:
-    """Move a batch to `device`, decoding tokens there: float16 / bf16 bits / int8 x scales -> `dtype`."""
+    """Move a batch to `device`, decoding tokens there: float16 / bf16 bits / int8 x scales -> `dtype`.
+    Images stay uint8 [B, V, S, S, 3] (4x fewer bytes to move; the policy normalises on the device);
+    other floating arrays become `dtype`, integer and bool arrays keep theirs."""
     out = {}
     for k, v in batch.items():
         if k in ("tokens", "scales"):
             continue
         t = torch.from_numpy(np.ascontiguousarray(v)).to(device, non_blocking=True)
-        out[k] = t.to(dtype) if t.is_floating_point() else t
+        out[k] = t if k == IMAGES or not t.is_floating_point() else t.to(dtype)
     if "tokens" not in batch:
         return out
     tok = torch.from_numpy(batch["tokens"]).to(device, non_blocking=True)

@@ -19,18 +19,14 @@ STAGES = {
     "train": ("pipeline.train", "train projector + trunk + head from the feature store alone"),
     "eval": ("pipeline.eval", "rollouts in LIBERO with the live backbone on the training and unseen views"),
     "coverage": ("pipeline.coverage", "scripted-expert success rate per task over the fixed init states"),
-    "demo": ("pipeline.demo", "the whole pipeline small: demos, vggt-tiny features, short training, eval"),
+    "demo": ("pipeline.smoke", "the smoke run: the whole pipeline small (demos, vggt-tiny features, short training, eval)"),
     "learn-check": ("pipeline.learn_check", "does the loop learn? two Object tasks, vision policy + state control"),
-}
-# Stages whose issue has not landed yet: they say so instead of pretending.
-PLANNED = {
 }
 
 
 def usage() -> str:
     lines = ["usage: python -m pipeline <stage> [options]", "", "stages:"]
     lines += [f"  {k:<12} {v[1]}" for k, v in STAGES.items()]
-    lines += [f"  {k:<9} {v[1]} (not implemented yet: issue #{v[0]})" for k, v in PLANNED.items()]
     return "\n".join(lines)
 
 
@@ -40,12 +36,8 @@ def main(argv: list[str] | None = None) -> int:
         print(usage())
         return 0 if argv else 2
     stage, rest = argv[0], argv[1:]
-    if stage in PLANNED:
-        issue, what = PLANNED[stage]
-        print(f"error: stage '{stage}' ({what}) is not implemented yet: it is issue #{issue}", file=sys.stderr)
-        return 2
     if stage not in STAGES:
-        print(f"error: unknown stage {stage!r}; valid: {', '.join([*STAGES, *PLANNED])}", file=sys.stderr)
+        print(f"error: unknown stage {stage!r}; valid: {', '.join(STAGES)}", file=sys.stderr)
         return 2
     module = importlib.import_module(STAGES[stage][0])
     try:

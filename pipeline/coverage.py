@@ -9,19 +9,19 @@ privileged state only, so rendering does not change what it does) in spawned wor
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import time
 from collections import Counter
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from tqdm import tqdm
 
-from sims.suites import get_suite, parse_tasks
+from sims.files import write_json, write_text
+from sims.pool import EnvSpec, SimPool
+from sims.pool import env as pool_env
+from sims.suites import N_FIXED_INIT_STATES, get_suite, parse_tasks
 
 from .config import parse
-from .paths import reports_dir
+from .paths import coverage_report_paths
 
 
 @dataclass
@@ -29,72 +29,47 @@ class CoverageConfig:
     """Scripted-expert success rate per task over the fixed init states."""
     suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90"})
     tasks: str = field(default="all", metadata={"help": "task indices or names, comma-separated, or all"})
-    episodes: int = field(default=50, metadata={"help": "init states 0..episodes-1 per task (max 50)"})
-    first: int = field(default=0, metadata={"help": "first init state (init states first..first+episodes-1)"})
+    episodes: int = field(default=N_FIXED_INIT_STATES, metadata={"help": f"init states 0..episodes-1 per task (max {N_FIXED_INIT_STATES})"})
+    first: int = field(default=0, metadata={"help": "first init state or placement seed (first..first+episodes-1)"})
+    placement: str = field(default="fixed", metadata={"help": "fixed (LIBERO's init states), sampled or wide (sims/placement.py)"})
     workers: int = field(default=2, metadata={"help": "parallel simulator processes (1 = in this process)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
 
 
 # ---- worker side -------------------------------------------------------------------------------
-_ENV = {}
+def run_one(job: tuple[str, int, int, str]) -> dict:
+    """One expert episode (suite, task index, init state or placement seed, placement) in a pool worker
+    (env cached per task)."""
+    import numpy as np
 
-
-def _episode(job: tuple[str, int, int]) -> dict:
-    """Run one expert episode (suite, task index, init state) in this process; env cached per task."""
-    from sims.env import LiberoEnv
     from sims.expert import run_episode
-    suite, task, init = job
-    if _ENV.get("key") != (suite, task):
-        if "env" in _ENV:
-            _ENV.pop("env").close()
-        _ENV["env"] = LiberoEnv(suite, task, render=False, hard_reset=False)
-        _ENV["key"] = (suite, task)
+    from sims.placement import initial_state
+    suite, task, init, placement = job
+    env = pool_env(EnvSpec(suite, task, render=False, hard_reset=False))
     t0 = time.perf_counter()
-    ok, steps, _, reason = run_episode(_ENV["env"], init, record=False)
+    if placement == "fixed":
+        ok, steps, _, reason = run_episode(env, init, record=False)
+    else:
+        start = initial_state(env, placement, init)
+        ok, steps, _, reason = run_episode(env, start, rng=np.random.default_rng(init), record=False)
     return {"task": task, "init_state": init, "success": bool(ok), "steps": int(steps), "reason": reason,
             "seconds": time.perf_counter() - t0}
 
 
-def _worker_init() -> None:
-    import logging
-    import os
-    import warnings
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    warnings.filterwarnings("ignore")
-    logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
-
-
-def run_jobs(jobs: list, fn, workers: int, desc: str, postfix=None):
-    """Yield fn(job) results as they complete, in `workers` spawned processes (1 = inline)."""
+def run_jobs(jobs: list, workers: int, desc: str):
+    """Yield run_one(job) results as they complete, in `workers` pool processes (1 = inline), with a
+    progress bar showing the success rate so far."""
+    wins = 0
     bar = tqdm(total=len(jobs), desc=desc, unit="ep", dynamic_ncols=True)
     try:
-        if workers <= 1:
-            for job in jobs:
-                r = fn(job)
+        with SimPool(workers, inline=workers <= 1) as pool:
+            for job, kind, r in pool.map_unordered(run_one, jobs):
+                if kind == "error":
+                    raise RuntimeError(f"coverage episode {job}: {r}")
+                wins += r["success"]
                 bar.update()
-                if postfix:
-                    bar.set_postfix_str(postfix(r))
+                bar.set_postfix_str(f"success {wins}/{bar.n} ({100 * wins / bar.n:.0f}%)")
                 yield r
-            return
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init) as ex:
-            pending = set()
-            it = iter(jobs)
-            for job in it:
-                pending.add(ex.submit(fn, job))
-                if len(pending) >= workers:
-                    break
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for f in done:
-                    r = f.result()
-                    bar.update()
-                    if postfix:
-                        bar.set_postfix_str(postfix(r))
-                    yield r
-                    nxt = next(it, None)
-                    if nxt is not None:
-                        pending.add(ex.submit(fn, nxt))
     finally:
         bar.close()
 
@@ -144,50 +119,42 @@ def markdown(suite: str, rows: list[dict], threshold: float = 0.8) -> str:
     return "\n".join(lines)
 
 
-def report_paths(suite: str, artifacts: str | None) -> tuple[Path, Path]:
-    d = reports_dir(artifacts)
-    return d / f"expert_coverage_{suite}.md", d / f"expert_coverage_{suite}.json"
-
-
-def coverage(suite: str, tasks: str = "all", episodes: int = 50, first: int = 0, workers: int = 2,
-             artifacts: str | None = None) -> list[dict]:
-    suite = get_suite(suite).name
-    task_list = parse_tasks(suite, tasks)
-    if not 1 <= episodes or first < 0 or first + episodes > 50:
-        raise ValueError(f"init states {first}..{first + episodes - 1} out of range; valid: 0..49")
-    jobs = [(suite, t.index, i) for t in task_list for i in range(first, first + episodes)]
-    by_task: dict[int, list[dict]] = {t.index: [] for t in task_list}
-    wins = [0, 0]
-
-    def postfix(r):
-        wins[0] += r["success"]
-        wins[1] += 1
-        return f"success {wins[0]}/{wins[1]} ({100 * wins[0] / wins[1]:.0f}%)"
-
-    t0 = time.perf_counter()
-    for r in run_jobs(jobs, _episode, workers, f"coverage {suite}", postfix):
-        by_task[r["task"]].append(r)
-    wall = time.perf_counter() - t0
-    rows = [summarize(t, by_task[t.index]) for t in task_list]
-
-    md_path, json_path = report_paths(suite, artifacts)
-    md_path.parent.mkdir(parents=True, exist_ok=True)
+def merge_rows(json_path, rows: list[dict]) -> list[dict]:
+    """This run's rows over the earlier report's (a run over some tasks keeps the others' rows)."""
     merged = {}
     if json_path.is_file():
         try:
             merged = {r["task"]: r for r in json.loads(json_path.read_text())["tasks"]}
         except (ValueError, KeyError):
             merged = {}
-    for r in rows:
-        merged[r["task"]] = r
-    all_rows = sorted(merged.values(), key=lambda r: r["index"])
-    json_path.write_text(json.dumps({"suite": suite, "tasks": all_rows, "last_run_wall_s": wall,
-                                     "last_run_workers": workers}, indent=1))
-    text = (f"# Scripted-expert coverage: {suite}\n\n" + markdown(suite, all_rows)
-            + f"\n\nLast run: {len(jobs)} episodes in {wall:.0f} s with {workers} worker(s).\n"
-            + f"Command: `make coverage SUITE={suite}"
-            + (f" TASKS={tasks}" if tasks not in ("all", "", None) else "") + f" EPISODES={episodes}`\n")
-    md_path.write_text(text)
+    merged.update({r["task"]: r for r in rows})
+    return sorted(merged.values(), key=lambda r: r["index"])
+
+
+def coverage(suite: str, tasks: str = "all", episodes: int = N_FIXED_INIT_STATES, first: int = 0, workers: int = 2,
+             artifacts: str | None = None, placement: str = "fixed") -> list[dict]:
+    from sims.placement import check_placement
+    suite = get_suite(suite).name
+    task_list = parse_tasks(suite, tasks)
+    check_placement(placement)
+    if episodes < 1 or first < 0 or (placement == "fixed" and first + episodes > N_FIXED_INIT_STATES):
+        raise ValueError(f"init states {first}..{first + episodes - 1} out of range; valid: 0..{N_FIXED_INIT_STATES - 1}")
+    jobs = [(suite, t.index, i, placement) for t in task_list for i in range(first, first + episodes)]
+    by_task: dict[int, list[dict]] = {t.index: [] for t in task_list}
+    t0 = time.perf_counter()
+    for r in run_jobs(jobs, workers, f"coverage {suite}"):
+        by_task[r["task"]].append(r)
+    wall = time.perf_counter() - t0
+    rows = [summarize(t, by_task[t.index]) for t in task_list]
+
+    md_path, json_path = coverage_report_paths(suite if placement == "fixed" else f"{suite}_{placement}", artifacts)
+    all_rows = merge_rows(json_path, rows)
+    write_json(json_path, {"suite": suite, "tasks": all_rows, "last_run_wall_s": wall, "last_run_workers": workers})
+    write_text(md_path, f"# Scripted-expert coverage: {suite}\n\n" + markdown(suite, all_rows)
+               + f"\n\nLast run: {len(jobs)} episodes in {wall:.0f} s with {workers} worker(s).\n"
+               + f"Command: `make coverage SUITE={suite}"
+               + (f" TASKS={tasks}" if tasks not in ("all", "", None) else "") + f" EPISODES={episodes}"
+               + ("" if placement == "fixed" else f" PLACEMENT={placement} FIRST={first}") + "`\n")
     print(markdown(suite, rows))
     print(f"\n{len(jobs)} episodes in {wall:.0f} s; report: {md_path}")
     return rows
@@ -195,4 +162,4 @@ def coverage(suite: str, tasks: str = "all", episodes: int = 50, first: int = 0,
 
 def main(argv: list[str] | None = None) -> None:
     cfg = parse(CoverageConfig, argv, prog="make coverage")
-    coverage(cfg.suite, cfg.tasks, cfg.episodes, cfg.first, cfg.workers, cfg.artifacts)
+    coverage(cfg.suite, cfg.tasks, cfg.episodes, cfg.first, cfg.workers, cfg.artifacts, cfg.placement)

@@ -15,9 +15,7 @@ skipped. A task the expert cannot solve ends with an error naming it and how man
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -25,13 +23,14 @@ from typing import Optional
 from tqdm import tqdm
 
 from sims.demos import Demo, DemoFile, DemoWriter, demo_path
-from sims.suites import Task, get_suite, parse_tasks
+from sims.conventions import EVAL_SEED_START
+from sims.pool import EnvSpec, SimPool
+from sims.pool import env as pool_env
+from sims.suites import N_FIXED_INIT_STATES, Task, get_suite, parse_tasks
 
 from .config import parse
-from .coverage import _worker_init
 from .paths import demos_dir
 
-N_INIT_STATES = 50
 GIVE_UP_AFTER = 10   # tries without a single success: the expert cannot do this task
 
 
@@ -44,6 +43,7 @@ class DemosConfig:
     seed: int = field(default=0, metadata={"help": "seed of the action noise streams"})
     workers: int = field(default=2, metadata={"help": "parallel simulator processes (1 = in this process)"})
     noise: float = field(default=0.0, metadata={"help": "std of Gaussian noise on the executed xyz/rotation actions; the expert's own action is recorded (DART)"})
+    placement: str = field(default="fixed", metadata={"help": "initial scenes: fixed (try k starts from LIBERO's init state k mod 50), sampled or wide (try k from placement seed k); sims/placement.py"})
     data: str | None = field(default=None, metadata={"help": "output folder (default $ARTIFACTS/demos/<suite>)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
     # Optional[...] rather than `int | None`: pipeline.config casts only typing.Union optionals to int
@@ -52,52 +52,37 @@ class DemosConfig:
 
 
 # ---- worker side -------------------------------------------------------------------------------
-_ENV: dict = {}
+def attempt(job: dict) -> dict:
+    """One expert try, in a pool worker; a success is written to job['part'] (atomically)."""
+    import json as _json
 
-
-def _attempt(job: dict) -> dict:
-    """One expert try, run where it is called; a success is written to job['part'] (atomically)."""
     import numpy as np
 
-    from sims.env import LiberoEnv
     from sims.expert import run_episode
-    key = (job["suite"], job["task"], job["image_size"])
-    if _ENV.get("key") != key:
-        if "env" in _ENV:
-            _ENV.pop("env").close()
-        _ENV["env"] = LiberoEnv(job["suite"], job["task"], image_size=job["image_size"], render=True,
-                                hard_reset=False)
-        _ENV["key"] = key
-    env = _ENV["env"]
+    from sims.placement import initial_state, object_poses
+    env = pool_env(EnvSpec(job["suite"], job["task"], image_size=job["image_size"], render=True, hard_reset=False))
     t0 = time.perf_counter()
     rng = np.random.default_rng([job["seed"], job["task"], job["try"]])
-    ok, steps, demo, reason = run_episode(env, job["init_state"], noise=job["noise"], rng=rng, record=True)
+    poses = None
+    if job["placement"] == "fixed":
+        start = job["init_state"]
+    else:   # the placement's scene, and where it put the objects (recorded with the demo)
+        start = initial_state(env, job["placement"], job["try"])
+        poses = object_poses(env)
+    ok, steps, demo, reason = run_episode(env, start, noise=job["noise"], rng=rng, record=True)
     sim_s = time.perf_counter() - t0
     if ok:
-        demo.extra_attrs.update(expert_try=job["try"], expert_init_state=job["init_state"],
-                                expert_seed=job["seed"], expert_noise=job["noise"])
+        demo.extra_attrs.update(expert_try=job["try"], expert_seed=job["seed"], expert_noise=job["noise"],
+                                expert_placement=job["placement"])
+        if job["placement"] == "fixed":
+            demo.extra_attrs["expert_init_state"] = job["init_state"]
+        else:
+            demo.extra_attrs.update(expert_placement_seed=job["try"], expert_poses=_json.dumps(poses))
         with DemoWriter(job["part"], env.task, image_size=job["image_size"]) as w:
             w.add(demo)
     return {"try": job["try"], "init_state": job["init_state"], "success": bool(ok), "steps": int(steps),
-            "reason": reason, "seconds": time.perf_counter() - t0, "episode_seconds": sim_s}
-
-
-class _Inline:
-    """Executor stand-in that runs each job at submit time, in this process (workers <= 1)."""
-
-    def submit(self, fn, *args) -> Future:
-        f: Future = Future()
-        try:
-            f.set_result(fn(*args))
-        except BaseException as e:  # noqa: BLE001 - handed to the caller through the future
-            f.set_exception(e)
-        return f
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        pass
+            "reason": reason, "seconds": time.perf_counter() - t0, "episode_seconds": sim_s,
+            "placement": job["placement"]}
 
 
 # ---- per-task bookkeeping ----------------------------------------------------------------------
@@ -128,7 +113,7 @@ class TaskRun:
                     self.complete = True
                     return
                 for key in df.keys:
-                    attrs = df._group(key).attrs
+                    attrs = df.attrs(key)
                     if "expert_try" not in attrs:
                         raise ValueError(f"{self.out}: holds {self.existing} demos not written by this stage "
                                          f"(no 'expert_try' attribute); delete it or pass --n {self.existing}")
@@ -138,10 +123,11 @@ class TaskRun:
             for line in self.ledger.read_text().splitlines():
                 if line.strip():
                     r = json.loads(line)
-                    if r.get("seed", self.cfg.seed) != self.cfg.seed or r.get("noise", self.cfg.noise) != self.cfg.noise:
-                        raise ValueError(f"{self.ledger}: earlier tries used seed {r.get('seed')} / noise "
-                                         f"{r.get('noise')}, this run {self.cfg.seed} / {self.cfg.noise}; "
-                                         f"rerun with those or delete {self.out.name} and {self.parts}")
+                    earlier = (r.get("seed", self.cfg.seed), r.get("noise", self.cfg.noise), r.get("placement", "fixed"))
+                    if earlier != (self.cfg.seed, self.cfg.noise, self.cfg.placement):
+                        raise ValueError(f"{self.ledger}: earlier tries used seed / noise / placement {earlier}, this "
+                                         f"run {(self.cfg.seed, self.cfg.noise, self.cfg.placement)}; rerun with those "
+                                         f"or delete {self.out.name} and {self.parts}")
                     self.done[int(r["try"])] = r
         for k in self.in_file:   # the file's demos are successes even if the ledger is gone
             self.done.setdefault(k, {"try": k, "success": True})
@@ -155,9 +141,11 @@ class TaskRun:
 
     def _check_settings(self, attrs, key: str) -> None:
         seed, noise = int(attrs.get("expert_seed", self.cfg.seed)), float(attrs.get("expert_noise", self.cfg.noise))
-        if seed != self.cfg.seed or noise != self.cfg.noise:
-            raise ValueError(f"{self.out}: data/{key} was made with seed {seed} / noise {noise}, this run asks "
-                             f"for {self.cfg.seed} / {self.cfg.noise}; rerun with those or delete the file")
+        placement = str(attrs.get("expert_placement", "fixed"))
+        if (seed, noise, placement) != (self.cfg.seed, self.cfg.noise, self.cfg.placement):
+            raise ValueError(f"{self.out}: data/{key} was made with seed / noise / placement {(seed, noise, placement)}, "
+                             f"this run asks for {(self.cfg.seed, self.cfg.noise, self.cfg.placement)}; rerun with those "
+                             f"or delete the file")
 
     def part(self, k: int) -> Path:
         return self.parts / f"try_{k:05d}.hdf5"
@@ -184,13 +172,14 @@ class TaskRun:
             k += 1
         self.inflight.add(k)
         self.parts.mkdir(parents=True, exist_ok=True)
-        return {"suite": self.task.suite, "task": self.task.index, "try": k, "init_state": k % N_INIT_STATES,
-                "seed": self.cfg.seed, "noise": self.cfg.noise, "image_size": self.cfg.image_size,
+        return {"suite": self.task.suite, "task": self.task.index, "try": k, "init_state": k % N_FIXED_INIT_STATES,
+                "seed": self.cfg.seed, "noise": self.cfg.noise, "placement": self.cfg.placement,
+                "image_size": self.cfg.image_size,
                 "part": str(self.part(k))}
 
     def record(self, r: dict) -> None:
         self.inflight.discard(r["try"])
-        r = {**r, "seed": self.cfg.seed, "noise": self.cfg.noise}
+        r = {**r, "seed": self.cfg.seed, "noise": self.cfg.noise, "placement": self.cfg.placement}
         self.done[r["try"]] = r
         self.new_steps += r["steps"] if r["success"] else 0
         with self.ledger.open("a") as f:
@@ -244,20 +233,85 @@ class TaskRun:
 
 def _with_attrs(df: DemoFile, key: str) -> Demo:
     demo = df.demo(key)
-    attrs = df._group(key).attrs
+    attrs = df.attrs(key)
     demo.extra_attrs = {k: attrs[k] for k in attrs if k.startswith("expert_")}
     return demo
 
 
 # ---- driver ------------------------------------------------------------------------------------
-def generate(cfg: DemosConfig) -> dict[str, dict]:
-    suite = get_suite(cfg.suite).name
+def check_config(cfg: DemosConfig) -> None:
+    from sims.placement import check_placement
+    check_placement(cfg.placement)
     if cfg.n < 1:
         raise ValueError(f"--n must be at least 1, got {cfg.n}")
     if cfg.noise < 0:
         raise ValueError(f"--noise must be >= 0, got {cfg.noise}")
     if cfg.max_tries is not None and cfg.max_tries < cfg.n:
         raise ValueError(f"--max-tries ({cfg.max_tries}) must be at least --n ({cfg.n})")
+    if cfg.placement != "fixed" and (cfg.max_tries or 3 * cfg.n) > EVAL_SEED_START:
+        raise ValueError(f"--max-tries: demo placement seeds must stay below {EVAL_SEED_START} (evaluation seeds start there)")
+    if cfg.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {cfg.workers}")
+
+
+class Progress:
+    """The progress bar and the counts of tries."""
+
+    def __init__(self, total: int, suite: str):
+        self.bar = tqdm(total=total, desc=f"demos {suite}", unit="demo", dynamic_ncols=True)
+        self.tries = self.wins = 0
+
+    def update(self, run: TaskRun, res: dict) -> None:
+        self.tries += 1
+        self.wins += res["success"]
+        if res["success"]:
+            self.bar.update()
+        self.bar.set_postfix_str(f"tries {self.tries}, success {100 * self.wins / self.tries:.0f}%, {run.task.name[:32]}")
+
+
+def finish_try(run: TaskRun, res: dict, n: int) -> None:
+    """Record a finished try; assemble the task's file once no try of it is still running (the file then
+    holds the first n successes in try order, the same set any later rerun would pick)."""
+    run.record(res)
+    if not run.complete and not run.inflight and run.selected() is not None:
+        run.assemble()
+        tqdm.write(f"{run.task.name}: {n} demos -> {run.out} ({run.successes}/{len(run.done)} tries succeeded)")
+    had_error = run.error
+    run.check_hopeless()
+    if run.error and not had_error:
+        tqdm.write(f"error: {run.error}")
+
+
+def run_tries(todo: list[TaskRun], cfg: DemosConfig, progress: Progress) -> None:
+    """Keep every worker busy with the next try any task still needs, until none needs more."""
+    with SimPool(cfg.workers, inline=cfg.workers <= 1) as pool:
+        busy: dict[int, TaskRun] = {}
+
+        def fill() -> None:
+            for w in range(pool.size):
+                if w in busy:
+                    continue
+                run = next((r for r in todo if r.needs_more()), None)
+                if run is None:
+                    return
+                pool.send(w, attempt, run.next_job())
+                busy[w] = run
+
+        fill()
+        while busy:
+            w = pool.wait_any(busy)
+            kind, res = pool.recv(w)
+            run = busy.pop(w)
+            if kind == "error":
+                raise RuntimeError(f"demos: a try of task {run.task.name!r} crashed: {res}")
+            progress.update(run, res)
+            finish_try(run, res, cfg.n)
+            fill()
+
+
+def generate(cfg: DemosConfig) -> dict[str, dict]:
+    suite = get_suite(cfg.suite).name
+    check_config(cfg)
     out_dir = Path(cfg.data) if cfg.data else demos_dir(suite, cfg.artifacts)
     runs = [TaskRun(t, demo_path(out_dir, t.name), cfg) for t in parse_tasks(suite, cfg.tasks)]
     for r in runs:
@@ -266,65 +320,25 @@ def generate(cfg: DemosConfig) -> dict[str, dict]:
         elif r.selected() is not None:   # enough finished tries already (interrupted before assembly)
             r.assemble()
     todo = [r for r in runs if not r.complete]
-    total = sum(max(0, cfg.n - r.successes) for r in todo)
-    bar = tqdm(total=total, desc=f"demos {suite}", unit="demo", dynamic_ncols=True)
-    tries = [0, 0]
+    progress = Progress(sum(max(0, cfg.n - r.successes) for r in todo), suite)
     t0 = time.perf_counter()
-    executor = (ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn"),
-                                    initializer=_worker_init) if cfg.workers > 1 else _Inline())
     try:
-        with executor as ex:
-            pending: dict[Future, TaskRun] = {}
-
-            def fill() -> None:
-                for r in todo:
-                    while len(pending) < max(1, cfg.workers) and r.needs_more():
-                        pending[ex.submit(_attempt, r.next_job())] = r
-                    if len(pending) >= max(1, cfg.workers):
-                        return
-
-            fill()
-            while pending:
-                finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
-                for f in finished:
-                    run = pending.pop(f)
-                    res = f.result()
-                    run.record(res)
-                    tries[0] += 1
-                    tries[1] += res["success"]
-                    if res["success"]:
-                        bar.update()
-                    bar.set_postfix_str(f"tries {tries[0]}, success {100 * tries[1] / tries[0]:.0f}%, "
-                                        f"{run.task.name[:32]}")
-                    # assemble once no try of this task is still running (the file then holds the
-                    # first n successes in try order, the same set any later rerun would pick)
-                    if not run.complete and not run.inflight and run.selected() is not None:
-                        run.assemble()
-                        tqdm.write(f"{run.task.name}: {cfg.n} demos -> {run.out} "
-                                   f"({run.successes}/{len(run.done)} tries succeeded)")
-                    had_error = run.error
-                    run.check_hopeless()
-                    if run.error and not had_error:
-                        tqdm.write(f"error: {run.error}")
-                fill()
+        run_tries(todo, cfg, progress)
     finally:
-        bar.close()
+        progress.bar.close()
     wall = time.perf_counter() - t0
-    summary = {}
-    for r in runs:
-        summary[r.task.name] = {"complete": r.complete, "tries": len(r.done), "successes": r.successes,
-                                "failures": r.failures, "error": r.error, "file": str(r.out)}
-    made = tries[1]
-    if tries[0]:
+    if progress.tries:
         steps = sum(r.new_steps for r in runs)
-        print(f"{tries[0]} tries, {tries[1]} successful ({100 * tries[1] / tries[0]:.0f}%), {wall:.0f} s: "
-              f"{60 * made / wall:.1f} demos/min, {steps / wall:.1f} recorded steps/s with {cfg.workers} worker(s)")
+        print(f"{progress.tries} tries, {progress.wins} successful ({100 * progress.wins / progress.tries:.0f}%), "
+              f"{wall:.0f} s: {60 * progress.wins / wall:.1f} demos/min, {steps / wall:.1f} recorded steps/s "
+              f"with {cfg.workers} worker(s)")
     errors = [r.error for r in runs if r.error] + [
         f"task {r.task.name!r}: stopped with {r.successes} of {cfg.n} demos after {len(r.done)} tries"
         for r in runs if not r.complete and not r.error]
     if errors:
         raise ValueError("; ".join(errors))
-    return summary
+    return {r.task.name: {"complete": r.complete, "tries": len(r.done), "successes": r.successes,
+                          "failures": r.failures, "error": r.error, "file": str(r.out)} for r in runs}
 
 
 def main(argv: list[str] | None = None) -> None:

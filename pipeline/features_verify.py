@@ -18,8 +18,9 @@ from cache.store import FeatureStore
 from sims.demos import DemoFile
 
 from .config import parse
-from .paths import artifacts_root, demos_dir
-from .preprocess import prepare_views
+from policy.preprocess import prepare_views
+
+from .paths import demos_dir, suite_stores
 
 
 @dataclass
@@ -28,7 +29,7 @@ class VerifyConfig:
     store: str | None = field(default=None, metadata={"help": "store path (default: every store of --suite)"})
     suite: str = field(default="object", metadata={"help": "suite whose stores to check when --store is not given"})
     data: str | None = field(default=None, metadata={"help": "demo folder for the fidelity sample (default $ARTIFACTS/demos/<suite>)"})
-    backbone: str | None = field(default=None, metadata={"help": "backbone for the sample (default: from the fingerprint; a path for real weights)"})
+    backbone: str | None = field(default=None, metadata={"help": "checkpoint path of the real weights for the sample (default: vggt-1b from the hub cache; random weights are rebuilt from the fingerprint)"})
     sample: int = field(default=8, metadata={"help": "timesteps to recompute (0 = skip the fidelity check)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root"})
 
@@ -49,18 +50,10 @@ def verify(path: Path, cfg: VerifyConfig) -> dict:
     rep = {"store": str(path), "dtype": s.dtype, "demos_done": int(done.sum()), "demos": len(done),
            "timesteps": steps, "disk_bytes": disk, "bytes_per_timestep": disk / max(steps, 1),
            "nominal_bytes_per_timestep": s.bytes_per_timestep}
-    if cfg.sample and done.any():
-        from policy.backbones import load_backbone
-        fp = s.fingerprint["backbone"]
-        src = cfg.backbone or (fp["weights"] if fp["weights"].startswith("random:") else "vggt-1b")
-        if src.startswith("random:"):
-            src = "random:" + fp["config"]
-            seed = int(fp["weights"].rsplit(":", 1)[1])
-        else:
-            seed = 0
-        model = load_backbone(src, s.fingerprint["layers"], seed=seed, device="cpu", precision="fp32")
-        if model.weights_id != fp["weights"]:
-            raise ValueError(f"{path}: backbone {model.weights_id} is not the one the store was built with ({fp['weights']})")
+    if cfg.sample and done.any() and s.has_tokens:   # an image-only store has no tokens to recompute
+        from policy.backbones import backbone_from_fingerprint
+        model = backbone_from_fingerprint(s.fingerprint["backbone"], s.fingerprint["layers"], source=cfg.backbone,
+                                          device="cpu", precision="fp32")
         data = Path(cfg.data) if cfg.data else demos_dir(s.fingerprint["suite"], cfg.artifacts)
         batches = TimestepBatches(s, demos=np.flatnonzero(done), batch_size=cfg.sample, seed=1234)
         demos, ts = batches.sample(0)
@@ -84,10 +77,10 @@ def main(argv: list[str] | None = None) -> None:
     if cfg.store:
         stores = [Path(cfg.store)]
     else:
-        root = artifacts_root(cfg.artifacts) / "features" / cfg.suite
-        stores = sorted(root.glob("*.zarr")) if root.is_dir() else []
+        stores = suite_stores(cfg.suite, cfg.artifacts)
         if not stores:
-            raise FileNotFoundError(f"no feature stores under {root}; run `make features SUITE={cfg.suite}` first")
+            raise FileNotFoundError(f"no feature stores for suite {cfg.suite!r} under {cfg.artifacts or '$ARTIFACTS'}/features; "
+                                    f"run `make features SUITE={cfg.suite}` first")
     print("| store | dtype | demos done | timesteps | MiB on disk | bytes/timestep | cosine vs fp32 | rel. L2 vs fp32 | cosine vs fp16 | rel. L2 vs fp16 |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for p in stores:

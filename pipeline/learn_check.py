@@ -1,20 +1,27 @@
-"""`make learn-check [POLICY=state,geoaware] [STEPS=..] [SEED=0] [EPISODES=20] [WORKERS=2]`
+"""`make learn-check [PROTOCOL=wide|fixed] [POLICY=state,blind,geoaware] [STEPS=..] [SEED=0] [EPISODES=20] [WORKERS=2]`
 
-Does the whole loop learn? Unit tests prove the parts; a misaligned observation/action index, a flip
-or resize that differs between the cache and the live path, a normalisation saved but not applied,
-or a wrong gripper sign all train happily and then succeed 0% of the time. This experiment runs
-the real loop on the CPU and reports success in the simulator:
+Does the whole loop learn, and does the vision policy use its images? Unit tests prove the parts; a
+misaligned observation/action index, a flip or resize that differs between the cache and the live
+path, a normalisation saved but not applied, or a wrong gripper sign all train happily and then
+succeed 0% of the time. This experiment runs the real loop on the CPU and reports success in the
+simulator, next to two controls:
 
   scripted demos (N per task, two LIBERO-Object tasks) -> features with a small RANDOM-WEIGHT VGGT
-  (`vggt-tiny`: the pretrained weights are not available here) -> train the GeoAware policy (MLP head)
-  -> evaluate on `original` and one unseen view, EPISODES per task over the fixed init states;
-  and the same with POLICY=state, a DIAGNOSTIC control whose vision tokens are replaced by the
-  simulator's object poses (never a baseline): it separates "the pipeline is wrong" from "the
-  features are weak".
+  (`vggt-tiny`: the pretrained weights are not available here) -> train -> evaluate;
+  * `geoaware`: the vision policy (MLP head);
+  * `state`: a DIAGNOSTIC control whose vision tokens are replaced by the simulator's object poses:
+    it separates "the pipeline is wrong" from "the features are weak";
+  * `blind`: the same language, proprio, trunk and head with no observation at all: what the tasks
+    allow without seeing. A vision policy uses its images only if it beats the blind control on the
+    same episodes (paired 95% interval of the difference above 0).
 
-Everything lives under `$ARTIFACTS/learn-check/`; every stage resumes. Output: `report.md` (table,
-targets, command, seed, stage times), `curves.png` (both training curves), `summary.json`.
-Targets (issue 9): state control >= 80% on `original`; vision policy >= 50% on `original`.
+Protocol `wide` (default): demos start from `wide` placements (sims/placement.py: objects and the
+basket spread over +-10 cm), evaluation from held-out `wide` placements (seeds from 100000, never a
+demo's). Protocol `fixed`: LIBERO's 50 fixed init states for demos and evaluation (the previous
+protocol, where the scenes barely differ and a blind policy can pass).
+
+Everything lives under `$ARTIFACTS/learn-check/<protocol>/`; every stage resumes. Output: `report.md`
+(tables with intervals, verdicts, command, seed, stage times), `curves.png`, `summary.json`.
 """
 from __future__ import annotations
 
@@ -26,142 +33,239 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Optional
 
+from sims.files import write_json, write_text
+
 from .config import parse
-from .paths import artifacts_root
+from .paths import learn_check_root, relative, run_dir
+from .stats import paired_difference, wilson
 
 BANNER = ("RANDOM WEIGHTS: the vision policy's backbone is vggt-tiny with random weights (no pretrained VGGT "
           "here); its numbers test the pipeline, not the method.")
-TARGETS = {"state": 0.80, "geoaware": 0.50}   # success on the original view
+CONTROLS = ("state", "blind")
+TARGETS = {"state": 0.80, "geoaware": 0.50}   # success on the original view (issue 9)
 POLICY_LABEL = {"geoaware": "GeoAware (vision, random-weight vggt-tiny)",
-                "state": "state control (privileged object poses, DIAGNOSTIC)"}
+                "state": "state control (privileged object poses, DIAGNOSTIC)",
+                "blind": "blind control (no observation)"}
+PROTOCOLS = ("wide", "fixed")
+KEEP_RECORDED_BELOW_S = 10.0   # a stage that finds its outputs complete takes seconds: keep the time it ran
 
 
 @dataclass
 class LearnCheckConfig:
-    """Learning check: demos -> features -> train -> eval on two LIBERO-Object tasks, plus the state control."""
+    """Learning check: demos -> features -> train -> eval on two LIBERO-Object tasks, with controls."""
+    protocol: str = field(default="wide", metadata={"help": "wide (held-out wide placements) or fixed (LIBERO's 50 init states)"})
     tasks: str = field(default="0,1", metadata={"help": "LIBERO-Object tasks"})
     n: int = field(default=50, metadata={"help": "scripted demos per task"})
     noise: float = field(default=0.1, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label)"})
-    policies: str = field(default="state,geoaware", metadata={"help": "state (the diagnostic control, run first: it is quick) and/or geoaware"})
+    policies: str = field(default="state,blind,geoaware", metadata={"help": "state and blind (controls, quick: no tokens read) and geoaware"})
     steps: int = field(default=6000, metadata={"help": "training steps of the vision policy (~25 min on 2 CPU cores)"})
-    state_steps: int = field(default=4000, metadata={"help": "training steps of the state control"})
+    state_steps: int = field(default=4000, metadata={"help": "training steps of each control"})
     batch: int = field(default=64, metadata={"help": "training batch"})
     lr: float = field(default=1e-4, metadata={"help": "learning rate"})
     views: str = field(default="original,unseen_left", metadata={"help": "evaluation views"})
-    episodes: int = field(default=20, metadata={"help": "evaluation episodes per task and view (init states 0..N-1)"})
+    episodes: int = field(default=20, metadata={"help": "evaluation episodes per task and view"})
     max_steps: Optional[int] = field(default=None, metadata={"help": "evaluation step limit (default: the suite's, 280)"})
     workers: int = field(default=2, metadata={"help": "simulator processes (demos and evaluation)"})
     seed: int = field(default=0, metadata={"help": "training seed"})
     backbone: str = field(default="vggt-tiny", metadata={"help": "backbone of the vision policy's features"})
-    artifacts: Optional[str] = field(default=None, metadata={"help": "data root (the check uses <root>/learn-check)"})
+    artifacts: Optional[str] = field(default=None, metadata={"help": "data root (the check uses <root>/learn-check/<protocol>)"})
+
+
+def machine() -> str:
+    """'2 CPU cores, no GPU' or '16 CPU cores, GPU <name>': what the stages ran on."""
+    import torch
+    gpu = f"GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else "no GPU"
+    return f"{os.cpu_count()} CPU cores, {gpu}"
 
 
 def _rows(path: Path) -> list[dict]:
     return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
 
 
-def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bool = True) -> Path:
-    from .demos import DemosConfig, generate
-    from .eval import EvalConfig, evaluate
-    from .features import FeaturesConfig, run
-    from .train import TrainConfig, plot_losses, train
+class Stages:
+    """Runs named stages and keeps their wall times in `<root>/times.json` (the chain shared by the
+    learn-check and the smoke run). A stage that finds its outputs complete keeps the time recorded
+    when it did the work."""
 
-    policies = [p.strip() for p in cfg.policies.split(",") if p.strip()]
-    bad = [p for p in policies if p not in TARGETS]
-    if bad or not policies:
-        raise ValueError(f"policies {cfg.policies!r}: valid entries are geoaware, state")
-    root = artifacts_root(cfg.artifacts) / "learn-check"
-    root.mkdir(parents=True, exist_ok=True)
-    print(f"learn-check: {BANNER}\nlearn-check: everything under {root}")
-    times: dict[str, float] = {}
+    def __init__(self, tag: str, root: Path, placement: str = "fixed"):
+        self.tag, self.root, self.placement = tag, root, placement
+        self.path = root / "times.json"
+        self.times = json.loads(self.path.read_text()) if self.path.is_file() else {}
 
-    def stage(name: str, fn):
+    def __call__(self, name: str, fn):
         t = time.perf_counter()
         out = fn()
-        times[name] = time.perf_counter() - t
-        print(f"learn-check: {name} took {times[name] / 60:.1f} min")
+        took = time.perf_counter() - t
+        if not (took < KEEP_RECORDED_BELOW_S and name in self.times):
+            self.times[name] = took
+        write_json(self.path, self.times)
+        print(f"{self.tag}: {name} took {took / 60:.1f} min")
         return out
 
-    stage("demos", lambda: generate(DemosConfig(suite="object", tasks=cfg.tasks, n=cfg.n, noise=cfg.noise, workers=cfg.workers,
-                                                artifacts=str(root))))
-    store = stage("features", lambda: run(FeaturesConfig(suite="object", tasks=cfg.tasks, backbone=cfg.backbone,
-                                                         artifacts=str(root)), progress=progress).path)
+    def demos(self, tasks: str, n: int, noise: float, workers: int) -> None:
+        from .demos import DemosConfig, generate
+        self("demos", lambda: generate(DemosConfig(suite="object", tasks=tasks, n=n, noise=noise, workers=workers,
+                                                   placement=self.placement, artifacts=str(self.root))))
+
+    def features(self, tasks: str, backbone: str, progress: bool) -> Path:
+        from .features import FeaturesConfig, run
+        return self("features", lambda: run(FeaturesConfig(suite="object", tasks=tasks, backbone=backbone,
+                                                           artifacts=str(self.root)), progress=progress).path)
+
+    def train(self, name: str, cfg, store: Path, run: Path, progress: bool) -> Path:
+        """Train (resuming a run that has a checkpoint) into `run`; returns last.pt."""
+        from policy.training import train
+        cfg.resume = (run / "last.pt").exists()
+        return self(name, lambda: train(cfg, store, run, progress=progress))
+
+    def eval(self, name: str, cfg, progress: bool) -> Path:
+        from .eval import evaluate
+        return self(name, lambda: evaluate(cfg, progress=progress))
+
+
+def check_config(cfg: LearnCheckConfig) -> list[str]:
+    if cfg.protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {cfg.protocol!r}; valid: {', '.join(PROTOCOLS)}")
+    policies = [p.strip() for p in cfg.policies.split(",") if p.strip()]
+    valid = ("state", "blind", "geoaware")
+    if not policies or any(p not in valid for p in policies):
+        raise ValueError(f"policies {cfg.policies!r}: valid entries are {', '.join(valid)}")
+    return policies
+
+
+def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bool = True) -> Path:
+    from policy.training import TrainConfig, plot_losses
+
+    from .eval import EvalConfig
+    policies = check_config(cfg)
+    root = learn_check_root(cfg.artifacts) / cfg.protocol
+    root.mkdir(parents=True, exist_ok=True)
+    print(f"learn-check: {BANNER}\nlearn-check: protocol {cfg.protocol}, everything under {root}")
+    stages = Stages("learn-check", root, cfg.protocol)
+    stages.demos(cfg.tasks, cfg.n, cfg.noise, cfg.workers)
+    store = stages.features(cfg.tasks, cfg.backbone, progress)
     runs, evals = {}, {}
     for policy in policies:
-        steps = cfg.steps if policy == "geoaware" else cfg.state_steps
-        run_name = f"learncheck_{policy}_mlp_s{cfg.seed}_{steps}"
-        run_dir = root / "runs" / run_name
-        tc = TrainConfig(suite="object", store=str(store), policy=policy, head="mlp", steps=steps, batch=cfg.batch,
-                         lr=cfg.lr, seed=cfg.seed, val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
-                         log_every=max(1, min(100, steps)), run_name=run_name,
-                         resume=(run_dir / "last.pt").exists(), artifacts=str(root))
-        ckpt = stage(f"train {policy}", lambda: train(tc, progress=progress))
+        steps = cfg.state_steps if policy in CONTROLS else cfg.steps
+        tc = TrainConfig(policy=policy, head="mlp", steps=steps, batch=cfg.batch, lr=cfg.lr, seed=cfg.seed,
+                         val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
+                         log_every=max(1, min(100, steps)))
+        ckpt = stages.train(f"train {policy}", tc, store, run_dir(f"learncheck_{policy}_mlp_s{cfg.seed}_{steps}", root),
+                            progress)
         runs[policy] = ckpt.parent
         ec = EvalConfig(suite="object", ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=cfg.episodes,
-                        max_steps=cfg.max_steps, workers=cfg.workers, name=f"learncheck_{cfg.episodes}ep")
-        evals[policy] = stage(f"eval {policy}", lambda: evaluate(ec, progress=progress))
+                        max_steps=cfg.max_steps, workers=cfg.workers, placement=cfg.protocol,
+                        name=f"learncheck_{cfg.protocol}_{cfg.episodes}ep")
+        evals[policy] = stages.eval(f"eval {policy}", ec, progress)
     plot_losses({p: d / "metrics.jsonl" for p, d in runs.items()}, root / "curves.png", "learn-check training curves")
-    return write_report(cfg, root, store, runs, evals, times, argv)
+    return write_report(cfg, root, store, runs, evals, stages.times, argv)
+
+
+# ---- the report ---------------------------------------------------------------------------------
+def outcomes(eval_dir: Path, views: list[str]) -> dict[str, dict[tuple[str, int], bool]]:
+    """{view: {(task, episode): success}}; a view-independent evaluation stands for every view."""
+    data = json.loads((eval_dir / "eval.json").read_text())
+    eps = data["episodes"].values()
+    if data["meta"].get("view_independent"):
+        one = {(r["task"], r["episode"]): bool(r["success"]) for r in eps}
+        return {v: one for v in views}
+    return {v: {(r["task"], r["episode"]): bool(r["success"]) for r in eps if r["view"] == v} for v in views}
+
+
+def cell(results: dict[tuple[str, int], bool], task: str | None = None) -> tuple[str, float, int]:
+    """('70% (14/20, 48-85)', rate, n) over one task's episodes (or all)."""
+    got = [s for (t, _), s in results.items() if task is None or t == task]
+    if not got:
+        return "-", float("nan"), 0
+    k, n = sum(got), len(got)
+    lo, hi = wilson(k, n)
+    return f"{100 * k / n:.0f}% ({k}/{n}, {100 * lo:.0f}-{100 * hi:.0f})", k / n, n
+
+
+def paired(a: dict, b: dict) -> tuple[float, float, float, int]:
+    """Difference a - b of two policies on their common episodes, with the paired 95% interval."""
+    keys = sorted(set(a) & set(b))
+    if not keys:
+        return float("nan"), float("nan"), float("nan"), 0
+    d, lo, hi = paired_difference([a[k] for k in keys], [b[k] for k in keys])
+    return d, lo, hi, len(keys)
+
+
+def verdicts(res: dict, views: list[str]) -> list[str]:
+    """Lines computed from the numbers: does each vision policy beat blind; does the protocol discriminate."""
+    lines = []
+    for policy in (p for p in res if p not in CONTROLS):
+        if "blind" not in res:
+            lines.append(f"* {POLICY_LABEL[policy]}: no blind control in this run, so no verdict on vision.")
+            continue
+        for v in views:
+            d, lo, hi, n = paired(res[policy][v], res["blind"][v])
+            word = "BEATS the blind control: it uses its images" if lo > 0 else \
+                "does NOT beat the blind control (the paired interval includes 0 or lies below it)"
+            lines.append(f"* {POLICY_LABEL[policy]} on `{v}`: {100 * d:+.1f} points vs blind over {n} paired episodes "
+                         f"(95% interval {100 * lo:+.1f} to {100 * hi:+.1f}): {word}.")
+    if "state" in res and "blind" in res:
+        v = views[0]
+        d, lo, hi, n = paired(res["state"][v], res["blind"][v])
+        ok = d >= 0.30
+        lines.append(f"* Protocol: state control - blind control = {100 * d:+.1f} points ({n} paired episodes, 95% "
+                     f"interval {100 * lo:+.1f} to {100 * hi:+.1f}); target >= +30: {'met' if ok else 'NOT met'} "
+                     f"({'the protocol discriminates seeing from not seeing' if ok else 'a blind policy does nearly as well'}).")
+    return lines
 
 
 def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, evals: dict, times: dict,
                  argv: list[str] | None) -> Path:
     from sims.suites import parse_tasks
-
-    from .eval import summarize
     tasks = [t.name for t in parse_tasks("object", cfg.tasks)]
-    summary = {"config": asdict(cfg), "store": str(store), "minutes": {k: round(v / 60, 2) for k, v in times.items()},
-               "policies": {}}
-    lines = ["# Learning check: the pipeline learns LIBERO-Object tasks from scripted demos", "",
-             f"**{BANNER}** The state control is a DIAGNOSTIC on privileged simulator state, never a baseline.", "",
+    views = [v.strip() for v in cfg.views.split(",")]
+    res = {p: outcomes(out, views) for p, out in evals.items()}
+    meta = {p: json.loads((out / "eval.json").read_text())["meta"] for p, out in evals.items()}
+    starts = next(iter(meta.values()))["starts"]
+    lines = [f"# Learning check (protocol `{cfg.protocol}`): does the loop learn, and does the policy see?", "",
+             f"**{BANNER}** The state control is a DIAGNOSTIC on privileged simulator state and the blind control "
+             "sees nothing: controls, never baselines.", "",
              f"Command: `python -m pipeline learn-check {' '.join(argv or [])}`".rstrip() + "  (`make learn-check`)",
-             f"Seed {cfg.seed}; {cfg.n} scripted demos per task for LIBERO-Object tasks {cfg.tasks}; "
-             f"evaluation: {cfg.episodes} episodes per task and view on init states 0..{cfg.episodes - 1}; "
-             f"features `{store.name}`.", "",
-             "The scripted demos start from LIBERO's 50 fixed init states, so the evaluation init states are "
-             "among the training demos' (the rollouts themselves are closed loop and new).", ""]
-    head = ["policy", "task", *cfg.views.split(",")]
+             f"Seed {cfg.seed}; {cfg.n} scripted demos per task ({cfg.protocol} placements) for LIBERO-Object tasks "
+             f"{cfg.tasks}; evaluation: {cfg.episodes} episodes per task and view, {starts}; features "
+             f"`{relative(store, root)}`. Cells: success (successes/episodes, Wilson 95% interval).", ""]
+    head = ["policy", "task", *views]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for policy, out in evals.items():
-        results = json.loads((out / "eval.json").read_text())
-        eps = results["episodes"]
-        views = results["meta"]["views"]
-        table = summarize(eps, tasks, views)
-        per_view = {}
-        for v in views:
-            got = [r["success"] for r in eps.values() if r["view"] == v]
-            per_view[v] = sum(got) / len(got) if got else float("nan")
-        for t in tasks:
-            cells = [f"{100 * table[(t, v)][0]:.0f}% ({table[(t, v)][1]})" if (t, v) in table else "-" for v in views]
-            lines.append(f"| {POLICY_LABEL[policy]} | {t} | " + " | ".join(cells) + " |")
-        lines.append(f"| **{POLICY_LABEL[policy]}** | **mean** | " +
-                     " | ".join(f"**{100 * per_view[v]:.1f}%**" for v in views) + " |")
-        metrics = _rows(runs[policy] / "metrics.jsonl")
-        val = [m["val_loss"] for m in metrics if m.get("val_loss") is not None]
-        summary["policies"][policy] = {
-            "success": per_view, "per_task": {f"{t}|{v}": table[(t, v)][0] for (t, v) in table},
-            "target_original": TARGETS[policy], "met": per_view.get("original", 0.0) >= TARGETS[policy],
-            "train_loss_first": metrics[0]["train_loss"], "train_loss_last": metrics[-1]["train_loss"],
-            "val_loss_last": val[-1] if val else None, "steps": metrics[-1]["step"],
-            "run": str(runs[policy]), "eval": str(out)}
-    lines += [""]
+    summary = {"config": asdict(cfg), "store": relative(store, root), "starts": starts,
+               "minutes": {k: round(v / 60, 2) for k, v in times.items()}, "policies": {}}
+    for policy in evals:
+        note = " (renders nothing: one evaluation, every view)" if meta[policy].get("view_independent") else ""
+        for t in [*tasks, None]:
+            cells = [cell(res[policy][v], t)[0] for v in views]
+            label = f"**{POLICY_LABEL[policy]}**{note}" if t is None else POLICY_LABEL[policy]
+            lines.append(f"| {label} | {'**all**' if t is None else t} | " + " | ".join(cells) + " |")
+        summary["policies"][policy] = policy_summary(policy, res[policy], views, runs[policy], evals[policy], root)
+    lines += ["", "Verdicts (computed from the episodes above):", "", *verdicts(res, views), ""]
     for policy, s in summary["policies"].items():
-        o = s["success"].get("original", float("nan"))
-        lines.append(f"* {POLICY_LABEL[policy]}: {100 * o:.1f}% on `original` (target >= {100 * s['target_original']:.0f}%: "
-                     f"{'met' if s['met'] else 'NOT met'}); {s['steps']} steps, train loss {s['train_loss_first']:.4f} -> "
+        target = TARGETS.get(policy)
+        lines.append(f"* {POLICY_LABEL[policy]}: {s['steps']} steps, train loss {s['train_loss_first']:.4f} -> "
                      f"{s['train_loss_last']:.4f}" + (f", validation {s['val_loss_last']:.4f}" if s["val_loss_last"] else "")
-                     + f"; run `{s['run']}`")
+                     + ("" if target is None else f"; target >= {100 * target:.0f}% on `{views[0]}`: "
+                        f"{'met' if s['success'][views[0]] >= target else 'NOT met'}") + f"; run `{s['run']}`")
     lines += ["", "Unseen-view numbers are reported as they come: random weights carry no geometric prior, so no "
               "view invariance is expected from them.", "",
-              "Stage times of this invocation (a finished stage is skipped and takes ~0): "
+              "Stage times (of the run that did the work; a stage found complete keeps them): "
               + ", ".join(f"{k} {v / 60:.1f} min" for k, v in times.items())
-              + f" (total {sum(times.values()) / 60:.1f} min, {os.cpu_count()} CPU cores, no GPU).", "",
-              "Training curves: `curves.png`.", ""]
-    for name, text in (("report.md", "\n".join(lines)), ("summary.json", json.dumps(summary, indent=1))):
-        tmp = root / f".{name}.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, root / name)
-    return root / "report.md"
+              + f" (total {sum(times.values()) / 60:.1f} min, {machine()}).", "", "Training curves: `curves.png`.", ""]
+    summary["verdicts"] = verdicts(res, views)
+    write_json(root / "summary.json", summary)
+    return write_text(root / "report.md", "\n".join(lines))
+
+
+def policy_summary(policy: str, res: dict, views: list[str], run: Path, out: Path, root: Path) -> dict:
+    metrics = _rows(run / "metrics.jsonl")
+    val = [m["val_loss"] for m in metrics if m.get("val_loss") is not None]
+    success = {v: cell(res[v])[1] for v in views}
+    return {"success": success, "episodes": {v: cell(res[v])[2] for v in views},
+            "ci": {v: list(wilson(sum(res[v].values()), len(res[v]))) for v in views if res[v]},
+            "train_loss_first": metrics[0]["train_loss"], "train_loss_last": metrics[-1]["train_loss"],
+            "val_loss_last": val[-1] if val else None, "steps": metrics[-1]["step"],
+            "run": relative(run, root), "eval": relative(out, root)}
 
 
 def main(argv: list[str] | None = None) -> None:

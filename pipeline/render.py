@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from sims.conventions import IMAGE_CONVENTION, upright
+from sims.conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, MOVABLE_CAMERA, upright
 from sims.demos import AtomicH5, DemoFile, list_demo_files, view_path
 from sims.env import LiberoEnv
 from sims.suites import get_suite, list_tasks, parse_tasks
@@ -47,7 +47,7 @@ def render_file(demo_file: Path, suite: str, views: list[View], image_size: int 
         todo = [v for v in views if not v.is_original and not view_path(demo_file, v.name).exists()]
         if not todo:
             return [view_path(demo_file, v.name) for v in views if not v.is_original]
-        size = image_size or int(df._group(df.keys[0])["obs/agentview_rgb"].shape[1])
+        size = image_size or df.frame_shape(df.keys[0])[0]
         n_frames = sum(df.length(k) for k in df.keys)
         with LiberoEnv(suite, task, image_size=size) as env:
             env.reset(0)  # builds the scene (camera defaults, pivot)
@@ -69,7 +69,7 @@ def render_file(demo_file: Path, suite: str, views: list[View], image_size: int 
                             imgs[t] = env.render_camera(s)
                             bar.update()
                         g = data.create_group(key)
-                        g.create_dataset("obs/agentview_rgb", data=upright(imgs))
+                        g.create_dataset("obs/" + HDF5_IMAGE_KEY[MOVABLE_CAMERA], data=upright(imgs))
                         g.attrs["camera_world_from_camera"] = env.camera().world_from_camera
                 bar.close()
     return [view_path(demo_file, v.name) for v in views if not v.is_original]

@@ -3,9 +3,13 @@ from __future__ import annotations
 
 from torch import nn
 
-from .geoaware import GeoAwarePolicy, PolicyConfig, StatePolicy
+from .baku import BakuPolicy, Evo0BakuPolicy
+from .geoaware import BlindPolicy, GeoAwarePolicy, PolicyConfig, StatePolicy
 
-POLICIES = {"geoaware": GeoAwarePolicy, "state": StatePolicy}   # state: a diagnostic control
+# baku (HEAD=vqbet: VQ-BeT BAKU) and evo0 are the paper's baselines (policy/baku.py); state and blind
+# are controls, never baselines: privileged object poses instead of images, and nothing
+POLICIES = {"geoaware": GeoAwarePolicy, "baku": BakuPolicy, "evo0": Evo0BakuPolicy,
+            "state": StatePolicy, "blind": BlindPolicy}
 
 
 def build_policy(cfg: PolicyConfig) -> nn.Module:

@@ -31,6 +31,7 @@ class PolicyConfig:
     head_options: dict = field(default_factory=dict)   # extra fields of the head's config (e.g. VQ-BeT's)
     state_dim: int = 0       # POLICY=state only: width of the privileged object state
     state_pos_offsets: list = field(default_factory=list)  # POLICY=state: where free objects' xyz start in it
+    baku: dict = field(default_factory=dict)   # POLICY=baku / evo0: fields of policy.baku.BakuConfig
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -43,7 +44,9 @@ class PolicyConfig:
 
 
 class GeoAwarePolicy(nn.Module):
-    obs_key = "tokens"   # the batch entry this policy observes (besides language and proprio)
+    # The batch entries this policy observes besides "lang" and "proprio"; a checkpoint's policy tells the
+    # trainer which store arrays to read and the rollout policy what to compute live (tokens: the backbone).
+    obs_keys: tuple[str, ...] = ("tokens",)
 
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
@@ -68,32 +71,32 @@ class GeoAwarePolicy(nn.Module):
     def build_observation_encoder(self, cfg: PolicyConfig) -> None:
         self.projector = Projector(cfg.projector, cfg.num_views)
 
-    def observation(self, tokens: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        """Backbone tokens [B, V, L, P, C] -> one trunk token per view [B, V, D_repr]."""
-        return self.projector(tokens)
+    def observation(self, obs: dict, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """Backbone tokens obs["tokens"] [B, V, L, P, C] -> one trunk token per view [B, V, D_repr]."""
+        return self.projector(obs["tokens"])
 
     def set_normalization(self, proprio_mean, proprio_std, **extra) -> None:
         self.proprio_mean.copy_(torch.as_tensor(proprio_mean, dtype=torch.float32))
         self.proprio_std.copy_(torch.as_tensor(proprio_std, dtype=torch.float32).clamp(min=1e-6))
 
-    def sequence(self, obs: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+    def sequence(self, batch: dict) -> torch.Tensor:
         """[B, 2 + n_obs + 1, D_repr] trunk input: [lang, obs tokens (one per view), proprio, ACTION]."""
-        B = obs.shape[0]
-        views = self.observation(obs, proprio)                                # [B, V, D]
+        lang, proprio = batch["lang"], batch["proprio"]
+        B = proprio.shape[0]
+        views = self.observation({k: batch[k] for k in self.obs_keys}, lang, proprio)   # [B, n_obs, D]
         p = self.proprio((proprio - self.proprio_mean) / self.proprio_std)
         return torch.cat([self.lang(lang)[:, None], views, p[:, None], self.action_token.expand(B, 1, -1)], dim=1)
 
-    def encode(self, obs: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        return self.trunk(self.sequence(obs, lang, proprio))[:, -1]         # ACTION output [B, width]
+    def encode(self, batch: dict) -> torch.Tensor:
+        return self.trunk(self.sequence(batch))[:, -1]                      # ACTION output [B, width]
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        h = self.encode(batch[self.obs_key], batch["lang"], batch["proprio"])
-        return self.head.loss(h, batch["actions"], batch["mask"])
+        return self.head.loss(self.encode(batch), batch["actions"], batch["mask"])
 
     @torch.no_grad()
-    def predict(self, obs: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        """Action chunk [B, K, 7] from the observation (`obs_key`), language and proprio."""
-        return self.head.predict(self.encode(obs, lang, proprio))
+    def predict(self, batch: dict) -> torch.Tensor:
+        """Action chunk [B, K, 7] from a batch holding `obs_keys`, "lang" [B, 384] and "proprio" [B, 8]."""
+        return self.head.predict(self.encode(batch))
 
 
 class StatePolicy(GeoAwarePolicy):
@@ -101,7 +104,7 @@ class StatePolicy(GeoAwarePolicy):
     vision tokens replaced by one token of the simulator's privileged object state (sims/privileged.py).
     If this learns and the vision policy does not, the pipeline is sound and the features are weak."""
 
-    obs_key = "state"
+    obs_keys = ("state",)
     STATE_STD_FLOOR = 1e-2   # metres / quaternion units: a near-constant coordinate is not blown up
     REL_SCALE = 0.1          # metres: object-to-hand offsets enter the network in units of 10 cm
 
@@ -116,9 +119,10 @@ class StatePolicy(GeoAwarePolicy):
         self.register_buffer("pos_index", torch.tensor([o + k for o in cfg.state_pos_offsets for k in range(3)],
                                                        dtype=torch.long), persistent=False)
 
-    def observation(self, state: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+    def observation(self, obs: dict, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         """Object state, z-scored, plus every free object's position relative to the hand (robosuite's
         `<obj>_to_eef_pos` idea, scaled by 1/REL_SCALE): grasp and release depend on that difference."""
+        state = obs["state"]
         x = [(state - self.state_mean) / self.state_std]
         if len(self.pos_index):
             rel = state[:, self.pos_index].view(len(state), -1, 3) - proprio[:, None, :3]
@@ -130,3 +134,17 @@ class StatePolicy(GeoAwarePolicy):
         if state_mean is not None:
             self.state_mean.copy_(torch.as_tensor(state_mean, dtype=torch.float32))
             self.state_std.copy_(torch.as_tensor(state_std, dtype=torch.float32).clamp(min=self.STATE_STD_FLOOR))
+
+
+class BlindPolicy(GeoAwarePolicy):
+    """CONTROL: the same language, proprio, trunk and head with no observation token at all. What it
+    achieves is what a task allows without seeing; a vision policy earns its images only by beating it
+    on the same episodes (pipeline/stats.py: paired interval above 0)."""
+
+    obs_keys = ()
+
+    def build_observation_encoder(self, cfg: PolicyConfig) -> None:
+        pass
+
+    def observation(self, obs: dict, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        return proprio.new_zeros(len(proprio), 0, self.cfg.encoders.d_repr)              # [B, 0, D]

@@ -1,8 +1,4 @@
-"""Simulator layer shared by demo generation, feature extraction and evaluation (LIBERO on MuJoCo)."""
-from .gl import configure_gl
-
-configure_gl()  # before anything imports mujoco / robosuite
-
-from .conventions import CAMERA_NAMES, VIEW_ORDER, upright  # noqa: E402
-from .suites import SUITES, Task, get_suite, get_task, list_tasks, parse_tasks  # noqa: E402
-from .views import View, get_view, resolve_views  # noqa: E402
+"""Simulator layer, the bottom of the project: conventions, file helpers, suites, views, environments,
+the scripted expert, demo files and the simulator worker pool. Modules that import MuJoCo call
+`sims.gl.configure_gl()` first (the headless GL backend must be chosen before MuJoCo is imported), so
+importing the light modules here (conventions, files, suites) costs no GL probe."""

@@ -14,8 +14,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import mujoco
 import numpy as np
+
+from .gl import configure_gl
+
+configure_gl()  # before MuJoCo is imported
+import mujoco  # noqa: E402
 
 # Sub-goal order for the scripted expert: open things first (a closed drawer blocks `In`), then move
 # objects, then close, and switch appliances last.

@@ -8,6 +8,7 @@
 * Proprioception: 8-D = end-effector position (3) + end-effector orientation as axis-angle (3) +
   gripper finger qpos (2), exactly the `ee_states` + `gripper_states` of the public datasets.
 * Action: 7-D in [-1, 1], OSC_POSE deltas (xyz, axis-angle) + gripper (-1 open, +1 close).
+* Placement seeds: demos below EVAL_SEED_START, evaluations from it (held-out initial scenes).
 """
 from __future__ import annotations
 
@@ -21,7 +22,12 @@ CAMERAS = (
 CAMERA_NAMES = tuple(c[0] for c in CAMERAS)
 HDF5_IMAGE_KEYS = tuple(c[1] for c in CAMERAS)
 VIEW_ORDER = tuple(c[2] for c in CAMERAS)
+HDF5_IMAGE_KEY = dict(zip(VIEW_ORDER, HDF5_IMAGE_KEYS))   # short name -> obs/<key> in LIBERO's HDF5 files
 MOVABLE_CAMERA = "agentview"  # only this camera moves with a view; the wrist camera never does
+
+# Placement seeds (sampled / wide scenes, sims/placement.py): demo try k uses seed k, below this;
+# evaluation seeds start here, so an evaluation never starts from a training demo's scene.
+EVAL_SEED_START = 100_000
 
 IMAGE_CONVENTION = "opengl"  # how robosuite renders and how LIBERO files store images
 PROPRIO_DIM = 8

@@ -28,12 +28,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .conventions import IMAGE_CONVENTION, upright
+from .conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, upright
 
-PER_STEP_KEYS = ("actions", "states", "robot_states", "rewards", "dones")
-OBS_KEYS = ("agentview_rgb", "eye_in_hand_rgb", "gripper_states", "joint_states", "ee_states", "ee_pos", "ee_ori")
-REQUIRED_KEYS = ("actions", "states", "obs/agentview_rgb", "obs/eye_in_hand_rgb", "obs/gripper_states",
-                 "obs/ee_states")
 DEMO_SUFFIX = "_demo.hdf5"
 
 
@@ -126,6 +122,18 @@ class DemoFile:
     def length(self, key: str) -> int:
         return int(self._group(key)["actions"].shape[0])
 
+    def frame_shape(self, key: str, view: str = "agentview") -> tuple[int, ...]:
+        """(H, W, 3) of the stored frames of `view` in demo `key` (without reading them)."""
+        name = "obs/" + HDF5_IMAGE_KEY[view]
+        g = self._group(key)
+        if name not in g:
+            raise ValueError(f"{self.path}: missing key '{g.name.lstrip('/')}/{name}'")
+        return tuple(int(x) for x in g[name].shape[1:])
+
+    def attrs(self, key: str) -> dict:
+        """The demo group's HDF5 attributes (e.g. the expert's try, seed and noise)."""
+        return dict(self._group(key).attrs)
+
     def _group(self, key: str | int) -> h5py.Group:
         key = f"demo_{key}" if isinstance(key, (int, np.integer)) else key
         if key not in self._data:
@@ -157,8 +165,8 @@ class DemoFile:
         return Demo(
             actions=actions,
             states=r("states"),
-            agentview=upright(r("obs/agentview_rgb"), self.image_convention) if images else shape0,
-            wrist=upright(r("obs/eye_in_hand_rgb"), self.image_convention) if images else shape0,
+            agentview=upright(r("obs/" + HDF5_IMAGE_KEY["agentview"]), self.image_convention) if images else shape0,
+            wrist=upright(r("obs/" + HDF5_IMAGE_KEY["wrist"]), self.image_convention) if images else shape0,
             ee_states=r("obs/ee_states"),
             gripper_states=r("obs/gripper_states"),
             joint_states=r("obs/joint_states", False),
@@ -260,8 +268,8 @@ class DemoWriter(AtomicH5):
         g.create_dataset("rewards", data=rewards)
         g.create_dataset("dones", data=dones)
         o = g.create_group("obs")
-        o.create_dataset("agentview_rgb", data=upright(np.asarray(demo.agentview, np.uint8)))
-        o.create_dataset("eye_in_hand_rgb", data=upright(np.asarray(demo.wrist, np.uint8)))
+        o.create_dataset(HDF5_IMAGE_KEY["agentview"], data=upright(np.asarray(demo.agentview, np.uint8)))
+        o.create_dataset(HDF5_IMAGE_KEY["wrist"], data=upright(np.asarray(demo.wrist, np.uint8)))
         o.create_dataset("gripper_states", data=grip)
         o.create_dataset("joint_states", data=np.asarray(demo.joint_states if demo.joint_states is not None
                                                          else np.zeros((T, 7)), np.float64))

@@ -163,9 +163,6 @@ class LiberoEnv:
         self.timings["render"] += time.perf_counter() - t1
         return obs, success, success or self.steps >= self.max_steps
 
-    def check_success(self) -> bool:
-        return bool(self._env.check_success())
-
     def render_state(self, state: np.ndarray) -> dict:
         """Observation for a stored flat simulator state, no physics step: re-rendering a demo."""
         self.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))

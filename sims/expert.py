@@ -484,9 +484,6 @@ class Expert:
                 worst = max(worst, top - bottom + 0.004)
         return worst
 
-    def _carry_height(self, obj: str, target_xy: np.ndarray, target_top: float) -> float:
-        return target_top
-
     def _pushable(self, goal: Goal) -> bool:
         """Wide, flat things (plates) going to a spot on the same surface are pushed, not lifted."""
         sc = self.scene

@@ -16,6 +16,9 @@ from pathlib import Path
 import numpy as np
 
 
+N_FIXED_INIT_STATES = 50   # every LIBERO task ships 50 fixed initial states (the benchmark protocol)
+
+
 @dataclass(frozen=True)
 class Suite:
     name: str          # short name used on the command line
@@ -64,12 +67,16 @@ class Task:
         return FAMILIES.get(self.problem, self.problem.lower())
 
     def init_states(self) -> np.ndarray:
-        """The task's fixed initial simulator states, `[50, state_dim]` float64."""
+        """The task's fixed initial simulator states, `[N_FIXED_INIT_STATES, state_dim]` float64."""
         return _benchmark(self.suite).get_task_init_states(self.index)
 
 
 def get_suite(name: str) -> Suite:
     key = str(name).strip()
+    if key == "calvin":
+        raise ValueError("suite 'calvin': CALVIN env D, its 8 tasks, views and scripted expert exist (sims/calvin.py, "
+                         "`python -m sims.calvin_expert`), but the stages do not run it yet; LIBERO suites: "
+                         + ", ".join(SUITES))
     for s in SUITES.values():  # accept LIBERO's own names too
         if key == s.libero_name:
             return s
@@ -82,6 +89,8 @@ def get_suite(name: str) -> Suite:
 
 @lru_cache(maxsize=None)
 def _benchmark(suite: str):
+    from .gl import configure_gl
+    configure_gl()   # LIBERO imports robosuite, which imports MuJoCo
     from libero.libero import benchmark
     with contextlib.redirect_stdout(io.StringIO()):  # LIBERO prints a task-order banner
         return benchmark.get_benchmark_dict()[get_suite(suite).libero_name]()

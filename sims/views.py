@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .gl import configure_gl
+
 PARAM_KEYS = ("yaw", "elev", "dist", "fovy")
 
 
@@ -79,6 +81,7 @@ def look_at_quat(pos: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.
 
 
 def mat_to_quat(R: np.ndarray) -> np.ndarray:
+    configure_gl()
     import mujoco
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
@@ -86,6 +89,7 @@ def mat_to_quat(R: np.ndarray) -> np.ndarray:
 
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    configure_gl()
     import mujoco
     R = np.zeros(9)
     mujoco.mju_quat2Mat(R, np.asarray(q, dtype=np.float64))

@@ -1,6 +1,7 @@
 """Shared fixtures. Simulator fixtures are session-scoped: creating a LIBERO scene costs seconds."""
 from __future__ import annotations
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -82,3 +83,41 @@ def tiny_store(cache_demo_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("store") / "fp16.zarr"
     return run(FeaturesConfig(suite="object", data=str(cache_demo_dir), backbone="vggt-tiny", out=str(out), batch=5),
                progress=False).path
+
+
+# ---- small policies and training runs (policy/training.py) ---------------------------------------
+def train_config(**kw):
+    """TrainConfig for tests: few steps, small batches, logging every step."""
+    from policy.training import TrainConfig
+    base = dict(steps=12, batch=8, log_every=1, val_every=6, ckpt_every=6, val_batches=1, threads=4)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def train_run(store, run_dir, **kw):
+    """Train a run into `run_dir` from `store` with train_config(**kw); returns last.pt."""
+    from policy.training import train
+    return train(train_config(**kw), store, run_dir, progress=False)
+
+
+def metrics_rows(run_dir):
+    return [json.loads(x) for x in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
+
+
+def small_policy(**kw):
+    """A GeoAware policy sized for vggt-tiny tokens (4 layers x 128 channels), no dropout, seed 0, eval mode."""
+    import torch
+    from policy.factory import build_policy
+    from policy.geoaware import PolicyConfig
+    cfg = PolicyConfig(**kw)
+    cfg.projector.in_dim, cfg.projector.num_layers = 128, 4
+    cfg.trunk.dropout = 0.0
+    torch.manual_seed(0)
+    return build_policy(cfg).eval()
+
+
+@pytest.fixture(scope="session")
+def tiny_ckpt(tiny_store, tmp_path_factory):
+    """A 4-step GeoAware (MLP head) run on the tiny store."""
+    return train_run(tiny_store, tmp_path_factory.mktemp("runs") / "tiny", steps=4, batch=4, val_every=100,
+                     ckpt_every=100)

@@ -173,7 +173,7 @@ def _ref_block(x, sd, pre, heads, eps, qk_norm, pos=None):
 
 
 def reference_aggregator(sd, cfg, imgs):
-    """All layers [depth x (B, S, P, 2C)], written from vggt.md without the package's code."""
+    """All layers [depth x (B, S, P, 2C)], written from docs/vggt.md without the package's code."""
     sd = {k[len("aggregator."):]: v for k, v in sd.items()}
     B, S, _, H, W = imgs.shape
     C, R, heads, M = cfg.embed_dim, cfg.num_register_tokens, cfg.num_heads, cfg.pos_grid

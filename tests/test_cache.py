@@ -15,7 +15,7 @@ from cache.dataset import TimestepBatches, to_torch
 from cache.store import FeatureStore, StoreMismatchError, dequantize_int8, quantize_int8
 from pipeline.features import FeaturesConfig, run
 from pipeline.paths import REPO_ROOT
-from pipeline.preprocess import prepare_views
+from policy.preprocess import prepare_views
 from sims.demos import DemoFile, DemoWriter, demo_path
 
 from conftest import LENGTHS
@@ -187,3 +187,22 @@ def test_missing_data_and_missing_weights_give_clear_errors(tmp_path, demo_dir):
                         "--out", str(tmp_path / "y.zarr")], cwd=REPO_ROOT, capture_output=True, text=True, env=env)
     assert r.returncode == 2 and "model.pt" in r.stderr and "VGGT-1B" in r.stderr
     assert not (tmp_path / "y.zarr").exists()
+
+
+def test_rerun_on_a_finished_store_stops_early_without_torch(demo_dir, fp16_store):
+    """A complete store recorded with the same request: nothing heavy is built (no torch import, no
+    backbone, no language model, no simulator, no hashing) and nothing is rewritten."""
+    before = {p.name: p.stat().st_mtime_ns for p in fp16_store.rglob("*") if p.is_file()}
+    code = ("import sys; from pipeline.features import FeaturesConfig, run; "
+            f"r = run(FeaturesConfig(suite='object', data={str(demo_dir)!r}, backbone='vggt-tiny', out={str(fp16_store)!r}, "
+            "batch=5), progress=False); "
+            "assert r.demos == 0 and r.timesteps == 0, r; "
+            "heavy = [m for m in ('torch', 'mujoco', 'robosuite', 'sentence_transformers') if m in sys.modules]; "
+            "assert not heavy, heavy; print('early exit ok')")
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    took = time.perf_counter() - t0
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "is complete" in out.stdout and "early exit ok" in out.stdout
+    assert {p.name: p.stat().st_mtime_ns for p in fp16_store.rglob("*") if p.is_file()} == before
+    print(f"rerun on a finished store: {took:.1f} s wall")

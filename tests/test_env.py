@@ -30,7 +30,7 @@ def test_step_moves_the_end_effector_and_counts_steps(env):
 
 def test_success_is_reported_when_the_goal_holds(env):
     env.reset(0)
-    assert not env.check_success()
+    assert not env._env.check_success()   # LIBERO's own goal check
     sim = env.sim
     basket = env.raw_obs["basket_1_pos"]
     q = sim.data.get_joint_qpos("alphabet_soup_1_joint0").copy()

@@ -6,21 +6,15 @@ import pytest
 import torch
 
 from cache.dataset import TimestepBatches, to_torch
-from pipeline.eval import EvalConfig, LivePolicy, TemporalAggregator, evaluate
-from pipeline.train import TrainConfig, load_checkpoint, train
+from pipeline.eval import EvalConfig, evaluate
+from policy.checkpoint import load_checkpoint
+from policy.rollout import EpisodeActor, RolloutPolicy, TemporalAggregator
 from sims.demos import DemoFile
 from sims.env import LiberoEnv
 
 
-@pytest.fixture(scope="module")
-def tiny_ckpt(tiny_store, tmp_path_factory):
-    root = tmp_path_factory.mktemp("evalrun")
-    return train(TrainConfig(suite="object", store=str(tiny_store), steps=4, batch=4, val_every=100, ckpt_every=100,
-                             artifacts=str(root), run_name="tiny", threads=4), progress=False)
-
-
 def test_live_tokens_of_a_rerendered_demo_frame_equal_the_cached_tokens(tiny_ckpt, tiny_store, cache_demo_dir, env):
-    policy = LivePolicy(load_checkpoint(tiny_ckpt), torch.device("cpu"))
+    policy = RolloutPolicy(load_checkpoint(tiny_ckpt), torch.device("cpu"))
     with DemoFile(next(cache_demo_dir.glob("*.hdf5"))) as f:
         states = f.demo("demo_1").states
     for t in (0, 6, 10):
@@ -41,6 +35,18 @@ def test_temporal_aggregation_weights_on_a_hand_made_example():
     assert np.allclose(agg(1, c1), (w[0] * 1 + w[1] * 10) / w[:2].sum())          # oldest weighted most
     assert np.allclose(agg(2, c2), (w[0] * 2 + w[1] * 11 + w[2] * 20) / w.sum())
     assert np.allclose(agg(3, c3), (w[0] * 12 + w[1] * 21 + w[2] * 30) / w.sum())  # c0 has expired
+
+
+def test_open_loop_chunks_query_once_per_chunk_and_clip():
+    actor = EpisodeActor(chunk=3, mode="chunk")
+    chunk = np.array([[0.5] * 7, [2.0] * 7, [-3.0] * 7])
+    assert actor.needs_query()
+    assert np.allclose(actor.action(0, chunk), 0.5)
+    assert not actor.needs_query()
+    assert np.allclose(actor.planned(), 1.0) and np.allclose(actor.planned(), -1.0)   # clipped to [-1, 1]
+    assert actor.needs_query()
+    with pytest.raises(ValueError, match="exec must be one of aggregate, chunk"):
+        EpisodeActor(chunk=3, mode="replan")
 
 
 class FlakyEnv(LiberoEnv):
@@ -66,14 +72,20 @@ def test_rollout_loop_schema_resume_and_failures(tiny_ckpt):
     assert bad["success"] is False and "simulation unstable (injected)" in bad["failure"] and bad["steps"] == 3  # failed on its third action
     assert data["meta"]["random_weights"] is True and set(data["meta"]["timing"]) >= {"sim", "render", "backbone", "policy"}
     md = (out / "results.md").read_text()
-    assert "Random backbone weights: a smoke run" in md and "| pick_up_the_alphabet_soup" in md and "unseen avg" in md
+    assert "Random backbone weights: a smoke run" in md and "| pick_up_the_alphabet_soup" in md and "unseen (pooled)" in md
+    assert "| 0% (0/1, 0-79) |" in md                                  # rate (successes/episodes, Wilson 95%)
     assert (out / "bars.png").stat().st_size > 1000
     assert (out / "videos" / "pick_up_the_alphabet_soup_and_place_it_in_the_basket__original.mp4").stat().st_size > 1000
-    mtime = (out / "eval.json").stat().st_mtime_ns
-    before = (out / "eval.json").read_text()
-    evaluate(cfg, progress=False)                        # resume: nothing left to run
-    assert json.loads((out / "eval.json").read_text())["episodes"] == json.loads(before)["episodes"]
-    assert (out / "eval.json").stat().st_mtime_ns >= mtime
+    before = json.loads((out / "eval.json").read_text())["episodes"]
+    # resume: drop one finished episode; a rerun runs exactly that one and keeps the other as it was
+    data["episodes"].pop("pick_up_the_alphabet_soup_and_place_it_in_the_basket|original|0")
+    (out / "eval.json").write_text(json.dumps(data))
+    evaluate(cfg, progress=False)
+    after = json.loads((out / "eval.json").read_text())["episodes"]
+    assert set(after) == set(before)
+    bad_key = "pick_up_the_alphabet_soup_and_place_it_in_the_basket|unseen_left|0"
+    assert after[bad_key] == before[bad_key]                          # not rerun (the real env would now reach the step limit)
+    assert after[bad_key.replace("unseen_left", "original")]["steps"] == 4
 
 
 def test_bad_eval_requests_are_refused(tiny_ckpt):

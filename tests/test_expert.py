@@ -39,7 +39,7 @@ def test_expert_solves_object_task_without_rendering(object_env):
         ok, steps, demo, reason = run_episode(env, 1, record=False)
         assert ok and reason is None and demo is None
         assert 60 < steps < 200
-        assert env.check_success()
+        assert env._env.check_success()   # LIBERO's own goal check agrees
 
 
 def test_noisy_demos_execute_the_noise_and_record_the_expert_label(env, monkeypatch):

@@ -6,7 +6,8 @@ import numpy as np
 import torch
 
 from cache.store import FeatureStore
-from pipeline.train import TrainConfig, build_from_checkpoint, load_checkpoint, train
+from conftest import train_run
+from policy.checkpoint import build_from_checkpoint, load_checkpoint
 from sims.demos import DemoFile, list_demo_files
 from sims.privileged import object_state, object_state_layout, position_offsets
 
@@ -37,12 +38,12 @@ def test_store_holds_the_object_state_of_every_step(tiny_store, cache_demo_dir):
 
 
 def test_state_policy_trains_without_tokens_and_normalises_its_input(tiny_store, tmp_path):
-    cfg = TrainConfig(suite="object", store=str(tiny_store), policy="state", steps=150, batch=16, val_frac=0.0,
-                      log_every=10, val_every=1000, ckpt_every=1000, artifacts=str(tmp_path), run_name="st", threads=2)
-    ckpt = train(cfg, progress=False)
+    ckpt = train_run(tiny_store, tmp_path / "st", policy="state", steps=150, batch=16, val_frac=0.0, log_every=10,
+                     val_every=1000, ckpt_every=1000, threads=2)
     rows = [json.loads(x) for x in (ckpt.parent / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["train_loss"] < rows[0]["train_loss"] / 5, (rows[0], rows[-1])
     ck = load_checkpoint(ckpt)
+    assert ck["inputs"] == ["state"]
     assert ck["policy_config"]["name"] == "state" and ck["policy_config"]["state_dim"] == 49
     assert ck["policy_config"]["state_pos_offsets"] == [0, 7, 14, 21, 28, 35, 42]
     model = build_from_checkpoint(ck)
@@ -55,20 +56,30 @@ def test_state_policy_trains_without_tokens_and_normalises_its_input(tiny_store,
 
 def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     from pipeline.learn_check import LearnCheckConfig, run_check
-    root = tmp_path / "learn-check"
+    root = tmp_path / "learn-check" / "fixed"
     shutil.copytree(cache_demo_dir, root / "demos" / "object")   # six short real demos of task 0: reused
-    cfg = LearnCheckConfig(tasks="0", n=6, steps=3, state_steps=3, batch=4, episodes=1, max_steps=3, workers=1,
-                           artifacts=str(tmp_path))
+    cfg = LearnCheckConfig(protocol="fixed", tasks="0", n=6, steps=3, state_steps=3, batch=4, episodes=1, max_steps=3,
+                           workers=1, artifacts=str(tmp_path))
     report = run_check(cfg, ["--tasks", "0"], progress=False)
     text = report.read_text()
     assert "RANDOM WEIGHTS" in text and "DIAGNOSTIC" in text
     summary = json.loads((root / "summary.json").read_text())
-    assert set(summary["policies"]) == {"geoaware", "state"}
-    for p in summary["policies"].values():
+    assert set(summary["policies"]) == {"geoaware", "state", "blind"}
+    for name, p in summary["policies"].items():
         assert p["steps"] == 3 and set(p["success"]) == {"original", "unseen_left"}
-        assert all(0.0 <= v <= 1.0 for v in p["success"].values())
-    eps = json.loads((tmp_path / "learn-check" / "runs" / "learncheck_state_mlp_s0_3" / "eval" / "learncheck_1ep"
-                      / "eval.json").read_text())["episodes"]
-    assert len(eps) == 2 and all(e["steps"] == 3 for e in eps.values())        # 1 episode x 2 views, step limit 3
+        data = json.loads((root / p["eval"] / "eval.json").read_text())               # paths relative to the root
+        eps = data["episodes"]
+        assert all(e["steps"] == 3 for e in eps.values())                             # step limit 3
+        assert len(eps) == (1 if name in ("state", "blind") else 2)                   # controls: view-independent
+        for view, rate in p["success"].items():                                       # the report's rates are the episodes'
+            got = [e["success"] for e in eps.values() if data["meta"]["view_independent"] or e["view"] == view]
+            assert rate == sum(got) / len(got) == 0.0                                 # 3 steps cannot succeed
     assert (root / "curves.png").stat().st_size > 1000
-    assert text.count("| GeoAware") == 1 and text.count("| state control") == 1  # one task row per policy
+    assert text.count("| GeoAware") == 1 and text.count("| **GeoAware") == 1         # one task row + the all row
+    assert text.count("| state control") == 1 and text.count("| blind control") == 1
+    assert "does NOT beat the blind control" in text and "Protocol: state control - blind control = +0.0" in text
+    assert "0% (0/1, 0-79)" in text
+    # a rerun finds every stage complete and keeps the times of the run that did the work
+    first = json.loads((root / "times.json").read_text())
+    run_check(cfg, ["--tasks", "0"], progress=False)
+    assert json.loads((root / "times.json").read_text()) == first

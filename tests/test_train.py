@@ -1,5 +1,4 @@
 """Policy networks and the trainer on a tiny feature store (vggt-tiny, six short demos)."""
-import json
 import shutil
 
 import numpy as np
@@ -7,49 +6,31 @@ import pytest
 import torch
 
 from cache.store import FeatureStore
-from pipeline.train import TrainConfig, build_from_checkpoint, load_checkpoint, train
-from policy.factory import build_policy
-from policy.geoaware import PolicyConfig
+from conftest import metrics_rows as rows
+from conftest import small_policy, train_run
+from policy.checkpoint import build_from_checkpoint, load_checkpoint
 from policy.heads import MLPHead, MLPHeadConfig
 
 
-def tcfg(store, tmp_path, **kw):
-    base = dict(suite="object", store=str(store), steps=12, batch=8, log_every=1, val_every=6, ckpt_every=6,
-                val_batches=1, artifacts=str(tmp_path), run_name="t", threads=4)
-    base.update(kw)
-    return TrainConfig(**base)
-
-
-def rows(run_dir):
-    return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-
-
-def small_policy(**kw) -> torch.nn.Module:
-    cfg = PolicyConfig(**kw)
-    cfg.projector.in_dim, cfg.projector.num_layers = 128, 4
-    cfg.trunk.dropout = 0.0
-    torch.manual_seed(0)
-    return build_policy(cfg).eval()
-
-
 def test_policy_overfits_a_handful_of_demos(tiny_store, tmp_path):
-    ckpt = train(tcfg(tiny_store, tmp_path, steps=150, batch=16, val_frac=0.0, log_every=10, val_every=1000,
-                      ckpt_every=1000, run_name="overfit"), progress=False)
+    ckpt = train_run(tiny_store, tmp_path / "overfit", steps=150, batch=16, val_frac=0.0, log_every=10,
+                     val_every=1000, ckpt_every=1000)
     r = rows(ckpt.parent)
     first, last = r[0]["train_loss"], r[-1]["train_loss"]
     assert last < first / 10, (first, last)
     assert (ckpt.parent / "loss.png").stat().st_size > 1000
     ck = load_checkpoint(ckpt)
     for key in ("policy_config", "backbone", "layers", "image_size", "views", "normalization", "lang_emb",
-                "tasks", "code_version", "preprocess"):
+                "tasks", "code_version", "preprocess", "inputs"):
         assert key in ck, key
+    assert ck["format"] == 2 and ck["inputs"] == ["tokens"] and ck["ddp"] is None
     assert ck["views"] == ["agentview", "wrist"] and ck["layers"] == [0, 1, 2, 3] and ck["image_size"] == 126
     assert ck["backbone"]["weights"] == "random:vggt-tiny:0" and ck["lang_emb"].shape == (1, 384)
     # the saved policy predicts the training chunks it fitted
     model = build_from_checkpoint(ck)
     from cache.dataset import TimestepBatches, to_torch
     b = to_torch(TimestepBatches(tiny_store, batch_size=32, chunk=10).batch(5))
-    pred = model.predict(b["tokens"], b["lang"], b["proprio"])
+    pred = model.predict(b)
     err = (((pred - b["actions"]) ** 2).mean(-1) * b["mask"]).sum() / b["mask"].sum()
     assert float(err) < first / 10
 
@@ -72,10 +53,10 @@ def test_padded_chunk_positions_do_not_contribute():
 
 
 def test_resume_reproduces_the_uninterrupted_losses_exactly(tiny_store, tmp_path):
-    full = train(tcfg(tiny_store, tmp_path, run_name="full"), progress=False)
-    part = train(tcfg(tiny_store, tmp_path, run_name="part", steps=6), progress=False)
+    full = train_run(tiny_store, tmp_path / "full")
+    part = train_run(tiny_store, tmp_path / "part", steps=6)
     assert load_checkpoint(part)["step"] == 6
-    resumed = train(tcfg(tiny_store, tmp_path, run_name="part", resume=True), progress=False)
+    resumed = train_run(tiny_store, tmp_path / "part", resume=True)
     a, b = rows(full.parent), rows(resumed.parent)
     assert [x["step"] for x in b] == list(range(1, 13))
     assert [x["train_loss"] for x in a] == [x["train_loss"] for x in b]
@@ -86,8 +67,8 @@ def test_resume_reproduces_the_uninterrupted_losses_exactly(tiny_store, tmp_path
 
 def test_causal_mask_hides_the_action_token_from_earlier_tokens():
     model = small_policy()
-    tokens, lang, proprio = torch.randn(2, 2, 4, 86, 128), torch.randn(2, 384), torch.randn(2, 8)
-    seq = model.sequence(tokens, lang, proprio)                  # [lang, agent, wrist, proprio, ACTION]
+    batch = {"tokens": torch.randn(2, 2, 4, 86, 128), "lang": torch.randn(2, 384), "proprio": torch.randn(2, 8)}
+    seq = model.sequence(batch)                                   # [lang, agent, wrist, proprio, ACTION]
     assert seq.shape == (2, 5, 512)
     out = model.trunk(seq)
     seq2 = seq.clone()
@@ -120,19 +101,22 @@ def test_incomplete_store_and_bad_configs_are_refused(tiny_store, tmp_path):
     s = FeatureStore(broken, mode="r+")
     s.root["done"][2] = False
     with pytest.raises(ValueError, match="is incomplete: 1 of 6 demos not done"):
-        train(tcfg(broken, tmp_path), progress=False)
+        train_run(broken, tmp_path / "t")
     with pytest.raises(ValueError, match="unknown head 'diffusion'; valid: mlp"):
-        train(tcfg(tiny_store, tmp_path, head="diffusion"), progress=False)
+        train_run(tiny_store, tmp_path / "t", head="diffusion")
+    with pytest.raises(ValueError, match="unknown policy 'oracle'; valid: geoaware"):
+        train_run(tiny_store, tmp_path / "t", policy="oracle")
     with pytest.raises(ValueError, match="steps must be >= 1"):
-        train(tcfg(tiny_store, tmp_path, steps=0), progress=False)
-    with pytest.raises(ValueError, match="is for suite 'object', not 'spatial'"):
-        train(tcfg(tiny_store, tmp_path, suite="spatial"), progress=False)
+        train_run(tiny_store, tmp_path / "t", steps=0)
     with pytest.raises(FileNotFoundError, match="--resume: no checkpoint"):
-        train(tcfg(tiny_store, tmp_path, run_name="never", resume=True), progress=False)
+        train_run(tiny_store, tmp_path / "never", resume=True)
+    from pipeline.train import TrainStageConfig, run      # the stage checks the store's suite
+    with pytest.raises(ValueError, match="is for suite 'object', not 'spatial'"):
+        run(TrainStageConfig(suite="spatial", store=str(tiny_store), artifacts=str(tmp_path)), progress=False)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_store, tmp_path, monkeypatch):
-    import pipeline.train as T
+    import policy.training as T
     real = T.to_torch
     calls = {"n": 0}
 
@@ -145,8 +129,8 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tiny_store, tm
 
     monkeypatch.setattr(T, "to_torch", poisoned)
     with pytest.raises(FloatingPointError, match=r"non-finite loss nan at step 8.*step 6\) is kept"):
-        train(tcfg(tiny_store, tmp_path, run_name="nan", ckpt_every=3, val_every=100), progress=False)
-    assert load_checkpoint(tmp_path / "runs" / "nan" / "last.pt")["step"] == 6
+        train_run(tiny_store, tmp_path / "nan", ckpt_every=3, val_every=100)
+    assert load_checkpoint(tmp_path / "nan" / "last.pt")["step"] == 6
 
 
 def test_torchrun_two_ranks_train_with_ddp(tiny_store, tmp_path):
@@ -163,4 +147,11 @@ def test_torchrun_two_ranks_train_with_ddp(tiny_store, tmp_path):
     assert r.stdout.strip().splitlines()[-1] == str(ckpt)           # printed once, by rank 0
     assert load_checkpoint(ckpt)["step"] == 4
     assert [x["step"] for x in rows(ckpt.parent)] == [2, 4]
-    assert not any(k.startswith("module.") for k in load_checkpoint(ckpt)["model"])
+    ck = load_checkpoint(ckpt)
+    assert not any(k.startswith("module.") for k in ck["model"])
+    # the ranks sampled different batches, yet DDP kept their weights identical, and they moved
+    sums = ck["ddp"]["weight_checksums"]
+    assert ck["ddp"]["world"] == 2 and len(sums) == 2 and sums[0] == sums[1]
+    from policy.checkpoint import build_from_checkpoint
+    from policy.training import weights_checksum
+    assert weights_checksum(build_from_checkpoint(ck)) == pytest.approx(sums[0], rel=1e-12)

@@ -236,16 +236,26 @@ def test_geoaware_policy_with_the_vqbet_head():
     loss1.backward()
     head.freeze_vqvae()
     loss, info = model(batch)
-    assert loss.ndim == 0 and torch.isfinite(loss) and float(info["code_acc_primary"]) in (0.0, 0.5, 1.0)
+    assert loss.ndim == 0 and torch.isfinite(loss)
     loss.backward()
     assert model.trunk.inp.weight.grad is not None
+    # the reported code accuracy is the argmax accuracy: fitting this one batch drives it to 1 and the loss down
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
+    first = float(loss)
+    for _ in range(60):
+        loss, info = model(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(info["code_acc_primary"]) == 1.0 and float(loss) < first / 2, (float(loss), first)
     model.eval()
-    pred = model.predict(batch["tokens"], batch["lang"], batch["proprio"])
+    pred = model.predict(batch)
     assert pred.shape == (B, K, A) and pred.abs().max() <= 1.0
-    assert model.predict(batch["tokens"][:1], batch["lang"][:1], batch["proprio"][:1]).shape == (1, K, A)
+    one = {k: batch[k][:1] for k in ("tokens", "lang", "proprio")}
+    assert model.predict(one).shape == (1, K, A)
     # a checkpoint restores a frozen, trained head
     fresh = build_policy(cfg)
     fresh.load_state_dict(model.state_dict())
     fresh.eval()
     assert bool(fresh.head.vq_trained)
-    assert torch.equal(fresh.predict(batch["tokens"], batch["lang"], batch["proprio"]), pred)
+    assert torch.equal(fresh.predict(batch), pred)

@@ -3,18 +3,21 @@
 from .loading import (
     HEAD_PREFIXES,
     LAYER_PRESETS,
+    backbone_from_fingerprint,
     CheckpointMismatchError,
     file_sha256,
     load_backbone,
+    parse_weights_id,
     random_state_dict,
     read_checkpoint,
     resolve_layers,
     resolve_vggt_1b,
+    weights_tag,
 )
 from .vggt import CONFIGS, VGGT_1B, VGGT_TINY, VGGTBackbone, VGGTConfig, count_parameters, gflops_per_timestep
 
 __all__ = [
     "CONFIGS", "HEAD_PREFIXES", "LAYER_PRESETS", "VGGT_1B", "VGGT_TINY", "CheckpointMismatchError",
-    "VGGTBackbone", "VGGTConfig", "count_parameters", "file_sha256", "gflops_per_timestep", "load_backbone",
+    "VGGTBackbone", "VGGTConfig", "backbone_from_fingerprint", "parse_weights_id", "weights_tag", "count_parameters", "file_sha256", "gflops_per_timestep", "load_backbone",
     "random_state_dict", "read_checkpoint", "resolve_layers", "resolve_vggt_1b",
 ]

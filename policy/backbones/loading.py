@@ -14,7 +14,6 @@ Memory: the module is built on the meta device and the checkpoint tensors are as
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -25,6 +24,8 @@ from typing import Iterable, Sequence
 
 import torch
 
+from sims.files import sha256_file
+
 from .vggt import CONFIGS, VGGT_1B, VGGTBackbone, VGGTConfig
 
 log = logging.getLogger("policy.backbones")
@@ -32,7 +33,7 @@ log = logging.getLogger("policy.backbones")
 HUB_REPO = "facebook/VGGT-1B"
 HUB_FILENAME = "model.pt"
 HEAD_PREFIXES = ("camera_head.", "depth_head.", "point_head.", "track_head.")
-LAYER_PRESETS = ("even4", "last4", "all")
+LAYER_PRESETS = ("even4", "last4", "last1", "all")
 
 
 class CheckpointMismatchError(ValueError):
@@ -50,7 +51,8 @@ def resolve_layers(spec: str | int | Iterable[int] | None, cfg: VGGTConfig = VGG
     """Layer indices (0-based trunk block pairs), in the order given.
 
     Presets: `even4` = cfg.even4 ([4, 11, 17, 23] for vggt-1b: the layers VGGT's own dense heads read;
-    [0, 1, 2, 3] for the 4-deep vggt-tiny), `last4` = the last four (20..23), `all` = 0..depth-1.
+    [0, 1, 2, 3] for the 4-deep vggt-tiny), `last4` = the last four (20..23), `last1` = the final layer
+    (23; Evo-0 BAKU's input), `all` = 0..depth-1.
     Also "4,11,17,23", a single int, or a sequence of ints. None means even4.
     """
     depth = cfg.depth
@@ -62,6 +64,8 @@ def resolve_layers(spec: str | int | Iterable[int] | None, cfg: VGGTConfig = VGG
             layers = list(cfg.even4)
         elif name == "last4":
             layers = list(range(max(0, depth - 4), depth))
+        elif name == "last1":   # the final layer only: what Evo-0 BAKU fuses (policy/baku.py)
+            layers = [depth - 1]
         elif name == "all":
             layers = list(range(depth))
         else:
@@ -142,29 +146,8 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, torch.Tensor]:
 
 
 def file_sha256(path: str | os.PathLike, use_cache: bool = True) -> str:
-    """Hex sha256 of a file, streamed in 8 MiB chunks; cached in `<path>.sha256` (keyed on size + mtime)."""
-    path = Path(path)
-    stat = path.stat()
-    sidecar = path.with_name(path.name + ".sha256")
-    key = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
-    if use_cache and sidecar.is_file():
-        try:
-            cached = json.loads(sidecar.read_text())
-            if all(cached.get(k) == v for k, v in key.items()) and len(cached.get("sha256", "")) == 64:
-                return cached["sha256"]
-        except (OSError, ValueError):
-            pass
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(8 << 20), b""):
-            digest.update(chunk)
-    hexdigest = digest.hexdigest()
-    if use_cache:
-        try:
-            sidecar.write_text(json.dumps({"sha256": hexdigest, **key}))
-        except OSError:  # read-only location: just recompute next time
-            log.debug("could not write %s", sidecar)
-    return hexdigest
+    """Hex sha256 of a checkpoint file (sims.files.sha256_file: cached in a `<path>.sha256` sidecar)."""
+    return sha256_file(path, use_cache)
 
 
 def hub_cache_dir() -> Path:
@@ -317,3 +300,45 @@ def load_backbone(source: str | os.PathLike = "vggt-1b", layers: str | int | Seq
     log.info("loaded %d aggregator tensors (%s) from %s; ignored %d head tensors (%s)",
              len(state), cfg.name, path, sum(heads.values()), head_note)
     return model.to(device)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rebuilding the backbone a feature store (or a policy trained on one) recorded
+# ---------------------------------------------------------------------------------------------
+def parse_weights_id(weights_id: str) -> tuple[str, str, int]:
+    """'random:<config>:<seed>' -> ('random', config, seed); 'sha256:<hex>' -> ('sha256', hex, 0)."""
+    kind, _, rest = weights_id.partition(":")
+    if kind == "random":
+        config, _, seed = rest.rpartition(":")
+        return kind, config, int(seed)
+    if kind == "sha256":
+        return kind, rest, 0
+    raise ValueError(f"unknown backbone weights id {weights_id!r}: expected 'random:<config>:<seed>' or 'sha256:<hex>'")
+
+
+def weights_tag(weights_id: str) -> str:
+    """Short readable tag for names: 'random-s<seed>' or the first 12 hex digits of the checkpoint hash."""
+    kind, value, seed = parse_weights_id(weights_id)
+    return f"random-s{seed}" if kind == "random" else value[:12]
+
+
+def backbone_from_fingerprint(fp: dict, layers: Sequence[int] | None = None, *, source: str | os.PathLike | None = None,
+                              device: str | torch.device | None = None, precision: str = "auto") -> VGGTBackbone:
+    """The backbone a store's fingerprint `fp` (VGGTBackbone.fingerprint) describes, checked against it.
+
+    Random weights are rebuilt from their seed. Real weights come from `source` (a checkpoint path;
+    default: 'vggt-1b' from the hub cache) and must hash to the recorded id. Config, layers and output
+    width must match too; a different precision is allowed and reported."""
+    kind, config, seed = parse_weights_id(fp["weights"])
+    layers = fp["layers"] if layers is None else layers
+    if kind == "random":
+        model = load_backbone("random:" + config, layers, device=device, precision=precision, seed=seed)
+    else:
+        model = load_backbone(source or "vggt-1b", layers, device=device, precision=precision)
+    mine = {"weights": model.weights_id, "config": model.config.name, "layers": list(model.layers),
+            "out_dim": model.out_dim}
+    for key, value in mine.items():
+        if value != fp[key]:
+            raise ValueError(f"backbone {source or fp['weights']}: {key} {value} differs from the recorded {fp[key]}; "
+                             f"pass the backbone the features were made with")
+    return model

@@ -1,6 +1,6 @@
 """The VGGT aggregator (heads removed) as a frozen multi-layer feature extractor.
 
-Architecture facts: ../shared/docs/vggt.md (the published facebook/VGGT-1B release). Parameter names
+Architecture facts: docs/vggt.md (the published facebook/VGGT-1B release). Parameter names
 mirror the published state dict, so `VGGTBackbone.state_dict()` keys are exactly the checkpoint's
 `aggregator.*` keys. Loading / presets / fingerprints live in `loading.py`.
 

@@ -8,19 +8,25 @@ stacked agentview first, wrist second (VGGT's frame 0 is its reference frame).
 """
 from __future__ import annotations
 
-import cv2
+# torch and cv2 are imported where they are used: importing this module stays cheap (make features
+# reads BACKBONE_IMAGE_SIZE before it knows whether there is any work to do).
+
 import numpy as np
-import torch
 
 from sims.conventions import VIEW_ORDER
 
 BACKBONE_IMAGE_SIZE = 126
 INTERPOLATION = "cv2.INTER_AREA"
 PREPROCESS_ID = f"upright uint8 -> {INTERPOLATION} resize -> float32 /255, views {','.join(VIEW_ORDER)}"
+# The frames of policies that train their own image encoder (BAKU): stored by `make features IMAGES=1`
+# and computed live at evaluation by the same function, policy_frames.
+POLICY_IMAGE_SIZE = 128
+IMAGE_PREPROCESS_ID = f"upright uint8 -> {INTERPOLATION} resize (resize_frames), uint8 HWC, views {','.join(VIEW_ORDER)}"
 
 
 def resize_frames(images: np.ndarray, size: int = BACKBONE_IMAGE_SIZE) -> np.ndarray:
     """uint8 `[N, H, W, 3]` -> uint8 `[N, size, size, 3]`."""
+    import cv2
     images = np.asarray(images)
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
         raise ValueError(f"expected uint8 images [N, H, W, 3], got {images.dtype} {images.shape}")
@@ -29,9 +35,10 @@ def resize_frames(images: np.ndarray, size: int = BACKBONE_IMAGE_SIZE) -> np.nda
     return np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in images])
 
 
-def prepare_views(agentview: np.ndarray, wrist: np.ndarray, size: int = BACKBONE_IMAGE_SIZE) -> torch.Tensor:
+def prepare_views(agentview: np.ndarray, wrist: np.ndarray, size: int = BACKBONE_IMAGE_SIZE):
     """Upright uint8 agentview and wrist images `[T, H, W, 3]` (or one frame `[H, W, 3]`) ->
-    float32 `[T, 2, 3, size, size]` in [0, 1] (no T axis for a single frame)."""
+    float32 torch tensor `[T, 2, 3, size, size]` in [0, 1] (no T axis for a single frame)."""
+    import torch
     single = np.asarray(agentview).ndim == 3
     a = resize_frames(np.asarray(agentview)[None] if single else agentview, size)
     w = resize_frames(np.asarray(wrist)[None] if single else wrist, size)
@@ -39,3 +46,9 @@ def prepare_views(agentview: np.ndarray, wrist: np.ndarray, size: int = BACKBONE
         raise ValueError(f"agentview {a.shape} and wrist {w.shape} frames differ")
     x = torch.from_numpy(np.stack([a, w], axis=1)).permute(0, 1, 4, 2, 3).float().div_(255.0)
     return x[0] if single else x
+
+
+def policy_frames(agentview: np.ndarray, wrist: np.ndarray, size: int = POLICY_IMAGE_SIZE) -> np.ndarray:
+    """Upright uint8 [T, H, W, 3] per view -> uint8 [T, V, size, size, 3] in VIEW_ORDER (agentview
+    first), each resized with resize_frames (INTER_AREA): what the store holds and the policy sees."""
+    return np.stack([resize_frames(agentview, size), resize_frames(wrist, size)], axis=1)

@@ -1,0 +1,126 @@
+"""Success tables and plots of evaluation episodes (eval.json's `episodes`), with their statistics.
+
+Every success rate is reported with its episode count and a Wilson 95% interval (stats.wilson):
+`70% (14/20, 48-85)`.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sims.files import atomic_path, write_text
+
+from .stats import wilson
+
+
+def summarize(results: dict, tasks: list[str], views: list[str]) -> dict:
+    """{(task, view): (success rate, episodes, successes)} for the pairs that have episodes."""
+    table = {}
+    for t in tasks:
+        for v in views:
+            eps = [r for r in results.values() if r["task"] == t and r["view"] == v]
+            if eps:
+                wins = sum(bool(r["success"]) for r in eps)
+                table[(t, v)] = (wins / len(eps), len(eps), wins)
+    return table
+
+
+def rate_cell(wins: int, n: int) -> str:
+    """'70% (14/20, 48-85)': rate, successes / episodes, Wilson 95% interval in percent."""
+    if n == 0:
+        return "-"
+    lo, hi = wilson(wins, n)
+    return f"{100 * wins / n:.0f}% ({wins}/{n}, {100 * lo:.0f}-{100 * hi:.0f})"
+
+
+def pooled(results: dict, views: list[str]) -> tuple[int, int]:
+    """(successes, episodes) over every episode at `views`."""
+    eps = [r for r in results.values() if r["view"] in views]
+    return sum(bool(r["success"]) for r in eps), len(eps)
+
+
+def table_lines(results: dict, tasks: list[str], views: list[str]) -> list[str]:
+    table = summarize(results, tasks, views)
+    unseen = [v for v in views if v != "original"]
+    head = ["task", *views] + (["unseen (pooled)"] if unseen else [])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for t in tasks:
+        cells = [t] + [rate_cell(table[(t, v)][2], table[(t, v)][1]) if (t, v) in table else "-" for v in views]
+        if unseen:
+            cells.append(rate_cell(*pooled({k: r for k, r in results.items() if r["task"] == t}, unseen)))
+        lines.append("| " + " | ".join(cells) + " |")
+    total = ["**all tasks**"] + [rate_cell(*pooled(results, [v])) for v in views]
+    if unseen:
+        total.append(rate_cell(*pooled(results, unseen)))
+    lines.append("| " + " | ".join(total) + " |")
+    return lines
+
+
+def write_reports(out: Path, results: dict, tasks: list[str], views: list[str], meta: dict) -> None:
+    """results.md (table with intervals), bars.png and, for a yaw sweep, sweep.png."""
+    lines = [f"# Evaluation: {meta['suite']}, {meta['run']}", ""]
+    if meta.get("random_weights"):
+        lines += ["**Random backbone weights: a smoke run, not a result.**", ""]
+    if meta.get("policy") == "state":
+        lines += ["**POLICY=state: a diagnostic control on privileged object poses, not a vision policy.**", ""]
+    if meta.get("view_independent"):
+        lines += ["**The policy renders nothing: its episodes are view-independent, evaluated once (the column "
+                  "is every view's result).**", ""]
+    if meta.get("ablate"):
+        lines += [f"**Ablation `{meta['ablate']}`:** that camera's input replaced (policy/rollout.py, Ablation).", ""]
+    starts = meta.get("starts") or f"init states 0..{meta['episodes'] - 1}"
+    lines += [f"Checkpoint `{meta['ckpt']}` (step {meta['step']}), exec {meta['exec']}, "
+              f"{meta['episodes']} episodes per task and view; {starts}; max steps {meta['max_steps']}. "
+              f"Cells: success rate (successes/episodes, Wilson 95% interval).", ""]
+    lines += table_lines(results, tasks, views)
+    if meta.get("timing"):
+        lines += ["", "Per-step time: " + ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in meta["timing"].items())]
+    write_text(out / "results.md", "\n".join(lines) + "\n")
+    table = summarize(results, tasks, views)
+    plot_bars(out / "bars.png", table, tasks, views)
+    plot_sweep(out / "sweep.png", table, tasks, views)
+
+
+def plot_bars(path: Path, table: dict, tasks: list[str], views: list[str]) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    unseen = [v for v in views if v != "original"]
+    fig, ax = plt.subplots(figsize=(max(5, 1.2 * len(tasks)), 3.5))
+    x = np.arange(len(tasks))
+    o = [table.get((t, "original"), (np.nan,))[0] for t in tasks]
+    u = [np.nanmean([table.get((t, v), (np.nan,))[0] for v in unseen]) if unseen else np.nan for t in tasks]
+    ax.bar(x - 0.2, o, 0.4, label="original")
+    if unseen:
+        ax.bar(x + 0.2, u, 0.4, label="unseen (mean)")
+    ax.set_xticks(x, [f"task {i}" for i in range(len(tasks))])
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("success rate")
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+
+
+def plot_sweep(path: Path, table: dict, tasks: list[str], views: list[str]) -> None:
+    """Success against the agentview's yaw, when the views are a yaw sweep."""
+    sweep = [v for v in views if v.startswith("yaw=") or v == "original"]
+    if len(sweep) <= 2:
+        return
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    yaws = sorted((0.0 if v == "original" else float(v.split("=")[1].split(",")[0]), v) for v in sweep)
+    rate = [np.mean([table[(t, v)][0] for t in tasks if (t, v) in table]) for _, v in yaws]
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot([y for y, _ in yaws], rate, "o-")
+    ax.set_xlabel("agentview yaw about the scene (deg)")
+    ax.set_ylabel("success rate (mean over tasks)")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)

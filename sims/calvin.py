@@ -1,0 +1,629 @@
+"""CALVIN (environment D, mees/calvin_env on PyBullet) behind the interface of `sims.env.LiberoEnv`.
+
+    env = CalvinEnv("open_drawer", view="unseen_left", image_size=200)
+    obs = env.reset(seed=3)              # seeded scene of env D in which the task's precondition holds
+    obs, success, done = env.step(action)   # action: CALVIN rel_actions (below)
+    obs["agentview"], obs["wrist"]       # (H, W, 3) uint8, upright: static camera, gripper camera
+    obs["proprio"]                       # (8,) float32 (below)
+    obs["state"]                         # (47,) float64, determines the scene (below)
+    env.render_state(state)              # the observation of a stored state, no physics step
+
+Cameras: `agentview` is calvin_env's static camera (fov 10 deg, 4.1 m from the table) rendered at
+image_size; `wrist` its gripper camera (fov 75 deg) rendered at calvin_env's 84x84 and resized
+(bilinear) to image_size. PyBullet returns images upright (row 0 = top): no flip. Renderer: PyBullet's
+TinyRenderer (CPU), as calvin_env with use_egl=false.
+
+Tasks: the 8 of the GeoAware-VLA CALVIN protocol (`TASKS`); success is calvin_env's own task oracle
+(`calvin_env.envs.tasks.Tasks` configured by CALVIN's `new_playtable_tasks.yaml`) comparing the info at
+reset with the current info, as CALVIN's evaluation does. Instructions: CALVIN's validation
+annotations (`new_playtable_validation.yaml`, one per task). Episode limit: 360 steps (CALVIN's).
+
+Action (7,), CALVIN's `rel_actions`: xyz delta of the TCP target in world frame, 1.0 = 2 cm
+(`max_rel_pos` 0.02, i.e. metres x50); euler-xyz delta of the target orientation, 1.0 = 0.05 rad
+(`max_rel_orn`, i.e. radians x20); both clipped to [-1, 1]; gripper +1 = open, -1 = close (the
+opposite sign of LIBERO's), thresholded at 0. calvin_env adds the deltas to its *target* pose
+(`use_target_pose`), not to the measured one; the target is part of `state`.
+
+Proprio (8,): CALVIN's robot_obs[[0..6, 14]] = TCP position (3), TCP euler xyz (3, as PyBullet
+returns it: x is near +-pi and wraps), gripper opening width (1, metres), last gripper action
+(1, +-1). Computable from the official dataset's `robot_obs`.
+
+State (47,) float64:
+    [0:15]  robot_obs: tcp pos (3), tcp euler (3), gripper width, 7 arm joints, gripper action
+    [15:39] scene_obs: slider, drawer, button, switch joints, lightbulb, led (0/1), then
+            red, blue, pink block pose (pos 3 + euler 3 each)
+    [39:41] the two finger joints (calvin_env resets both to width/2; stored for exact re-rendering)
+    [41:47] the controller's target pose (pos 3, euler 3)
+`state[:39]` is CALVIN's own robot_obs + scene_obs layout; `render_state` and `reset` also accept
+such a 39-vector (fingers then symmetric, target = the TCP pose), e.g. from the official dataset.
+Velocities are not part of it: `reset(state)` starts at rest, `render_state(state)` only renders.
+The TCP pose in robot_obs (and the gripper camera pose) is forward kinematics of the joint positions;
+calvin_env's own robot_obs reads PyBullet's link state, one physics substep (1/240 s) behind the
+joints (up to ~3 mm at full speed), which would make a re-rendered state differ from the live one.
+
+Seeded reset: `initial_state(seed)` draws the logical state of every fixture (slider left/right,
+drawer open/closed, lightbulb, led), forces the task's precondition, jitters each joint inside its
+logical state, and places the three blocks on calvin_env's surfaces (table, inside the slider cabinet
+left/right) at least 10 cm apart with a random yaw. The robot starts at calvin_env's initial pose,
+gripper open. Every reset first restores a snapshot taken after loading (PyBullet's saveState:
+contacts and solver caches included), so an episode never depends on the one before it.
+
+Views move only the static camera, about the pivot where its optical axis meets the table top:
+`original` (calvin_env's `static` camera, bit for bit), `CALVIN_UNSEEN` and parametric
+`yaw=..,elev=..,dist=..[,fovy=..]` (the `sims.views` orbit). Unlike LIBERO's agentview, CALVIN's
+static camera is rolled (32.5 deg); an orbit here turns the whole camera rigidly about the pivot, so the
+roll seen in the image stays the original's (views.View.pose would level it).
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import os
+import time
+import warnings
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from . import views as _views
+from .calvin_install import CalvinNotInstalled, CalvinPaths, require
+from .views import CameraInfo, View, mat_to_quat, resolve_views
+
+TASKS = ("open_drawer", "close_drawer", "turn_on_lightbulb", "turn_off_lightbulb",
+         "turn_on_led", "turn_off_led", "move_slider_left", "move_slider_right")
+SUITE = "calvin"
+FAMILY = "calvin"
+MAX_STEPS = 360          # CALVIN's evaluation: 360 steps per subtask, 30 Hz control
+IMAGE_SIZE = 200         # BAKU's CALVIN static image size (GeoAware-VLA uses 198)
+WRIST_RENDER_SIZE = 84   # calvin_env's gripper camera resolution; resized to image_size
+PROPRIO_DIM = 8
+ROBOT_OBS_DIM, SCENE_OBS_DIM = 15, 24
+STATE_DIM = 47
+ROBOT_OBS, SCENE_OBS = slice(0, 15), slice(15, 39)
+FINGERS, TARGET = slice(39, 41), slice(41, 47)
+PROPRIO_INDEX = (0, 1, 2, 3, 4, 5, 6, 14)
+GRIPPER_OPEN, GRIPPER_CLOSE = 1.0, -1.0
+
+# scene_obs indices (calvin_scene_D: doors slide, drawer; button; switch; lights lightbulb, led; 3 blocks)
+SLIDER, DRAWER, BUTTON, SWITCH, LIGHTBULB, LED = range(6)
+BLOCKS = ("block_red", "block_blue", "block_pink")   # poses at scene_obs[6 + 6 i : 12 + 6 i]
+
+# Seeded fixture states. Joint ranges in env D (global scaling 0.8): slider 0..0.28 (0 = right),
+# drawer 0..0.22 (0 = closed), switch 0..0.088 (the lightbulb is on while the switch is above half way),
+# button 0..0.02 (each press toggles the led). CALVIN's evaluation uses slider left 0.28, drawer open 0.22,
+# switch on 0.088; the seed adds a little jitter inside the same logical state.
+FIXTURE_RANGES = {
+    "slider_right": (0.0, 0.02), "slider_left": (0.26, 0.28),
+    "drawer_closed": (0.0, 0.02), "drawer_open": (0.20, 0.22),
+    "switch_off": (0.0, 0.01), "switch_on": (0.078, 0.088),
+}
+PRECONDITIONS = {     # task -> the logical fixture state reset() forces (the rest is drawn by the seed)
+    "open_drawer": ("drawer", "closed"), "close_drawer": ("drawer", "open"),
+    "turn_on_lightbulb": ("lightbulb", 0), "turn_off_lightbulb": ("lightbulb", 1),
+    "turn_on_led": ("led", 0), "turn_off_led": ("led", 1),
+    "move_slider_left": ("slider", "right"), "move_slider_right": ("slider", "left"),
+}
+TABLE_TOP_Z = 0.44      # env D's table top: where the blocks rest (PyBullet's rays miss its concave mesh)
+BLOCK_MIN_DIST = 0.10   # metres between block centres when the seed places them (no initial contacts)
+
+# Unseen static-camera views: orbits about the pivot (yaw about the vertical, elevation, distance
+# factor). The default camera looks down 30 deg from 4.2 m with a 10 deg field of view, so the table
+# fills the image; the side orbits step back a little (dist > 1) to keep the whole table, the slider
+# cabinet, the lightbulb and the drawer in the picture.
+CALVIN_UNSEEN = {
+    "unseen_left": dict(yaw=30.0, dist=1.15),
+    "unseen_right": dict(yaw=-30.0, dist=1.15),
+    "unseen_high": dict(elev=20.0, dist=1.1),
+    "unseen_low": dict(elev=-15.0, dist=1.1),
+}
+# sims.views resolves names per scene family; registering ours makes resolve_views(spec, "calvin")
+# understand `unseen_*`, the sets (`unseen`, `all`, `sweep`) and parametric views for CALVIN.
+_views.FAMILY_UNSEEN.setdefault(FAMILY, dict(CALVIN_UNSEEN))
+
+
+@dataclass(frozen=True)
+class CalvinTask:
+    suite: str
+    index: int
+    name: str
+    language: str
+    family: str = FAMILY
+
+
+def _check_task(task: str | int) -> str:
+    if isinstance(task, (int, np.integer)) and 0 <= int(task) < len(TASKS):
+        return TASKS[int(task)]
+    if isinstance(task, str) and task in TASKS:
+        return task
+    raise ValueError(f"unknown CALVIN task {task!r}; valid: {', '.join(TASKS)} (or an index 0..{len(TASKS) - 1})")
+
+
+@lru_cache(maxsize=1)
+def _annotations() -> dict[str, str]:
+    from omegaconf import OmegaConf
+    paths = require()
+    ann = OmegaConf.to_container(OmegaConf.load(paths.val_annotations_yaml))
+    return {k: (v[0] if isinstance(v, list) else v) for k, v in ann.items()}
+
+
+def get_task(task: str | int) -> CalvinTask:
+    name = _check_task(task)
+    return CalvinTask(SUITE, TASKS.index(name), name, _annotations()[name])
+
+
+def list_tasks() -> list[CalvinTask]:
+    return [get_task(t) for t in TASKS]
+
+
+def calvin_views(spec: str | View | None) -> list[View]:
+    """A VIEWS= string for CALVIN -> views (names: original, CALVIN_UNSEEN, sets, parametric)."""
+    if isinstance(spec, View):
+        return [spec]
+    try:
+        return resolve_views(spec, FAMILY)
+    except ValueError as e:
+        valid = ", ".join(["original", *CALVIN_UNSEEN])
+        raise ValueError(f"{e} [CALVIN views: {valid}, sets unseen, all, sweep, "
+                         "or parametric 'yaw=30,elev=10,dist=0.9,fovy=12']") from None
+
+
+# ---- calvin_env construction -------------------------------------------------------------------
+def _import_calvin():
+    """Import calvin_env's modules quietly (gym's banner, hydra's version_base warning)."""
+    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")   # gitpython: no git executable needed
+    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+        warnings.simplefilter("ignore")
+        import calvin_env.envs.play_table_env as pte
+        from calvin_env.envs.tasks import Tasks
+    return pte, Tasks
+
+
+def _robot_class():
+    """calvin_env's Robot with the base cylinder created in its own physics client (upstream creates it
+    in client 0, i.e. in another environment's scene when several live in one process)."""
+    from calvin_env.robot.robot import Robot
+    import pybullet as p
+
+    class CalvinRobot(Robot):
+        def add_base_cylinder(self):
+            pos = list(self.base_position)
+            pos[2] /= 2
+            angle = p.getEulerFromQuaternion(self.base_orientation)[2]
+            pos[0] -= np.cos(angle) * 0.05
+            pos[1] -= np.sin(angle) * 0.05
+            cylinder = p.createVisualShape(shapeType=p.GEOM_CYLINDER, rgbaColor=[1, 1, 1, 1], radius=0.13,
+                                           length=self.base_position[2], visualFramePosition=pos,
+                                           physicsClientId=self.cid)
+            p.createMultiBody(baseVisualShapeIndex=cylinder, physicsClientId=self.cid)
+
+    return CalvinRobot
+
+
+def __getattr__(name: str):   # hydra instantiates `sims.calvin._CalvinRobot` (built lazily: needs calvin_env)
+    if name == "_CalvinRobot":
+        cls = _robot_class()
+        globals()[name] = cls
+        return cls
+    raise AttributeError(name)
+
+
+def build_config(paths: CalvinPaths, image_size: int):
+    """calvin_env's env-D configuration (robot panda_longer_finger, cameras static + gripper), as
+    `config_data_collection` composes it, with an absolute data_path and the static camera at image_size."""
+    from omegaconf import OmegaConf
+
+    def load(rel):
+        cfg = OmegaConf.load(paths.conf / rel)
+        cfg.pop("defaults", None)
+        return cfg
+
+    robot = OmegaConf.merge(load("robot/panda.yaml"), load("robot/panda_longer_finger.yaml"))
+    robot["_target_"] = f"{__name__}._CalvinRobot"
+    scene = load("scene/calvin_scene_D.yaml")
+    static, gripper = load("cameras/cameras/static.yaml"), load("cameras/cameras/gripper.yaml")
+    static.width = static.height = image_size
+    cfg = OmegaConf.create({"data_path": str(paths.data), "robot": robot, "scene": scene,
+                            "cameras": {"static": static, "gripper": gripper}})
+    OmegaConf.resolve(cfg)
+    return cfg
+
+
+@dataclass(frozen=True)
+class _StaticDefault:
+    view_matrix: tuple        # calvin_env's own (column-major 16-tuple)
+    pos: np.ndarray
+    R: np.ndarray             # world-from-camera rotation, columns x right, y up, z back (looks along -z)
+    fovy: float
+    near: float
+    far: float
+    pivot: np.ndarray
+
+
+def _view_matrix(pos: np.ndarray, R: np.ndarray) -> tuple:
+    V = np.eye(4)
+    V[:3, :3] = R.T
+    V[:3, 3] = -R.T @ pos
+    return tuple(V.flatten(order="F"))
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = np.asarray(axis, dtype=np.float64)
+    n = np.linalg.norm(axis)
+    if n < 1e-12 or angle == 0.0:
+        return np.eye(3)
+    k = axis / n
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def orbit_pose(view: View, pos0: np.ndarray, R0: np.ndarray, pivot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pos, R) of the camera moved by `view`: the position is `View.pose`'s; the orientation is the
+    default one turned by the same orbit (so it looks at the pivot and keeps its roll)."""
+    pos, _ = view.pose(pos0, mat_to_quat(R0), pivot)
+    v0, v1 = pos0 - pivot, pos - pivot
+    if view.offset is None:
+        rot = _rotation([0, 0, 1], math.radians(view.yaw))
+        vy = rot @ v0
+        el0 = math.asin(v0[2] / np.linalg.norm(v0))
+        el1 = math.asin(np.clip(v1[2] / np.linalg.norm(v1), -1, 1))
+        rot = _rotation(np.cross(vy, [0, 0, 1]), el1 - el0) @ rot
+    else:   # translated camera: the smallest rotation that looks at the pivot again
+        a, b = v0 / np.linalg.norm(v0), v1 / np.linalg.norm(v1)
+        rot = _rotation(np.cross(a, b), math.acos(np.clip(a @ b, -1, 1)))
+    return pos, rot @ R0
+
+
+class _Kinematics:
+    """Forward kinematics of calvin_env's robot in a physics client of its own (robot only, no scene)."""
+
+    def __init__(self, cfg, robot):
+        import pybullet as p
+        self.p = p
+        self.cid = p.connect(p.DIRECT)
+        self.uid = p.loadURDF(str(Path(cfg.data_path) / cfg.robot.filename), cfg.robot.base_position,
+                              p.getQuaternionFromEuler(cfg.robot.base_orientation), useFixedBase=True,
+                              physicsClientId=self.cid)
+        self.arm = tuple(robot.arm_joint_ids)
+        self.fingers = tuple(robot.gripper_joint_ids)
+        self.tcp = robot.tcp_link_id
+        links = {p.getJointInfo(self.uid, i, physicsClientId=self.cid)[12].decode(): i
+                 for i in range(p.getNumJoints(self.uid, physicsClientId=self.cid))}
+        self.cam = links["gripper_cam"]
+
+    def __call__(self, joints, fingers) -> tuple[tuple, tuple, tuple]:
+        """(tcp position, tcp xyzw quaternion, (camera link position, quaternion)) for these joints."""
+        p, cid = self.p, self.cid
+        for j, q in zip(self.arm + self.fingers, [*joints, *fingers]):
+            p.resetJointState(self.uid, j, float(q), physicsClientId=cid)
+        tcp = p.getLinkState(self.uid, self.tcp, computeForwardKinematics=1, physicsClientId=cid)
+        cam = p.getLinkState(self.uid, self.cam, computeForwardKinematics=1, physicsClientId=cid)
+        return tcp[0], tcp[1], (cam[0], cam[1])
+
+
+class CalvinEnv:
+    """One CALVIN env-D task: seeded reset, step, oracle success, two cameras, movable static camera."""
+
+    def __init__(self, task: str | int = "open_drawer", view: str | View = "original", image_size: int = IMAGE_SIZE,
+                 render: bool = True, max_steps: int | None = MAX_STEPS, settle_steps: int = 0,
+                 wrist_render_size: int = WRIST_RENDER_SIZE, hard_reset: bool | None = None):
+        if not isinstance(image_size, int) or not 8 <= image_size <= 1024:
+            raise ValueError(f"image_size must be an integer in [8, 1024], got {image_size!r}")
+        self.task = get_task(task)
+        self.suite = SUITE
+        self.family = FAMILY
+        self.language = self.task.language
+        self.image_size = image_size
+        self.wrist_render_size = wrist_render_size
+        self.render_enabled = render
+        self.max_steps = max_steps or MAX_STEPS
+        self.settle_steps = settle_steps
+        self._view = self._as_view(view)
+        self.steps = 0
+        self.seed: int | None = None
+        self.timings = {"sim": 0.0, "render": 0.0}
+        self._env = None
+
+        paths = require()
+        pte, Tasks = _import_calvin()
+        import pybullet as p
+        from omegaconf import OmegaConf
+        self._p = p
+        pte.get_git_commit_hash = _installed_commit   # upstream asks git for the checkout's commit
+        self.cfg = build_config(paths, image_size)
+        with contextlib.redirect_stdout(io.StringIO()):
+            self._env = pte.PlayTableSimEnv(
+                robot_cfg=self.cfg.robot, seed=0, use_vr=False, bullet_time_step=240.0, cameras=self.cfg.cameras,
+                show_gui=False, scene_cfg=self.cfg.scene, use_scene_info=True, use_egl=False, control_freq=30)
+        self.cid = self._env.cid
+        self.robot, self.scene = self._env.robot, self._env.scene
+        self.table_uid = self.scene.fixed_objects[0].uid
+        self._oracle = Tasks(OmegaConf.load(paths.tasks_yaml).tasks)
+        self._static_cam, self._gripper_cam = self._env.cameras
+        self._static_default = self._read_static_default()
+        self._apply_view()
+        self._clean_state = p.saveState(physicsClientId=self.cid)
+        self.robot.reset()                    # calvin_env's initial arm pose, gripper open
+        self._robot_obs0 = np.asarray(self.robot.get_observation()[0], dtype=np.float64)
+        self._robot_obs0[14] = GRIPPER_OPEN
+        self._finger_ids = tuple(self.robot.gripper_joint_ids)
+        self._fk = _Kinematics(self.cfg, self.robot)
+        self.start_info: dict | None = None
+        self.info: dict | None = None
+
+    # ---- views ------------------------------------------------------------------------------
+    @staticmethod
+    def _as_view(view: str | View) -> View:
+        views = calvin_views(view)
+        if len(views) != 1:
+            raise ValueError(f"expected one view, got {len(views)} from {view!r}")
+        return views[0]
+
+    @property
+    def view(self) -> View:
+        return self._view
+
+    def set_view(self, view: str | View) -> None:
+        """Move the static camera; takes effect now and for every later reset."""
+        self._view = self._as_view(view)
+        if self._env is not None:
+            self._apply_view()
+
+    def _read_static_default(self) -> _StaticDefault:
+        cam = self._static_cam
+        V = np.array(cam.viewMatrix, dtype=np.float64).reshape(4, 4, order="F")
+        R = V[:3, :3].T
+        pos = -R @ V[:3, 3]
+        d = -R[:, 2]
+        table_z = TABLE_TOP_Z
+        pivot = pos + (table_z - pos[2]) / d[2] * d
+        return _StaticDefault(tuple(cam.viewMatrix), pos, R, float(cam.fov), float(cam.nearval), float(cam.farval),
+                              pivot)
+
+    def _apply_view(self) -> None:
+        d = self._static_default
+        v = self._view
+        if v.yaw == 0 and v.elev == 0 and v.dist == 1 and v.offset is None:
+            self._static_pose = (d.pos.copy(), d.R.copy())
+            self._static_view_matrix = d.view_matrix
+        else:
+            pos, R = orbit_pose(v, d.pos, d.R, d.pivot)
+            self._static_pose = (pos, R)
+            self._static_view_matrix = _view_matrix(pos, R)
+        self._static_fovy = d.fovy if v.fovy is None else float(v.fovy)
+        self._static_proj = self._p.computeProjectionMatrixFOV(fov=self._static_fovy, aspect=1.0,
+                                                               nearVal=d.near, farVal=d.far)
+
+    def camera(self, name: str = "agentview") -> CameraInfo:
+        """Intrinsics and world-from-camera extrinsics of a camera as it renders now (upright images).
+        `agentview` (alias `static`): the static camera; `wrist` (alias `gripper`): the gripper camera."""
+        if name in ("agentview", "static"):
+            pos, R = self._static_pose
+            return CameraInfo("static", self.image_size, self.image_size, self._static_fovy, pos.copy(), mat_to_quat(R))
+        if name in ("wrist", "gripper"):
+            pos, R = self._gripper_pose()
+            return CameraInfo("gripper", self.image_size, self.image_size, float(self._gripper_cam.fov), pos,
+                              mat_to_quat(R))
+        raise ValueError(f"unknown camera {name!r}; valid: agentview (static), wrist (gripper)")
+
+    @property
+    def camera_default(self) -> _StaticDefault:
+        return self._static_default
+
+    # ---- rendering --------------------------------------------------------------------------
+    def _gripper_pose(self, cam_pose: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """World position and world-from-camera rotation (x right, y up, looks along -z) of the gripper
+        camera, as calvin_env's GripperCamera places it: looking along its link's y axis, up = -z."""
+        pos, orn = cam_pose if cam_pose is not None else self._read()[1]
+        rot = np.array(self._p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        f, up = rot[:, 1], -rot[:, 2]
+        x = np.cross(f, up)
+        x /= np.linalg.norm(x)
+        return np.array(pos), np.stack([x, np.cross(-f, x), -f], axis=1)
+
+    def _render_static(self) -> np.ndarray:
+        p, s = self._p, self.image_size
+        img = p.getCameraImage(s, s, viewMatrix=self._static_view_matrix, projectionMatrix=self._static_proj,
+                               flags=p.ER_NO_SEGMENTATION_MASK, renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid)
+        return np.ascontiguousarray(np.reshape(img[2], (s, s, 4))[:, :, :3], dtype=np.uint8)
+
+    def _render_wrist(self, cam_pose: tuple) -> np.ndarray:
+        # calvin_env's GripperCamera.render (its view and projection), without depth and segmentation
+        p, cam = self._p, self._gripper_cam
+        pos, orn = cam_pose
+        rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        view = p.computeViewMatrix(pos, np.array(pos) + rot[:, 1], -rot[:, 2])
+        proj = p.computeProjectionMatrixFOV(fov=cam.fov, aspect=cam.aspect, nearVal=cam.nearval, farVal=cam.farval)
+        s = self.wrist_render_size
+        img = p.getCameraImage(s, s, viewMatrix=view, projectionMatrix=proj, flags=p.ER_NO_SEGMENTATION_MASK,
+                               renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid)
+        rgb = np.reshape(img[2], (s, s, 4))[:, :, :3]
+        if s != self.image_size:
+            import cv2
+            rgb = cv2.resize(rgb, (self.image_size, self.image_size), interpolation=cv2.INTER_LINEAR)
+        return np.ascontiguousarray(rgb, dtype=np.uint8)
+
+    # ---- state ------------------------------------------------------------------------------
+    def get_state(self) -> np.ndarray:
+        return self._read()[0]
+
+    def _read(self) -> tuple[np.ndarray, tuple]:
+        """(state, gripper camera link pose). The TCP and camera poses come from forward kinematics of
+        the joint positions (a robot-only shadow client): PyBullet's getLinkState after a step reports
+        link poses one physics substep (1/240 s, up to ~3 mm) behind the joints, and forcing forward
+        kinematics in the simulation itself would change its later physics."""
+        p, uid = self._p, self.robot.robot_uid
+        robot_obs, _ = self.robot.get_observation()
+        fingers = [p.getJointState(uid, j, physicsClientId=self.cid)[0] for j in self._finger_ids]
+        tcp_pos, tcp_orn, cam_pose = self._fk(robot_obs[7:14], fingers)
+        robot_obs[0:3] = tcp_pos
+        robot_obs[3:6] = p.getEulerFromQuaternion(tcp_orn)
+        scene_obs = self.scene.get_obs()
+        target = np.r_[self.robot.target_pos, self.robot.target_orn]
+        return np.concatenate([robot_obs, scene_obs, fingers, target]).astype(np.float64), cam_pose
+
+    def _set_state(self, state: np.ndarray) -> None:
+        """Put the simulator in `state` (47-D, or CALVIN's 39-D robot_obs + scene_obs), no physics step."""
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape not in ((STATE_DIM,), (ROBOT_OBS_DIM + SCENE_OBS_DIM,)):
+            raise ValueError(f"state must have shape ({STATE_DIM},) or (39,), got {state.shape}")
+        p = self._p
+        robot_obs, scene_obs = state[ROBOT_OBS], state[SCENE_OBS]
+        self.scene.reset(scene_obs)
+        self.robot.reset(robot_obs)
+        self.robot.gripper_action = 1 if robot_obs[14] >= 0 else -1
+        if state.shape[0] == STATE_DIM:
+            for j, q in zip(self._finger_ids, state[FINGERS]):
+                p.resetJointState(self.robot.robot_uid, j, q, physicsClientId=self.cid)
+            self.robot.target_pos = state[TARGET][:3].copy()
+            self.robot.target_orn = state[TARGET][3:].copy()
+        self.robot.control_gripper(self.robot.gripper_action)
+        for button in self.scene.buttons:   # a press is an edge: the joint as set is the new reference
+            button.prev_is_pressed = button._is_pressed
+
+    # ---- episode ----------------------------------------------------------------------------
+    def initial_state(self, seed: int, task: str | None = None) -> np.ndarray:
+        """CALVIN's 39-D robot_obs + scene_obs for `seed`: the task's (default: this env's) precondition
+        holds; the other fixtures' logical states and the blocks (surface, position, yaw) are drawn
+        from the seed, the same for every task. The robot starts at calvin_env's initial pose."""
+        rng = np.random.default_rng(int(seed))
+        scene = np.zeros(SCENE_OBS_DIM)
+        logical = {"slider": rng.choice(["left", "right"]), "drawer": rng.choice(["open", "closed"]),
+                   "lightbulb": int(rng.integers(2)), "led": int(rng.integers(2))}
+        key, value = PRECONDITIONS[self.task.name if task is None else _check_task(task)]
+        logical[key] = value
+        scene[SLIDER] = rng.uniform(*FIXTURE_RANGES[f"slider_{logical['slider']}"])
+        scene[DRAWER] = rng.uniform(*FIXTURE_RANGES[f"drawer_{logical['drawer']}"])
+        scene[SWITCH] = rng.uniform(*FIXTURE_RANGES["switch_on" if logical["lightbulb"] else "switch_off"])
+        scene[LIGHTBULB], scene[LED] = logical["lightbulb"], logical["led"]
+        surfaces = {k: np.asarray(v, dtype=np.float64) for k, v in self.cfg.scene.surfaces.items()}
+        names = sorted(surfaces)
+        for _ in range(1000):
+            placed = []
+            for _b in BLOCKS:
+                lo, hi = surfaces[names[int(rng.integers(len(names)))]]
+                placed.append(rng.uniform(lo, hi))
+            if all(np.linalg.norm(a[:2] - b[:2]) >= BLOCK_MIN_DIST
+                   for i, a in enumerate(placed) for b in placed[i + 1:]):
+                break
+        for i, pos in enumerate(placed):
+            scene[6 + 6 * i: 9 + 6 * i] = pos
+            scene[11 + 6 * i] = rng.uniform(-np.pi, np.pi)
+        return np.concatenate([self._robot_obs0, scene])
+
+    def reset(self, seed: int | np.ndarray = 0, settle_steps: int | None = None) -> dict:
+        """Seeded initial scene (int) or a given state (47-D or CALVIN's 39-D), then settle steps."""
+        p = self._p
+        if isinstance(seed, (int, np.integer)):
+            self.seed = int(seed)
+            state = self.initial_state(self.seed)
+        else:
+            self.seed = None
+            state = np.asarray(seed, dtype=np.float64)
+        # back to the snapshot taken after loading: no contact or solver cache of an earlier episode
+        p.restoreState(self._clean_state, physicsClientId=self.cid)
+        self._set_state(state)
+        p.stepSimulation(physicsClientId=self.cid)      # as calvin_env's reset does
+        for _ in range(self.settle_steps if settle_steps is None else settle_steps):
+            self._physics_step(np.array([0, 0, 0, 0, 0, 0, GRIPPER_OPEN]))
+        self.steps = 0
+        self.start_info = self._env.get_info()
+        self.info = self.start_info
+        return self._observe()
+
+    def _physics_step(self, action: np.ndarray) -> None:
+        self.robot.apply_action(action)
+        for _ in range(self._env.action_repeat):
+            self._p.stepSimulation(physicsClientId=self.cid)
+        self.scene.step()
+
+    def step(self, action: np.ndarray) -> tuple[dict, bool, bool]:
+        """Apply one 7-D rel action. Returns (obs, success, done); done = success or step limit reached."""
+        if self.start_info is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (7,):
+            raise ValueError(f"action must have shape (7,), got {action.shape}")
+        a = np.clip(action, -1.0, 1.0)
+        a[6] = GRIPPER_OPEN if action[6] >= 0 else GRIPPER_CLOSE
+        t0 = time.perf_counter()
+        self._physics_step(a)
+        self.steps += 1
+        self.info = self._env.get_info()
+        success = self.check_success()
+        t1 = time.perf_counter()
+        obs = self._observe()
+        self.timings["sim"] += t1 - t0
+        self.timings["render"] += time.perf_counter() - t1
+        return obs, success, success or self.steps >= self.max_steps
+
+    def check_success(self) -> bool:
+        """calvin_env's oracle: the task happened between reset and now."""
+        if self.start_info is None:
+            return False
+        info = self.info if self.info is not None else self._env.get_info()
+        return self.task.name in self._oracle.get_task_info_for_set(self.start_info, info, {self.task.name})
+
+    def render_state(self, state: np.ndarray) -> dict:
+        """Observation for a stored state, no physics step (re-rendering a demo at another view)."""
+        self._set_state(state)
+        return self._observe()
+
+    def _observe(self) -> dict:
+        state, cam_pose = self._read()
+        obs = {"proprio": state[list(PROPRIO_INDEX)].astype(np.float32), "state": state}
+        if self.render_enabled:
+            obs["agentview"] = self._render_static()
+            obs["wrist"] = self._render_wrist(cam_pose)
+        return obs
+
+    # privileged scene facts (the scripted expert, tests)
+    def link_pose(self, link: str) -> tuple[np.ndarray, np.ndarray]:
+        """World pose (URDF link frame: position, xyzw quaternion) of a table link, e.g. 'drawer_link'."""
+        links = self.start_info["scene_info"]["fixed_objects"]["table"]["links"] if self.start_info else None
+        if links is None:
+            links = self._env.get_info()["scene_info"]["fixed_objects"]["table"]["links"]
+        ls = self._p.getLinkState(self.table_uid, links[link], physicsClientId=self.cid)
+        return np.array(ls[4]), np.array(ls[5])
+
+    def close(self) -> None:
+        env, self._env = self._env, None
+        if env is None:
+            return
+        env.close = lambda: None   # its __del__ would disconnect again (maybe another env's client by then),
+        env.p._client = -1         # and so would its BulletClient's: client ids are reused
+        for cid in (self.cid, self._fk.cid if getattr(self, "_fk", None) else None):
+            if cid is None:
+                continue
+            try:
+                self._p.disconnect(physicsClientId=cid)
+            except Exception:  # noqa: BLE001 - already gone
+                pass
+
+    def __del__(self):
+        with contextlib.suppress(Exception):
+            self.close()
+
+    def __enter__(self) -> "CalvinEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def make_env(suite: str, task: str | int, **kwargs) -> CalvinEnv:
+    """`sims.pool`'s constructor convention (suite, task, **options) for CALVIN."""
+    if suite != SUITE:
+        raise ValueError(f"make_env builds the {SUITE!r} suite, got {suite!r}")
+    return CalvinEnv(task, **kwargs)
+
+
+def _installed_commit(_path=None) -> str:
+    import json
+    try:
+        stamp = require().root / "INSTALL.json"
+        return json.loads(stamp.read_text()).get("upstream_commit", "unknown")
+    except (OSError, ValueError, CalvinNotInstalled):
+        return "unknown"

@@ -1,0 +1,224 @@
+"""CALVIN env D (sims/calvin.py), its installer and its scripted expert. Skipped without calvin_env."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sims import calvin_install
+
+ROOT = Path(__file__).resolve().parent.parent
+pytest.importorskip("pybullet", reason="pybullet not installed (pip install -r requirements.txt)")
+if calvin_install.locate() is None:   # puts $CALVIN_ENV or the installed copy on sys.path
+    pytest.skip("calvin_env is not installed: run `python -m sims.calvin_install`", allow_module_level=True)
+pytest.importorskip("calvin_env", reason="calvin_env is not installed: run `python -m sims.calvin_install`")
+
+from sims.calvin import (CALVIN_UNSEEN, DRAWER, LED, LIGHTBULB, SLIDER, STATE_DIM, SWITCH, TASKS,  # noqa: E402
+                         CalvinEnv, calvin_views, get_task)
+
+SIZE = 96   # small images keep the TinyRenderer fast; the default (200) is checked once
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = CalvinEnv("open_drawer", image_size=SIZE)
+    yield e
+    e.close()
+
+
+@pytest.fixture()
+def cenv(env):
+    env.set_view("original")
+    yield env
+    env.set_view("original")
+
+
+@pytest.fixture(scope="module")
+def headless():
+    """No rendering: the expert and long episodes."""
+    envs = {}
+
+    def get(task):
+        if task not in envs:
+            for e in envs.values():
+                e.close()
+            envs.clear()
+            envs[task] = CalvinEnv(task, render=False)
+        return envs[task]
+    yield get
+    for e in envs.values():
+        e.close()
+
+
+def test_tasks_instructions_and_bad_names():
+    assert len(TASKS) == 8 and get_task("open_drawer").language == "pull the handle to open the drawer"
+    assert get_task(7).name == "move_slider_right"
+    with pytest.raises(ValueError, match="valid: open_drawer, close_drawer.*move_slider_right"):
+        CalvinEnv("open_the_door", render=False)
+    with pytest.raises(ValueError, match="unseen_left.*unseen_low"):
+        calvin_views("unseen_sideways")
+    assert [v.name for v in calvin_views("unseen")] == list(CALVIN_UNSEEN)
+    assert [v.name for v in calvin_views("all")] == ["original", *CALVIN_UNSEEN]
+
+
+def test_reset_is_seeded_and_independent_of_history(cenv):
+    o1 = cenv.reset(3)
+    assert o1["agentview"].shape == (SIZE, SIZE, 3) and o1["agentview"].dtype == np.uint8
+    assert o1["wrist"].shape == (SIZE, SIZE, 3)
+    assert o1["proprio"].shape == (8,) and o1["proprio"].dtype == np.float32
+    assert o1["state"].shape == (STATE_DIM,)
+    rng = np.random.default_rng(0)
+    actions = np.c_[rng.uniform(-1, 1, (8, 6)), np.ones(8)]
+    first = [cenv.step(a)[0]["state"] for a in actions]
+    cenv.reset(4)                                   # another episode in between
+    for a in actions[:5]:
+        cenv.step(a)
+    o2 = cenv.reset(3)
+    assert np.array_equal(o1["state"], o2["state"])
+    assert np.array_equal(o1["agentview"], o2["agentview"]) and np.array_equal(o1["wrist"], o2["wrist"])
+    second = [cenv.step(a)[0]["state"] for a in actions]
+    assert np.array_equal(np.array(first), np.array(second))   # the episode replays exactly
+    assert not np.array_equal(cenv.reset(5)["state"], o1["state"])
+    # proprio: tcp pos, euler, gripper width, gripper action; action moves the TCP (1.0 = 2 cm)
+    o = cenv.reset(3)
+    assert np.allclose(o["proprio"], o["state"][[0, 1, 2, 3, 4, 5, 6, 14]], atol=1e-6)
+    for _ in range(5):
+        o, success, done = cenv.step(np.array([1.0, 0, 0, 0, 0, 0, 1]))
+    assert 0.06 < o["proprio"][0] - o1["proprio"][0] < 0.11 and not success and not done
+    with pytest.raises(ValueError, match=r"action must have shape \(7,\)"):
+        cenv.step(np.zeros(6))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_precondition_holds_after_reset(cenv, seed):
+    def logical(state):
+        s = state[15:39]
+        return {"drawer": "open" if s[DRAWER] > 0.12 else "closed", "slider": "left" if s[SLIDER] > 0.14 else "right",
+                "lightbulb": int(s[LIGHTBULB]), "led": int(s[LED]), "switch_on": s[SWITCH] > 0.044}
+    want = {"open_drawer": ("drawer", "closed"), "close_drawer": ("drawer", "open"),
+            "turn_on_lightbulb": ("lightbulb", 0), "turn_off_lightbulb": ("lightbulb", 1),
+            "turn_on_led": ("led", 0), "turn_off_led": ("led", 1),
+            "move_slider_left": ("slider", "right"), "move_slider_right": ("slider", "left")}
+    blocks = set()
+    for task in TASKS:
+        obs = cenv.reset(cenv.initial_state(seed, task))
+        st = logical(obs["state"])
+        key, value = want[task]
+        assert st[key] == value, (task, st)
+        assert st["switch_on"] == bool(st["lightbulb"])      # the bulb follows the switch
+        info = cenv.start_info["scene_info"]
+        assert info["lights"]["lightbulb"]["logical_state"] == st["lightbulb"]
+        assert info["lights"]["led"]["logical_state"] == st["led"]
+        blocks.add(tuple(np.round(obs["state"][21:39], 6)))
+    assert len(blocks) == 1                                    # the seed, not the task, places the blocks
+    assert cenv.reset(seed)["state"][15 + DRAWER] < 0.03       # this env's own task: open_drawer
+
+
+def test_stored_state_rerenders_pixel_identically(cenv):
+    obs = cenv.reset(2)
+    rng = np.random.default_rng(1)
+    for t in range(12):
+        obs, _, _ = cenv.step(np.r_[rng.uniform(-1, 1, 6), 1.0 if t < 6 else -1.0])
+    cenv.reset(6)                                             # somewhere else entirely
+    again = cenv.render_state(obs["state"])
+    assert np.array_equal(again["agentview"], obs["agentview"])
+    assert np.array_equal(again["wrist"], obs["wrist"])
+    assert np.allclose(again["state"], obs["state"], atol=1e-9)
+    calvin39 = cenv.render_state(obs["state"][:39])          # CALVIN's robot_obs + scene_obs only
+    assert np.array_equal(calvin39["agentview"], obs["agentview"])
+
+
+def test_original_view_is_calvins_static_camera(cenv):
+    cenv.set_view("unseen_left")
+    cenv.set_view("original")
+    cfg = cenv.cfg.cameras.static
+    cam = cenv.camera()
+    assert np.allclose(cam.pos, cfg.look_from, atol=1e-6) and cam.fovy == cfg.fov == 10.0
+    assert cenv._static_view_matrix == tuple(cenv._static_cam.viewMatrix)   # calvin_env's own matrix
+    obs = cenv.reset(1)
+    rgb, _ = cenv._static_cam.render()                       # calvin_env's StaticCamera.render()
+    assert np.array_equal(rgb, obs["agentview"])
+    # the pivot (optical axis on the table top) projects to the image centre
+    assert np.allclose(cam.project(cenv.camera_default.pivot[None]), [[SIZE / 2, SIZE / 2]], atol=1e-6)
+    look_at = np.asarray(cfg.look_at)
+    assert np.allclose(cam.project(look_at[None]), [[SIZE / 2, SIZE / 2]], atol=1e-6)
+
+
+def _table_fraction(e) -> float:
+    p = e._p
+    img = p.getCameraImage(SIZE, SIZE, viewMatrix=e._static_view_matrix, projectionMatrix=e._static_proj,
+                           renderer=p.ER_TINY_RENDERER, physicsClientId=e.cid)
+    seg = np.reshape(img[4], (SIZE, SIZE)) & ((1 << 24) - 1)
+    return float(np.mean(seg == e.table_uid))
+
+
+@pytest.mark.parametrize("view", list(CALVIN_UNSEEN) + ["yaw=20,elev=5,dist=1.2"])
+def test_unseen_view_moves_the_camera_and_keeps_the_table(cenv, view):
+    state = cenv.reset(0)["state"]
+    before = cenv.render_state(state)
+    pos0, table0 = cenv.camera().pos, _table_fraction(cenv)
+    cenv.set_view(view)
+    after = cenv.render_state(state)
+    cam = cenv.camera()
+    assert np.linalg.norm(cam.pos - pos0) > 0.5
+    assert np.abs(before["agentview"].astype(int) - after["agentview"]).mean() > 10
+    assert np.array_equal(before["wrist"], after["wrist"])    # only the static camera moves
+    assert np.allclose(cam.project(cenv.camera_default.pivot[None]), [[SIZE / 2, SIZE / 2]], atol=1e-6)
+    assert table0 > 0.3 and _table_fraction(cenv) > 0.25      # the table still fills the picture
+    links = ("drawer_link", "slide_link", "button_link", "switch_link", "light_link")
+    fixtures = [cenv.link_pose(link)[0] for link in links]
+    uv = cam.project(np.array(fixtures))
+    assert np.all((uv > 0) & (uv < SIZE)), uv                # every fixture in the image
+    assert cenv.reset(0)["agentview"].tolist() == after["agentview"].tolist()   # the view survives reset
+
+
+def test_default_image_size_and_pool_constructor():
+    from sims.calvin import make_env
+    with make_env("calvin", "turn_on_led", max_steps=50) as e:
+        obs = e.reset(0)
+        assert obs["agentview"].shape == (200, 200, 3) and obs["wrist"].shape == (200, 200, 3)
+        assert e.max_steps == 50 and e.camera("wrist").fovy == 75.0
+    with pytest.raises(ValueError, match="calvin"):
+        make_env("object", 0)
+
+
+@pytest.mark.parametrize("task", ["open_drawer", "turn_on_led"])
+def test_expert_solves_and_zero_actions_do_not(headless, task):
+    from sims.calvin_expert import run_episode
+    e = headless(task)
+    ok, steps, episode, reason = run_episode(e, seed=4, record=True)
+    assert ok, reason
+    assert steps < e.max_steps and e.check_success()
+    assert episode["actions"].shape == (steps, 7) and np.abs(episode["actions"]).max() <= 1.0
+    e.reset(4)
+    for _ in range(e.max_steps):
+        _, success, done = e.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
+        assert not success
+    assert done and not e.check_success()
+
+
+def test_installer_copies_idempotently_and_require_explains(tmp_path, monkeypatch):
+    src = calvin_install.default_src()
+    if src is None:
+        pytest.skip("shared/third_party/calvin_env not present")
+    dest = tmp_path / "calvin_env"
+    calvin_install.install(src, dest, write_pth=False)
+    stamp = (dest / "INSTALL.json").read_text()
+    assert (dest / "calvin" / "new_playtable_validation.yaml").is_file() and os.access(dest / "setup.py", os.W_OK)
+    calvin_install.install(src, dest, write_pth=False)        # second run: nothing to do
+    assert (dest / "INSTALL.json").read_text() == stamp
+    monkeypatch.setenv("CALVIN_ENV", str(dest))
+    paths = calvin_install.locate()
+    assert paths.root == dest.resolve() and paths.tasks_yaml == dest.resolve() / "calvin" / "new_playtable_tasks.yaml"
+    monkeypatch.setenv("CALVIN_ENV", str(tmp_path / "nowhere"))
+    with pytest.raises(calvin_install.CalvinNotInstalled, match=r"python -m sims.calvin_install") as e:
+        calvin_install.require()
+    assert "\n" not in str(e.value)
+
+
+def test_installer_cli_skips_a_missing_source(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "sims.calvin_install", "--src", str(tmp_path / "none"), "--if-available",
+                        "--dest", str(tmp_path / "d")], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "not found" in r.stdout
