@@ -272,6 +272,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
     spec_of = lambda task: EnvSpec(suite.name, task.index, render=render, max_steps=max_steps,  # noqa: E731
                                    factory=env_factory)
     if todo:
+        threads = torch.get_num_threads()
         if device.type == "cpu":  # leave the workers their cores: oversubscribed OpenMP threads spin and stall
             torch.set_num_threads(max(1, (os.cpu_count() or 1) - min(cfg.workers, len(todo))))
         loop = Rollouts(cfg, policy, spec_of, record, progress)
@@ -281,6 +282,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
         except KeyboardInterrupt:
             print(f"\ninterrupted: {len(results)} finished episodes kept in {results_path}")
             raise
+        finally:
+            torch.set_num_threads(threads)   # the caller's setting (a library call leaves no global change)
         meta["timing"] = step_breakdown(timing, policy.timings, loop.steps, time.perf_counter() - t0,
                                         min(cfg.workers, len(todo)))
         print("per-step time: " + ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in meta["timing"].items()))

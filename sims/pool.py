@@ -105,6 +105,11 @@ def configure_worker() -> None:
         pass
 
 
+def _torch_threads() -> int | None:
+    import sys
+    return sys.modules["torch"].get_num_threads() if "torch" in sys.modules else None
+
+
 def _call(fn: Callable, args: tuple):
     try:
         return "ok", fn(*args)
@@ -143,7 +148,9 @@ class SimPool:
         self.size = workers
         self._pending: list = [None] * workers   # inline: the call waiting for recv()
         self._procs, self._queues = [], []
-        if self.inline:
+        self._saved_threads = None
+        if self.inline:   # this process becomes the simulator: its settings, restored by close()
+            self._saved_threads = _torch_threads()
             configure_worker()
             return
         ctx = mp.get_context("spawn")
@@ -201,6 +208,9 @@ class SimPool:
     def close(self) -> None:
         if self.inline:
             drop_env()
+            if self._saved_threads:
+                import torch
+                torch.set_num_threads(self._saved_threads)
             return
         for inbox, _ in self._queues:
             inbox.put(None)

@@ -70,6 +70,7 @@ def test_layer_presets():
     assert resolve_layers("even4", VGGT_1B) == (4, 11, 17, 23)
     assert resolve_layers("last4", VGGT_1B) == (20, 21, 22, 23)
     assert resolve_layers("all", VGGT_1B) == tuple(range(24))
+    assert resolve_layers("last1", VGGT_1B) == (23,) and resolve_layers("last1", VGGT_TINY) == (3,)
     assert resolve_layers("4, 11,17,23", VGGT_1B) == (4, 11, 17, 23)
     assert resolve_layers([23, 0], VGGT_1B) == (23, 0)
     assert resolve_layers(None, VGGT_1B) == (4, 11, 17, 23)
@@ -81,7 +82,7 @@ def test_layer_presets():
 @pytest.mark.parametrize("spec, fragment", [
     ([4, 24], "layers [24] out of range: vggt-1b has layers 0..23"),
     ("-1", "out of range"),
-    ("first4", "expected a preset (even4, last4, all)"),
+    ("first4", "expected a preset (even4, last4, last1, all)"),
     ([], "empty selection"),
     ([4, 4], "each layer may appear once"),
 ])

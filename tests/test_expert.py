@@ -154,7 +154,7 @@ def test_unsolvable_task_names_task_and_failed_tries(tmp_path, monkeypatch):
                 "reason": "timeout after 280 steps in phase (in alphabet_soup_1 basket_1_contain_region)",
                 "seconds": 0.0, "episode_seconds": 0.0}
 
-    monkeypatch.setattr(demos, "_attempt", never)
+    monkeypatch.setattr(demos, "attempt", never)
     with pytest.raises(ValueError) as e:
         _demos(tmp_path, 2, workers=1, max_tries=4)
     msg = str(e.value)
@@ -166,15 +166,11 @@ def test_unsolvable_task_names_task_and_failed_tries(tmp_path, monkeypatch):
 def test_unsolvable_task_gives_up_after_ten_tries_and_cli_exits_2(tmp_path, monkeypatch, capsys):
     import pipeline.__main__ as cli
     import pipeline.demos as demos
-    monkeypatch.setattr(demos, "_attempt", lambda job: {"try": job["try"], "init_state": job["init_state"],
+    monkeypatch.setattr(demos, "attempt", lambda job: {"try": job["try"], "init_state": job["init_state"],
                                                         "success": False, "steps": 9, "reason": "grasp failed",
                                                         "seconds": 0.0, "episode_seconds": 0.0})
     assert demos.GIVE_UP_AFTER == 10
-    if "demos" in getattr(cli, "STAGES", {}):
-        rc = cli.main(["demos", "--suite", "object", "--tasks", "0", "--n", "5", "--workers", "1",
-                       "--data", str(tmp_path)])
-        err = capsys.readouterr().err.strip().splitlines()[-1]
-        assert rc == 2 and err.startswith("error: task") and "failed all 10 tries" in err
-    else:  # stage not wired into the CLI yet: the stage itself raises the one-line error
-        with pytest.raises(ValueError, match=f"task '{TASK}': the expert failed all 10 tries"):
-            demos.main(["--suite", "object", "--tasks", "0", "--n", "5", "--workers", "1", "--data", str(tmp_path)])
+    rc = cli.main(["demos", "--suite", "object", "--tasks", "0", "--n", "5", "--workers", "1",
+                   "--data", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert rc == 2 and err.startswith("error: task") and "failed all 10 tries" in err
