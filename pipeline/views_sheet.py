@@ -4,7 +4,6 @@ Rows: suites; columns: views (original, unseen views, Adapt3R presets). Written 
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,6 +13,8 @@ import numpy as np
 from sims.env import LiberoEnv
 from sims.suites import SUITES, get_suite
 from sims.views import named_views, resolve_views
+
+from sims.files import atomic_path
 
 from .config import parse
 from .paths import REPO_ROOT
@@ -57,9 +58,7 @@ def main(argv: list[str] | None = None) -> None:
     suites = [get_suite(s).name for s in cfg.suites.split(",") if s.strip()]
     sheet = contact_sheet(suites, cfg.task, cfg.size)
     out = Path(cfg.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    if not cv2.imwrite(str(tmp), sheet[..., ::-1]):
-        raise ValueError(f"cannot write {out}")
-    os.replace(tmp, out)
+    with atomic_path(out) as tmp:
+        if not cv2.imwrite(str(tmp), sheet[..., ::-1]):
+            raise ValueError(f"cannot write {out}")
     print(out)

@@ -5,11 +5,13 @@ from dataclasses import dataclass
 
 from torch import nn
 
+from sims.conventions import PROPRIO_DIM
+
 
 @dataclass
 class EncoderConfig:
     lang_dim: int = 384      # all-MiniLM-L6-v2
-    proprio_dim: int = 8     # eef pos (3) + axis-angle (3) + gripper qpos (2)
+    proprio_dim: int = PROPRIO_DIM   # eef pos (3) + axis-angle (3) + gripper qpos (2)
     d_repr: int = 512
     hidden: int = 512
 

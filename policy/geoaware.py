@@ -11,6 +11,8 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
+from sims.conventions import ACTION_DIM
+
 from .encoders import EncoderConfig, lang_encoder, proprio_encoder
 from .heads import HEADS
 from .projector import Projector, ProjectorConfig
@@ -22,7 +24,7 @@ class PolicyConfig:
     name: str = "geoaware"
     head: str = "mlp"
     chunk: int = 10
-    action_dim: int = 7
+    action_dim: int = ACTION_DIM
     num_views: int = 2
     projector: ProjectorConfig = field(default_factory=ProjectorConfig)
     encoders: EncoderConfig = field(default_factory=EncoderConfig)

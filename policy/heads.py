@@ -7,13 +7,15 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from sims.conventions import ACTION_DIM
+
 
 @dataclass
 class MLPHeadConfig:
     d_in: int = 256
     hidden: int = 256
     chunk: int = 10
-    action_dim: int = 7
+    action_dim: int = ACTION_DIM
 
 
 class MLPHead(nn.Module):

@@ -39,13 +39,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from sims.conventions import ACTION_DIM
+
 
 @dataclass
 class VQBeTHeadConfig:
     d_in: int = 256              # trunk width (set by GeoAwarePolicy)
     hidden: int = 256            # code/offset MLP width (set by GeoAwarePolicy)
     chunk: int = 10              # K
-    action_dim: int = 7
+    action_dim: int = ACTION_DIM
     n_codebooks: int = 2         # residual VQ depth ("groups")
     codebook_size: int = 16
     latent: int = 256            # VQ-VAE latent (BAKU 256; original 512)

@@ -29,6 +29,7 @@ import h5py
 import numpy as np
 
 from .conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, upright
+from .files import temp_name
 
 DEMO_SUFFIX = "_demo.hdf5"
 
@@ -194,12 +195,12 @@ def _str(v) -> str:
 
 
 class AtomicH5:
-    """An HDF5 file written under `<name>.tmp` and renamed into place only by `commit()`."""
+    """An HDF5 file written under a temp name (sims.files.temp_name) and renamed into place only by `commit()`."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = self.path.with_name(self.path.name + f".{os.getpid()}.tmp")
+        self.tmp = temp_name(self.path)
         self.f = h5py.File(self.tmp, "w")
 
     def commit(self) -> Path:
