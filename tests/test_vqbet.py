@@ -241,13 +241,14 @@ def test_geoaware_policy_with_the_vqbet_head():
     assert model.trunk.inp.weight.grad is not None
     # the reported code accuracy is the argmax accuracy: fitting this one batch drives it to 1 and the loss down
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3)
-    first = float(loss)
+    first = float(loss.detach())
     for _ in range(60):
         loss, info = model(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(info["code_acc_primary"]) == 1.0 and float(loss) < first / 2, (float(loss), first)
+    last = float(loss.detach())
+    assert float(info["code_acc_primary"]) == 1.0 and last < first / 2, (last, first)
     model.eval()
     pred = model.predict(batch)
     assert pred.shape == (B, K, A) and pred.abs().max() <= 1.0
