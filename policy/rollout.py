@@ -40,15 +40,16 @@ class Ablation:
         if mode not in ABLATIONS or view not in views:
             raise ValueError(f"unknown ablation {spec!r}; valid: {', '.join(valid)} (or none)")
         self.spec, self.mode, self.view = spec, mode, views.index(view)
-        self.store = self.reader = None
+        self.store = self.reader = self.frames = None
         if mode == "shuffle":
-            from cache.reader import TokenReader
+            from cache.reader import ChunkReader, TokenReader
             from cache.store import FeatureStore
             if not store_path or not (Path(store_path) / "zarr.json").is_file():
                 raise FileNotFoundError(f"ablation {spec}: the policy's feature store {store_path} is needed for "
                                         f"other episodes' tokens and is not there")
             self.store = FeatureStore(store_path)
             self.reader = TokenReader(self.store, threads=4) if self.store.has_tokens else None
+            self.frames = ChunkReader(self.store, "images", threads=4) if self.store.has_images else None
 
     def other_steps(self, task_index: list[int], steps: list[int], episodes: list[int]) -> tuple[np.ndarray, np.ndarray]:
         """(demo, timestep) of the stand-in for each observation: a demo of its task, chosen by its episode."""
@@ -74,8 +75,7 @@ class Ablation:
             other = to_torch({"tokens": raw, **({"scales": scales} if scales is not None else {})})["tokens"]
             obs["tokens"][:, self.view] = other[:, self.view]
         if "images" in obs:
-            from cache.reader import ChunkReader
-            frames = torch.from_numpy(ChunkReader(self.store, "images", threads=4).read(demos, ts))
+            frames = torch.from_numpy(self.frames.read(demos, ts))
             obs["images"][:, self.view] = frames[:, self.view]
         return obs
 
