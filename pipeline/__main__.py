@@ -18,6 +18,8 @@ STAGES = {
     "features-verify": ("pipeline.features_verify", "report on a feature store: completeness, size, int8 error"),
     "train": ("pipeline.train", "train projector + trunk + head from the feature store alone"),
     "eval": ("pipeline.eval", "rollouts in LIBERO with the live backbone on the training and unseen views"),
+    "analyze": ("pipeline.analyze", "view invariance of visual embeddings: demo frames re-rendered at other views"),
+    "report": ("pipeline.report", "the paper's tables and plots from many runs' eval.json and analysis.json"),
     "coverage": ("pipeline.coverage", "scripted-expert success rate per task over the fixed init states"),
     "demo": ("pipeline.smoke", "the smoke run: the whole pipeline small (demos, vggt-tiny features, short training, eval)"),
     "learn-check": ("pipeline.learn_check", "does the loop learn? two Object tasks, vision policy + state control"),

@@ -9,6 +9,8 @@
     <root>/runs/<run>/last.pt, metrics.jsonl, loss.png    training runs (make train)
     <root>/runs/<run>/eval/<name>/eval.json, results.md   evaluations of a run (make eval)
     <root>/reports/expert_coverage_<suite>.md|json        expert coverage (make coverage)
+    <root>/reports/<name>/report.md, report.html, *.png   tables of many runs (make report)
+    <root>/analysis/<suite>/<name>/analysis.json, *.png   view invariance of embeddings (make analyze)
     <root>/learn-check/...                                the learning check (its own data root)
     <root>/smoke/...                                      make demo, the smoke run (its own data root)
 """
@@ -54,6 +56,14 @@ def reports_dir(root: Root = None) -> Path:
 def coverage_report_paths(suite: str, root: Root = None) -> tuple[Path, Path]:
     d = reports_dir(root)
     return d / f"expert_coverage_{suite}.md", d / f"expert_coverage_{suite}.json"
+
+
+def analysis_dir(suite: str, name: str, root: Root = None) -> Path:
+    return artifacts_root(root) / "analysis" / suite / name
+
+
+def report_dir(name: str, root: Root = None) -> Path:
+    return reports_dir(root) / name
 
 
 def learn_check_root(root: Root = None) -> Path:

@@ -124,3 +124,99 @@ def plot_sweep(path: Path, table: dict, tasks: list[str], views: list[str]) -> N
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
+
+
+# ---- view invariance of embeddings (make analyze) ----------------------------------------------------
+def _num(x, digits: int = 3) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def invariance_cell(stats: dict | None, key: str) -> str:
+    """'0.912 (0.90-0.92)' for a statistic with its interval; '-' when missing; 'collapsed' for a ratio
+    of an encoder that maps every frame to one point."""
+    if not stats:
+        return "-"
+    if key == "ratio" and stats.get("collapsed"):
+        return "collapsed"
+    ci = stats.get(f"{key}_ci")
+    return _num(stats.get(key)) + (f" ({_num(ci[0])}-{_num(ci[1])})" if ci else "")
+
+
+def invariance_lines(result: dict) -> list[str]:
+    """Markdown: one table per statistic (cosine, L2, ratio), runs x views, with 95% intervals."""
+    meta = result["meta"]
+    views = [v for v in meta["views"] if v != meta["reference_view"]]
+    lines = [f"# View invariance of visual embeddings: {meta['suite']}", ""]
+    if meta.get("random_weights"):
+        lines += ["**Random backbone weights: these numbers describe an untrained backbone, not VGGT.**", ""]
+    lines += [f"{meta['frames']} demo frames of {len(meta['tasks'])} task(s), re-rendered from their simulator "
+              f"states at each view and compared with the same frame at `{meta['reference_view']}` "
+              f"(the training view). Cells: mean (95% interval).", ""]
+    for key, title in (("cosine", "Cosine similarity (1 = unchanged)"),
+                       ("l2", "Unit-normalised L2 distance (0 = unchanged, 2 = opposite)"),
+                       ("ratio", "Invariance ratio: across-view distance / distance between different frames "
+                                 "(0 = invariant, 1 = the view moves it as much as the scene)")):
+        lines += [f"## {title}", "", "| run | " + " | ".join(views) + " |", "|" + "---|" * (len(views) + 1)]
+        for run, r in result["runs"].items():
+            lines.append(f"| {run} | " + " | ".join(invariance_cell(r["views"].get(v), key) for v in views) + " |")
+        lines.append("")
+    return lines
+
+
+def plot_similarity(path: Path, result: dict) -> None:
+    """Bars: cosine similarity with the training view per run (groups) and view (bars), with intervals."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    meta = result["meta"]
+    views = [v for v in meta["views"] if v != meta["reference_view"]]
+    runs = list(result["runs"])
+    if not views or not runs:
+        return
+    fig, ax = plt.subplots(figsize=(max(5, 1.0 * len(runs) * max(1, len(views)) / 2 + 2), 3.8))
+    width = 0.8 / len(views)
+    x = np.arange(len(runs))
+    for k, v in enumerate(views):
+        m = np.array([result["runs"][r]["views"][v]["cosine"] for r in runs])
+        ci = np.array([result["runs"][r]["views"][v]["cosine_ci"] for r in runs])
+        ax.bar(x + (k - (len(views) - 1) / 2) * width, m, width, yerr=[m - ci[:, 0], ci[:, 1] - m], capsize=2, label=v)
+    ax.set_xticks(x, [r if len(r) < 28 else r[:25] + "..." for r in runs], rotation=20, ha="right", fontsize=7)
+    ax.set_ylabel(f"cosine with {meta['reference_view']}")
+    ax.set_ylim(min(0.0, ax.get_ylim()[0]), 1.05)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+
+
+def plot_tsne(path: Path, embeddings: dict, views: list[str], seed: int = 0) -> None:
+    """t-SNE of each run's embeddings of every frame at every view, coloured by view, one panel per run."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from sklearn.manifold import TSNE
+    runs = list(embeddings)
+    cols = min(4, len(runs))
+    rows = -(-len(runs) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.0 * rows), squeeze=False)
+    for ax, run in zip(axes.flat, runs):
+        x = np.concatenate([embeddings[run][v] for v in views]).astype(np.float64)
+        labels = np.repeat(np.arange(len(views)), [len(embeddings[run][v]) for v in views])
+        perplexity = float(max(2.0, min(30.0, (len(x) - 1) / 3)))
+        if np.ptp(x, axis=0).max() < 1e-9:            # a collapsed encoder: every point is the same
+            y = np.zeros((len(x), 2))
+        else:
+            y = TSNE(2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(x)
+        for k, v in enumerate(views):
+            ax.scatter(*y[labels == k].T, s=6, label=v)
+        ax.set_title(run if len(run) < 34 else run[:31] + "...", fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    for ax in list(axes.flat)[len(runs):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=6, markerscale=2)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)

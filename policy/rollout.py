@@ -197,6 +197,18 @@ class RolloutPolicy:
         return out
 
     @torch.inference_mode()
+    def view_embeddings(self, obs: list[dict], task_names: list[str]) -> np.ndarray:
+        """The per-view vectors the trunk receives, [N, V, D] float32 (GeoAware: the projector's output;
+        BAKU and Evo-0 BAKU: the encoder's output), for N simulator observations of the named tasks."""
+        if not self.needs_images:
+            raise ValueError(f"the policy observes {self.inputs or 'no image'}: it has no visual embedding")
+        batch = {k: v.to(self.device) for k, v in self.observe(obs, task_names).items()}
+        lang = torch.stack([self.lang[n] for n in task_names]).to(self.device)
+        proprio = torch.from_numpy(np.stack([o["proprio"] for o in obs])).float().to(self.device)
+        views = self.model.observation({k: batch[k] for k in self.model.obs_keys}, lang, proprio)
+        return views.float().cpu().numpy()
+
+    @torch.inference_mode()
     def act(self, obs: list[dict], task_names: list[str], steps: list[int] | None = None,
             episodes: list[int] | None = None) -> np.ndarray:
         """Chunks [N, K, 7] for N observations of the named tasks."""
@@ -209,3 +221,26 @@ class RolloutPolicy:
         self.timings["backbone"] += t1 - t0
         self.timings["policy"] += time.perf_counter() - t1
         return chunks
+
+
+class BackboneEmbedder:
+    """The raw backbone as a reference encoder: each stored layer's tokens mean-pooled over patches."""
+
+    def __init__(self, backbone, image_size: int, device: torch.device):
+        self.backbone, self.image_size, self.device = backbone, image_size, device
+        self.layers = tuple(backbone.layers)
+
+    @classmethod
+    def from_source(cls, source: str, layers: str | None, image_size: int, device: torch.device) -> "BackboneEmbedder":
+        from .backbones import load_backbone
+        return cls(load_backbone(source, layers or "even4", device=device), image_size, device)
+
+    @property
+    def weights_id(self) -> str:
+        return self.backbone.weights_id
+
+    @torch.inference_mode()
+    def __call__(self, agentview: np.ndarray, wrist: np.ndarray) -> np.ndarray:
+        """[N, H, W, 3] x 2 upright uint8 -> [N, V, L, C] float32 (mean over each frame's tokens)."""
+        x = prepare_views(agentview, wrist, self.image_size).to(self.device)
+        return self.backbone(x).float().mean(dim=3).cpu().numpy()

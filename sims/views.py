@@ -8,26 +8,36 @@ is defined relative to the scene's default agentview pose:
 * An **orbit** view turns the camera about the vertical through the pivot by `yaw` degrees
   (positive = counter-clockwise seen from above), raises its elevation above the pivot by `elev`
   degrees, scales its distance to the pivot by `dist`, and looks at the pivot again (no roll).
-  `fovy` (degrees) optionally replaces the field of view.
+  `fovy` (degrees) optionally replaces the field of view. `pan` and `tilt` (degrees) then turn the
+  camera in place about its own vertical and horizontal axes (positive: to the left, upwards), so the
+  pivot leaves the image centre (LIBERO-plus's in-place yaw and pitch).
 * An **offset** view (the Adapt3R presets) translates the camera by a world-frame vector, then looks
   at the pivot.
 * `original` leaves the default pose untouched, bit for bit.
 
 Names: `original`; per scene family the three unseen views `unseen_left`, `unseen_right`,
 `unseen_high`; the Adapt3R presets `adapt3r_small`, `adapt3r_medium`, `adapt3r_large`; and parametric
-views written `yaw=30,elev=10,dist=0.9[,fovy=50]`. View sets: `unseen`, `adapt3r`, `all`
-(original + unseen), `named` (every named view), `sweep` (yaw -45..45 and elevation -10..+30 deg).
+views written `yaw=30,elev=10,dist=0.9[,fovy=50,pan=5,tilt=-5]`. View sets: `unseen`, `adapt3r`, `all`
+(original + unseen), `named` (every named view), `sweep` (yaw -45..45 and elevation -10..+30 deg),
+`levels` (camera-shift levels 1-5, two views each: `level1a` .. `level5b`; `level3` is one level).
+
+Camera-shift levels follow LIBERO-plus's parameterisation of agentview perturbations (azimuth orbit up
+to +-75 deg, elevation 0 or +15 deg, distance x1 to x2, in-place yaw and pitch up to 10 deg), every
+factor growing with the level L: view `a` orbits left by 15L deg at the original elevation, moves
+out to x(1 + 0.25(L-1)) and pans 2L deg; view `b` orbits right by 15L deg, 15 deg higher, at the same
+distance, and pans -2L and tilts 2L deg (see `level_views`).
 """
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .gl import configure_gl
 
-PARAM_KEYS = ("yaw", "elev", "dist", "fovy")
+PARAM_KEYS = ("yaw", "elev", "dist", "fovy", "pan", "tilt")
 
 
 @dataclass(frozen=True)
@@ -38,18 +48,21 @@ class View:
     dist: float = 1.0
     fovy: float | None = None
     offset: tuple[float, float, float] | None = None
+    pan: float = 0.0      # in-place turn about the camera's vertical axis after looking at the pivot (deg)
+    tilt: float = 0.0     # in-place turn about the camera's horizontal axis (deg, positive: up)
 
     @property
     def is_original(self) -> bool:
         return (self.yaw == 0.0 and self.elev == 0.0 and self.dist == 1.0 and self.fovy is None
-                and self.offset is None)
+                and self.offset is None and self.pan == 0.0 and self.tilt == 0.0)
 
     def pose(self, default_pos: np.ndarray, default_quat: np.ndarray, pivot: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
         """New (pos, quat wxyz) of the camera given its default pose and the pivot."""
         default_pos = np.asarray(default_pos, dtype=np.float64)
-        if self.offset is None and self.yaw == 0 and self.elev == 0 and self.dist == 1:  # pose untouched
-            return default_pos.copy(), np.asarray(default_quat, dtype=np.float64).copy()
+        if self.offset is None and self.yaw == 0 and self.elev == 0 and self.dist == 1:  # position untouched
+            quat = np.asarray(default_quat, dtype=np.float64).copy()
+            return default_pos.copy(), (quat if self.pan == 0 and self.tilt == 0 else self._turn(quat))
         if self.offset is not None:
             pos = default_pos + np.asarray(self.offset, dtype=np.float64)
         else:
@@ -61,7 +74,15 @@ class View:
                 raise ValueError(f"view {self.name!r}: elevation {math.degrees(el):.1f} deg is outside (-90, 90)")
             r *= self.dist
             pos = pivot + r * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-        return pos, look_at_quat(pos, pivot)
+        quat = look_at_quat(pos, pivot)
+        return pos, (quat if self.pan == 0 and self.tilt == 0 else self._turn(quat))
+
+    def _turn(self, quat: np.ndarray) -> np.ndarray:
+        """`quat` turned in place: pan about the camera's +y (up) axis, then tilt about its +x axis."""
+        a, b = math.radians(self.pan), math.radians(self.tilt)
+        pan = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+        tilt = np.array([[1, 0, 0], [0, math.cos(b), -math.sin(b)], [0, math.sin(b), math.cos(b)]])
+        return mat_to_quat(quat_to_mat(quat) @ pan @ tilt)
 
 
 def look_at_quat(pos: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -154,6 +175,16 @@ FAMILY_UNSEEN: dict[str, dict[str, dict]] = {
 # Tabletop (spatial, goal): the wooden cabinet at the front left hides most of the table from the
 # low right orbit; a steeper, smaller turn keeps the workspace visible.
 FAMILY_UNSEEN["tabletop"] = {**_UNSEEN_BASE, "unseen_right": dict(yaw=-25.0, elev=20.0)}
+# CALVIN env D (sims/calvin.py), family "calvin": its static camera looks down 30 deg from 4.2 m with a
+# 10 deg field of view, so the table fills the image; the side orbits step back a little (dist > 1) to
+# keep the whole table, the slider cabinet, the lightbulb and the drawer in the picture.
+CALVIN_UNSEEN = {
+    "unseen_left": dict(yaw=30.0, dist=1.15),
+    "unseen_right": dict(yaw=-30.0, dist=1.15),
+    "unseen_high": dict(elev=20.0, dist=1.1),
+    "unseen_low": dict(elev=-15.0, dist=1.1),
+}
+FAMILY_UNSEEN["calvin"] = dict(CALVIN_UNSEEN)
 # Adapt3R (Wilcox et al. 2025) agentview presets: world-frame translations, then look at the scene.
 ADAPT3R = {
     "adapt3r_small": (0.0, 0.3, -0.1),
@@ -162,6 +193,31 @@ ADAPT3R = {
 }
 SWEEP_YAW = tuple(range(-45, 46, 15))
 SWEEP_ELEV = tuple(range(-10, 31, 10))
+LEVELS = (1, 2, 3, 4, 5)
+LEVEL_VARIANTS = ("a", "b")
+
+
+def level_view(level: int, variant: str) -> View:
+    """Camera-shift level `level` (1-5), variant a or b (module docstring: LIBERO-plus's factors)."""
+    if level not in LEVELS or variant not in LEVEL_VARIANTS:
+        raise ValueError(f"unknown level view level{level}{variant}; valid: level1a..level{LEVELS[-1]}b")
+    L = float(level)
+    if variant == "a":
+        return View(f"level{level}a", yaw=15.0 * L, dist=1.0 + 0.25 * (L - 1), pan=2.0 * L)
+    return View(f"level{level}b", yaw=-15.0 * L, elev=15.0, pan=-2.0 * L, tilt=2.0 * L)
+
+
+def level_views(level: int | None = None) -> list[View]:
+    """Both views of one level, or of every level (the `levels` set)."""
+    return [level_view(L, v) for L in ([level] if level is not None else LEVELS) for v in LEVEL_VARIANTS]
+
+
+def view_level(name: str) -> int | None:
+    """The camera-shift level of a view name (0 for original, None for a view outside the levels)."""
+    if name == "original":
+        return 0
+    m = re.fullmatch(r"level([1-9])[a-z]", name)
+    return int(m.group(1)) if m else None
 
 
 def unseen_names(family: str | None = None) -> list[str]:
@@ -178,7 +234,7 @@ def sweep_views() -> list[View]:
     return views
 
 
-SETS = ("unseen", "adapt3r", "all", "named", "sweep")
+SETS = ("unseen", "adapt3r", "all", "named", "sweep", "levels")
 
 
 def get_view(name: str, family: str | None = None) -> View:
@@ -193,8 +249,11 @@ def get_view(name: str, family: str | None = None) -> View:
         return View(name, **table[name])
     if name in ADAPT3R:
         return View(name, offset=ADAPT3R[name])
+    m = re.fullmatch(r"level([0-9]+)([a-z])", name)
+    if m:
+        return level_view(int(m.group(1)), m.group(2))
     raise ValueError(f"unknown view {name!r}; valid: {', '.join(named_views(family))}, "
-                     f"sets {', '.join(SETS)}, or parametric 'yaw=30,elev=10,dist=0.9,fovy=50'")
+                     f"level1a..level5b, sets {', '.join(SETS)}, or parametric 'yaw=30,elev=10,dist=0.9,fovy=50,pan=5,tilt=-5'")
 
 
 def _parametric(spec: str) -> View:
@@ -252,6 +311,13 @@ def resolve_views(spec: str | None, family: str | None = None) -> list[View]:
             views += [get_view(n, family) for n in named_views(family)]
         elif item == "sweep":
             views += sweep_views()
+        elif item == "levels":
+            views += level_views()
+        elif re.fullmatch(r"level[0-9]+", item):
+            level = int(item[5:])
+            if level not in LEVELS:
+                raise ValueError(f"unknown camera-shift level {item!r}; valid: level1..level{LEVELS[-1]} or levels")
+            views += level_views(level)
         else:
             views.append(get_view(item, family))
     seen, unique = set(), []

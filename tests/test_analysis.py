@@ -1,0 +1,79 @@
+"""make analyze: view invariance of embeddings, with statistics that can tell invariance from collapse."""
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.analyze import AnalyzeConfig, analyze, select_frames
+from pipeline.stats import invariance, mean_ci
+from policy.checkpoint import load_checkpoint
+from sims.demos import list_demo_files
+from sims.suites import get_task
+
+
+def test_invariance_statistics_separate_invariant_random_and_collapsed_encoders():
+    rng = np.random.default_rng(0)
+    ref = rng.normal(size=(40, 16))
+    same = invariance(ref, ref)
+    assert same["cosine"] == pytest.approx(1.0) and same["l2"] == pytest.approx(0.0) and same["ratio"] == 0.0
+    noisy = invariance(ref, ref + 0.2 * rng.normal(size=ref.shape))
+    assert 0.9 < noisy["cosine"] < 1.0 and 0.05 < noisy["ratio"] < 0.3
+    assert noisy["ratio_ci"][0] < noisy["ratio"] < noisy["ratio_ci"][1]
+    unrelated = invariance(ref, rng.normal(size=ref.shape))     # the view scrambles the embedding
+    assert abs(unrelated["cosine"]) < 0.2 and 0.8 < unrelated["ratio"] < 1.2
+    # An encoder that maps every frame to one point has cosine 1 and L2 0, but it is not invariant:
+    collapsed = invariance(np.ones((40, 16)), np.ones((40, 16)))
+    assert collapsed["cosine"] == pytest.approx(1.0) and collapsed["collapsed"] and collapsed["ratio"] is None
+    # Nearly collapsed (a constant plus tiny noise per frame and view): the ratio says "not invariant".
+    near = invariance(1 + 1e-3 * rng.normal(size=ref.shape), 1 + 1e-3 * rng.normal(size=ref.shape))
+    assert near["cosine"] > 0.999 and near["ratio"] > 0.8
+
+
+def test_mean_ci_uses_the_t_quantile():
+    m, lo, hi = mean_ci([1.0, 2.0, 3.0])
+    assert m == 2.0 and hi - m == pytest.approx(4.303 * 1.0 / np.sqrt(3), rel=1e-3)
+
+
+def test_frames_are_spread_over_demos_and_time(cache_demo_dir):
+    task = get_task("object", 0)
+    files = {task.name: list_demo_files(cache_demo_dir)[0]}
+    frames = select_frames(files, [task], 12, seed=0)
+    assert len(frames) == 12
+    assert len({f.demo for f in frames}) == 6                  # every one of the six demos, twice each
+    for demo in {f.demo for f in frames}:
+        ts = sorted(f.t for f in frames if f.demo == demo)
+        assert len(ts) == 2 and ts[0] != ts[1]                 # two different time bins
+    assert select_frames(files, [task], 12, seed=0) == frames
+    assert select_frames(files, [task], 12, seed=1) != frames
+
+
+def test_analyze_gives_cosine_one_at_the_training_view_and_less_at_a_moved_view(tiny_ckpt, cache_demo_dir, tmp_path):
+    out = analyze(AnalyzeConfig(suite="object", ckpt=str(tiny_ckpt), data=str(cache_demo_dir), frames=6,
+                                views="original,unseen_left", tsne=True, batch=4, artifacts=str(tmp_path)),
+                  progress=False)
+    result = json.loads((out / "analysis.json").read_text())
+    runs = result["runs"]
+    layers = load_checkpoint(tiny_ckpt)["layers"]           # the reference: the policy's own backbone layers
+    assert set(runs) == {"tiny", *(f"backbone:random-s0:layer{k}" for k in layers)} and len(layers) == 4
+    for run, r in runs.items():
+        assert r["views"]["original"]["cosine"] == pytest.approx(1.0, abs=1e-6), run
+        assert r["views"]["original"]["ratio"] == pytest.approx(0.0, abs=1e-6), run
+        moved = r["views"]["unseen_left"]
+        assert moved["cosine"] < 1 - 1e-4 and moved["l2"] > 1e-3 and moved["ratio"] > 0, run
+        assert moved["cosine_ci"][0] <= moved["cosine"] <= moved["cosine_ci"][1]
+    assert result["meta"]["random_weights"] and result["meta"]["frames"] == 6
+    assert runs["tiny"]["kind"] == "policy" and runs["tiny"]["policy"] == "geoaware"
+    md = (out / "results.md").read_text()
+    assert "Random backbone weights" in md and "| tiny |" in md
+    assert (out / "tsne.png").stat().st_size > 0 and (out / "similarity.png").stat().st_size > 0
+    assert result["meta"]["timing"]["render_s_per_frame_view"] > 0
+
+
+def test_analyze_refuses_what_it_cannot_embed(tiny_ckpt, cache_demo_dir, tmp_path):
+    with pytest.raises(ValueError, match="nothing to analyze"):
+        analyze(AnalyzeConfig(suite="object", data=str(cache_demo_dir), artifacts=str(tmp_path)), progress=False)
+    with pytest.raises(ValueError, match="trained on suite 'object', not 'spatial'"):
+        analyze(AnalyzeConfig(suite="spatial", ckpt=str(tiny_ckpt), data=str(cache_demo_dir)), progress=False)
+    with pytest.raises(ValueError, match="frames must be >= 2"):
+        analyze(AnalyzeConfig(suite="object", ckpt=str(tiny_ckpt), data=str(cache_demo_dir), frames=1,
+                              artifacts=str(tmp_path)), progress=False)
