@@ -314,16 +314,20 @@ class FeatureStore:
     @property
     def bytes_per_timestep(self) -> int:
         """Nominal bytes of one timestep's per-timestep arrays (tokens, scales, images)."""
-        b = 0
-        if self.has_tokens:
-            b += self.V * self.L * self.P * self.C * (1 if self.dtype == "int8" else 2)
-            b += self.V * self.L * self.C * 2 if self.dtype == "int8" else 0
-        if self.has_images:
-            b += self.V * self.image_size ** 2 * 3
-        return b
+        return nominal_bytes_per_timestep(self.V, self.L if self.has_tokens else 0, self.P, self.C, self.dtype,
+                                          self.image_size if self.has_images else None)
 
     def disk_bytes(self) -> int:
         return sum(f.stat().st_size for f in self.path.rglob("*") if f.is_file())
+
+
+def nominal_bytes_per_timestep(views: int, layers: int, tokens: int, channels: int, dtype: str,
+                               image_size: int | None = None) -> int:
+    """Bytes one timestep takes in a store: tokens [V, L, P, C] at `dtype` (int8 adds fp16 scales
+    [V, L, C]; layers=0: no tokens) and, with `image_size`, uint8 frames [V, S, S, 3]."""
+    b = views * layers * tokens * channels * (1 if dtype == "int8" else 2)
+    b += views * layers * channels * 2 if dtype == "int8" else 0
+    return b + (views * image_size ** 2 * 3 if image_size else 0)
 
 
 def _per_timestep_array(root, name: str, lead: tuple[int, int], rest: tuple[int, ...], dtype: str, compressor) -> None:
