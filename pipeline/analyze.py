@@ -68,7 +68,8 @@ class Rendered:
     agentview: dict[str, np.ndarray]
     wrist: np.ndarray
     proprio: np.ndarray
-    seconds: float
+    seconds: float            # rendering, scene builds excluded
+    scene_seconds: float = 0.0   # building and resetting one scene per task
 
     def observations(self, view: str) -> list[dict]:
         return [{"agentview": a, "wrist": w, "proprio": p} for a, w, p in zip(self.agentview[view], self.wrist, self.proprio)]
@@ -107,6 +108,7 @@ def render_frames(suite: str, frames: list[Frame], views: list[View], progress: 
     """Every frame at every view, rendered from its stored simulator state (one scene per task)."""
     from sims.env import LiberoEnv
     t0 = time.perf_counter()
+    scene = 0.0
     agentview = {v.name: [None] * len(frames) for v in views}
     wrist, proprio = [None] * len(frames), [None] * len(frames)
     by_task: dict[str, list[int]] = defaultdict(list)
@@ -118,8 +120,10 @@ def render_frames(suite: str, frames: list[Frame], views: list[View], progress: 
         with DemoFile(path) as df:
             size = df.frame_shape(frames[idx[0]].demo)[0]
             states = {i: df.states(frames[i].demo)[frames[i].t] for i in idx}
+        t_scene = time.perf_counter()
         with LiberoEnv(suite, task, image_size=size) as env:
             env.reset(0)
+            scene += time.perf_counter() - t_scene
             for view in views:
                 env.set_view(view)
                 for i in idx:
@@ -131,7 +135,7 @@ def render_frames(suite: str, frames: list[Frame], views: list[View], progress: 
                     bar.update()
     bar.close()
     return Rendered({k: np.stack(v) for k, v in agentview.items()}, np.stack(wrist), np.stack(proprio),
-                    time.perf_counter() - t0)
+                    time.perf_counter() - t0 - scene, scene)
 
 
 # ---- embeddings -------------------------------------------------------------------------------------
@@ -275,6 +279,7 @@ def analyze(cfg: AnalyzeConfig, progress: bool = True) -> Path:
         "reference_view": reference, "seed": cfg.seed, "random_weights": random_weights,
         "frame_index": [[f.task.name, f.demo, f.t] for f in frames], "config": asdict(cfg),
         "timing": {"render_s_per_frame_view": rendered.seconds / (len(frames) * len(views)),
+                   "scene_build_s": rendered.scene_seconds,
                    "embed_s_per_frame_view": {k: s / (len(frames) * len(views)) for k, s in embed_seconds.items()}}}}
     for name, per_view in embeddings.items():
         result["runs"][name] = {**info[name], "views": {
