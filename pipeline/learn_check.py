@@ -13,7 +13,11 @@ simulator, next to two controls:
     it separates "the pipeline is wrong" from "the features are weak";
   * `blind`: the same language, proprio, trunk and head with no observation at all: what the tasks
     allow without seeing. A vision policy uses its images only if it beats the blind control on the
-    same episodes (paired 95% interval of the difference above 0).
+    same episodes (paired 95% interval of the difference above 0);
+  * `baku` (opt-in: `POLICY=state,blind,geoaware,baku`): the BAKU baseline, its ResNet-18 + FiLM encoder
+    trained from scratch on the demos' frames (a second, image-only store at `--baku-image-size`), so
+    it needs no pretrained weights at all: the one vision policy here whose images can carry
+    information without VGGT's weights.
 
 Protocol `wide` (default): demos start from `wide` placements (sims/placement.py: objects and the
 basket spread over +-10 cm), evaluation from held-out `wide` placements (seeds from 100000, never a
@@ -42,8 +46,10 @@ from .stats import paired_difference, wilson
 BANNER = ("RANDOM WEIGHTS: the vision policy's backbone is vggt-tiny with random weights (no pretrained VGGT "
           "here); its numbers test the pipeline, not the method.")
 CONTROLS = ("state", "blind")
-TARGETS = {"state": 0.80, "geoaware": 0.50}   # success on the original view (issue 9)
+TARGETS = {"state": 0.80, "geoaware": 0.50, "baku": 0.50}   # success on the original view (issues 9, 15)
+POLICIES = ("state", "blind", "geoaware", "baku")
 POLICY_LABEL = {"geoaware": "GeoAware (vision, random-weight vggt-tiny)",
+                "baku": "BAKU (ResNet-18 + FiLM trained from scratch on frames)",
                 "state": "state control (privileged object poses, DIAGNOSTIC)",
                 "blind": "blind control (no observation)"}
 PROTOCOLS = ("wide", "fixed")
@@ -59,6 +65,9 @@ class LearnCheckConfig:
     noise: float = field(default=0.1, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label)"})
     policies: str = field(default="state,blind,geoaware", metadata={"help": "state and blind (controls, quick: no tokens read) and geoaware"})
     steps: int = field(default=6000, metadata={"help": "training steps of the vision policy (~25 min on 2 CPU cores)"})
+    baku_steps: int = field(default=3000, metadata={"help": "training steps of BAKU (policy baku)"})
+    baku_batch: int = field(default=32, metadata={"help": "training batch of BAKU (its encoder trains: the costly step)"})
+    baku_image_size: int = field(default=128, metadata={"help": "BAKU's frame size (the paper: 128)"})
     state_steps: int = field(default=4000, metadata={"help": "training steps of each control"})
     batch: int = field(default=64, metadata={"help": "training batch"})
     lr: float = field(default=1e-4, metadata={"help": "learning rate"})
@@ -112,6 +121,13 @@ class Stages:
         return self("features", lambda: run(FeaturesConfig(suite="object", tasks=tasks, backbone=backbone,
                                                            artifacts=str(self.root)), progress=progress).path)
 
+    def frames(self, tasks: str, size: int, progress: bool) -> Path:
+        """An image-only store (both views' frames at `size`) for policies that train their encoder."""
+        from .features import FeaturesConfig, run
+        return self("frames", lambda: run(FeaturesConfig(suite="object", tasks=tasks, backbone="none", images=True,
+                                                         policy_image_size=size, artifacts=str(self.root)),
+                                          progress=progress).path)
+
     def train(self, name: str, cfg, store: Path, run: Path, progress: bool) -> Path:
         """Train (resuming a run that has a checkpoint) into `run`; returns last.pt."""
         from policy.training import train
@@ -127,9 +143,8 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     if cfg.protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {cfg.protocol!r}; valid: {', '.join(PROTOCOLS)}")
     policies = [p.strip() for p in cfg.policies.split(",") if p.strip()]
-    valid = ("state", "blind", "geoaware")
-    if not policies or any(p not in valid for p in policies):
-        raise ValueError(f"policies {cfg.policies!r}: valid entries are {', '.join(valid)}")
+    if not policies or any(p not in POLICIES for p in policies):
+        raise ValueError(f"policies {cfg.policies!r}: valid entries are {', '.join(POLICIES)}")
     return policies
 
 
@@ -144,14 +159,16 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     stages = Stages("learn-check", root, cfg.protocol)
     stages.demos(cfg.tasks, cfg.n, cfg.noise, cfg.workers)
     store = stages.features(cfg.tasks, cfg.backbone, progress)
+    frames = stages.frames(cfg.tasks, cfg.baku_image_size, progress) if "baku" in policies else None
     runs, evals = {}, {}
     for policy in policies:
-        steps = cfg.state_steps if policy in CONTROLS else cfg.steps
-        tc = TrainConfig(policy=policy, head="mlp", steps=steps, batch=cfg.batch, lr=cfg.lr, seed=cfg.seed,
+        steps = cfg.state_steps if policy in CONTROLS else cfg.baku_steps if policy == "baku" else cfg.steps
+        batch = cfg.baku_batch if policy == "baku" else cfg.batch
+        tc = TrainConfig(policy=policy, head="mlp", steps=steps, batch=batch, lr=cfg.lr, seed=cfg.seed,
                          val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
                          log_every=max(1, min(100, steps)))
-        ckpt = stages.train(f"train {policy}", tc, store, run_dir(f"learncheck_{policy}_mlp_s{cfg.seed}_{steps}", root),
-                            progress)
+        ckpt = stages.train(f"train {policy}", tc, frames if policy == "baku" else store,
+                            run_dir(f"learncheck_{policy}_mlp_s{cfg.seed}_{steps}", root), progress)
         runs[policy] = ckpt.parent
         ec = EvalConfig(suite="object", ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=cfg.episodes,
                         max_steps=cfg.max_steps, workers=cfg.workers, placement=cfg.protocol,

@@ -83,3 +83,18 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     first = json.loads((root / "times.json").read_text())
     run_check(cfg, ["--tasks", "0"], progress=False)
     assert json.loads((root / "times.json").read_text()) == first
+
+
+def test_learn_check_trains_baku_on_its_own_frames_store(cache_demo_dir, tmp_path):
+    from pipeline.learn_check import LearnCheckConfig, run_check
+    root = tmp_path / "learn-check" / "fixed"
+    shutil.copytree(cache_demo_dir, root / "demos" / "object")
+    cfg = LearnCheckConfig(protocol="fixed", tasks="0", n=6, policies="blind,baku", state_steps=2, baku_steps=2,
+                           baku_batch=2, baku_image_size=32, views="original", episodes=1, max_steps=2, workers=1,
+                           artifacts=str(tmp_path))
+    text = run_check(cfg, [], progress=False).read_text()
+    summary = json.loads((root / "summary.json").read_text())
+    assert set(summary["policies"]) == {"blind", "baku"} and summary["policies"]["baku"]["steps"] == 2
+    ck = load_checkpoint(root / summary["policies"]["baku"]["run"] / "last.pt")
+    assert ck["inputs"] == ["images"] and FeatureStore(ck["store"]).image_size == 32 and not FeatureStore(ck["store"]).has_tokens
+    assert "| **BAKU" in text and "BAKU (ResNet-18 + FiLM trained from scratch on frames) on `original`" in text
