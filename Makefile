@@ -53,9 +53,19 @@ PROTOCOL ?=
 IMAGES ?=
 POLICY_IMAGE_SIZE ?=
 AUG ?=
+SRC ?=
+FRAMES ?=
+PLAN ?=
+SEEDS ?=
+DRY ?=
+REFERENCE ?=
+RUNS ?=
+OUT ?=
+FORMAT ?=
+CODEC ?=
 opt = $(if $(strip $(2)),--$(1) $(2))
 
-.PHONY: setup sysdeps test demo learn-check demos coverage features features-verify train eval render views bench bench-sim bench-backbone bench-cache bench-train bench-heads clean-venv help
+.PHONY: setup sysdeps test demo learn-check demos import-calvin coverage features features-verify train eval render views analyze report experiment ablation bench bench-sim bench-backbone bench-cache bench-train bench-heads bench-datasets bench-analyze import export download clean-venv help
 
 demo: setup
 	$(PY) -m pipeline demo
@@ -73,10 +83,18 @@ help:
 	@echo "make views                       contact sheet of every named view (docs/views.png)"
 	@echo "make bench                       benchmarks (simulator wrapper overhead, backbone speed)"
 	@echo "make demos SUITE=object [TASKS=0,3] [N=50] [SEED=0] [WORKERS=2] [NOISE=0.0] [PLACEMENT=fixed|sampled|wide]   scripted-expert demos"
+	@echo "make import-calvin SRC=<task_D_D> [TASKS=..] [N=50]   official CALVIN dataset -> demo files of SUITE=calvin"
+	@echo "make import SRC=<LeRobot v3.0 folder | hub repo id> [SUITE=..] [TASKS=..] [DATA=dir]   a LeRobot dataset -> demo files (LIBERO layout)"
+	@echo "make export FORMAT=lerobot SUITE=object [VIEWS=original,..] [TASKS=..] [CODEC=av1|h264|png] [OUT=dir]   demo files -> a LeRobot v3.0 dataset"
+	@echo "make download SUITE=long [DATA=dir]   the official LIBERO demo files from the Hub (resumable), where make features finds them"
 	@echo "make coverage SUITE=object [EPISODES=50] [PLACEMENT=fixed|sampled|wide FIRST=0]   expert success rate per task"
 	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path|none] [LAYERS=even4|last1] [DTYPE=fp16|bf16|int8] [IMAGES=1 [POLICY_IMAGE_SIZE=128]] [SHARD=i/n]"
 	@echo "make features-verify [STORE=path | SUITE=object]   completeness, size, fidelity of feature stores"
 	@echo "make train SUITE=object [POLICY=geoaware|baku|evo0|state|blind] [HEAD=mlp|vqbet [VQ_STEPS=5000] [HEAD_OPTIONS=k=v,..]] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N]"
+	@echo "make analyze SUITE=object CKPT=a.pt[,b.pt] [VIEWS=original,unseen] [FRAMES=200] [SEED=0] [REFERENCE=auto|none|vggt-1b|vggt-tiny]   view invariance of embeddings"
+	@echo "make experiment PLAN=paper|layers SUITE=object [SEEDS=0,1,2] [BACKBONE=..] [STEPS=..] [SHARD=i/n] [DRY=1]   a grid of runs, resumable, then the report"
+	@echo "make ablation SUITE=object [LAYERS=even4,last4,all] [DTYPE=int8]   the layer ablation (disk checked first)"
+	@echo "make report [RUNS='artifacts/runs/* artifacts/analysis/*/*'] [OUT=report]   the paper's tables and plots from eval.json / analysis.json"
 	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk] [SAMPLE=1 TEMPERATURE=1.0] [PLACEMENT=wide [FIRST=100000]] [ABLATE=zero:agentview|shuffle:wrist|..]"
 
 setup: sysdeps $(STAMP)
@@ -123,7 +141,23 @@ views: setup
 	$(PY) -m pipeline views $(call opt,suites,$(SUITE)) $(call opt,out,$(OUT))
 
 demos: setup
-	$(PY) -m pipeline demos $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,seed,$(SEED)) $(call opt,workers,$(WORKERS)) $(call opt,noise,$(NOISE)) $(call opt,placement,$(PLACEMENT)) $(call opt,data,$(DATA))
+	$(PY) -m pipeline demos $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,seed,$(SEED)) $(call opt,workers,$(WORKERS)) $(call opt,noise,$(NOISE)) $(call opt,placement,$(PLACEMENT)) $(call opt,data,$(DATA)) $(call opt,source,$(SRC)) $(call opt,image-size,$(IMAGE_SIZE))
+
+# the official CALVIN dataset's annotated windows of the 8 tasks -> demo files (docs/calvin.md)
+import-calvin: setup
+	@test -n "$(SRC)" || { echo "error: make import-calvin needs SRC=<task_D_D folder or its training/validation split>" >&2; exit 2; }
+	$(PY) -m pipeline demos --suite calvin --source $(SRC) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,data,$(DATA)) $(call opt,image-size,$(IMAGE_SIZE))
+
+# LeRobot v3.0 datasets and the official LIBERO files (docs/datasets.md)
+import: setup
+	@test -n "$(SRC)" || { echo "error: make import needs SRC=<LeRobot v3.0 dataset folder or hub repo id, e.g. lerobot/libero>" >&2; exit 2; }
+	$(PY) -m pipeline import --src $(SRC) $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,data,$(DATA)) $(call opt,workers,$(WORKERS)) $(call opt,image-size,$(IMAGE_SIZE))
+
+export: setup
+	$(PY) -m pipeline export $(call opt,format,$(FORMAT)) $(call opt,suite,$(SUITE)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,codec,$(CODEC)) $(call opt,data,$(DATA)) $(call opt,out,$(OUT))
+
+download: setup
+	$(PY) -m pipeline download $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA))
 
 coverage: setup
 	$(PY) -m pipeline coverage $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,placement,$(PLACEMENT)) $(call opt,first,$(FIRST))
@@ -145,8 +179,21 @@ endif
 eval: setup
 	$(PY) -m pipeline eval $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,max-steps,$(MAX_STEPS)) $(call opt,workers,$(WORKERS)) $(call opt,video,$(VIDEO)) $(call opt,exec,$(EXEC)) $(call opt,sample,$(SAMPLE)) $(call opt,temperature,$(TEMPERATURE)) $(call opt,backbone,$(BACKBONE)) $(call opt,placement,$(PLACEMENT)) $(call opt,first,$(FIRST)) $(call opt,ablate,$(ABLATE))
 
+analyze: setup
+	$(PY) -m pipeline analyze $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,data,$(DATA)) $(call opt,frames,$(FRAMES)) $(call opt,seed,$(SEED)) $(call opt,reference,$(REFERENCE)) $(call opt,layers,$(LAYERS)) $(call opt,batch,$(BATCH))
+
+report: setup
+	$(PY) -m pipeline report $(call opt,runs,"$(RUNS)") $(call opt,out,$(OUT))
+
+EXPERIMENT_ARGS = $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,seeds,$(SEEDS)) $(call opt,layers,$(LAYERS)) $(call opt,backbone,$(BACKBONE)) $(call opt,dtype,$(DTYPE)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,vq-steps,$(VQ_STEPS)) $(call opt,views,$(VIEWS)) $(call opt,episodes,$(EPISODES)) $(call opt,max-steps,$(MAX_STEPS)) $(call opt,placement,$(PLACEMENT)) $(call opt,workers,$(WORKERS)) $(call opt,shard,$(SHARD)) $(call opt,dry,$(DRY)) $(call opt,data,$(DATA))
+experiment: setup
+	$(PY) -m pipeline experiment $(call opt,plan,$(PLAN)) $(EXPERIMENT_ARGS)
+
+ablation: setup
+	$(PY) -m pipeline ablation $(EXPERIMENT_ARGS)
+
 # ---- benchmarks ------------------------------------------------------------------------------
-bench: bench-sim bench-backbone bench-cache bench-train bench-heads
+bench: bench-sim bench-backbone bench-cache bench-train bench-heads bench-datasets bench-analyze
 
 bench-sim: setup
 	$(PY) -m benchmarks.bench_sim $(call opt,suite,$(SUITE))
@@ -162,6 +209,12 @@ bench-train: setup
 
 bench-heads: setup
 	$(PY) -m benchmarks.bench_heads
+
+bench-analyze: setup
+	$(PY) -m benchmarks.bench_analyze
+
+bench-datasets: setup
+	$(PY) -m benchmarks.bench_datasets
 
 clean-venv:
 	rm -rf $(VENV)

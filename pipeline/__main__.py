@@ -13,16 +13,21 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 STAGES = {
     "render": ("pipeline.render", "re-render stored demos at other camera views (from their states)"),
     "views": ("pipeline.views_sheet", "contact sheet PNG of every named view, first task of each suite"),
-    "demos": ("pipeline.demos", "scripted-expert demos in the official LIBERO HDF5 layout"),
+    "demos": ("pipeline.demos", "scripted-expert demos in the official LIBERO HDF5 layout (CALVIN: --source imports its dataset)"),
     "features": ("pipeline.features", "frozen VGGT tokens of every demo frame into a zarr feature store"),
     "features-verify": ("pipeline.features_verify", "report on a feature store: completeness, size, int8 error"),
     "train": ("pipeline.train", "train projector + trunk + head from the feature store alone"),
-    "eval": ("pipeline.eval", "rollouts in LIBERO with the live backbone on the training and unseen views"),
+    "eval": ("pipeline.eval", "rollouts in LIBERO or CALVIN with the live backbone on the training and unseen views"),
     "analyze": ("pipeline.analyze", "view invariance of visual embeddings: demo frames re-rendered at other views"),
+    "experiment": ("pipeline.experiment", "a grid of runs (PLAN=paper|layers): features, training, evaluation, report; resumable, SHARD=i/n"),
+    "ablation": ("pipeline.ablation", "the layer ablation (the experiment plan `layers`), disk checked first"),
     "report": ("pipeline.report", "the paper's tables and plots from many runs' eval.json and analysis.json"),
     "coverage": ("pipeline.coverage", "scripted-expert success rate per task over the fixed init states"),
     "demo": ("pipeline.smoke", "the smoke run: the whole pipeline small (demos, vggt-tiny features, short training, eval)"),
     "learn-check": ("pipeline.learn_check", "does the loop learn? two Object tasks, vision policy + state control"),
+    "import": ("pipeline.import_data", "a LeRobot v3.0 dataset (folder or hub repo id) -> demo files in LIBERO's HDF5 layout"),
+    "export": ("pipeline.export", "demo files (any rendered view) -> a LeRobot v3.0 dataset (parquet + AV1/H.264 video)"),
+    "download": ("pipeline.download", "the official LIBERO demo files of a suite from the Hub (resumable)"),
 }
 
 

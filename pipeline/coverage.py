@@ -1,5 +1,6 @@
 """`make coverage SUITE=object [TASKS=0,3] [EPISODES=50] [WORKERS=2]`: how often the scripted expert
-(sims/expert.py) solves each task, over the fixed init states 0..EPISODES-1, without noise.
+(sims/expert.py; CALVIN: sims/calvin_expert.py) solves each task, over the fixed init states
+0..EPISODES-1 (CALVIN: the seeded scenes 0..EPISODES-1), without noise.
 
 Prints a Markdown table (task, success rate, mean steps of the successful episodes, main failure
 reason) and keeps it in `$ARTIFACTS/reports/expert_coverage_<suite>.md` (+ `.json`). A run over some
@@ -18,7 +19,7 @@ from tqdm import tqdm
 from sims.files import write_json, write_text
 from sims.pool import EnvSpec, SimPool
 from sims.pool import env as pool_env
-from sims.suites import N_FIXED_INIT_STATES, get_suite, parse_tasks
+from sims.suites import N_FIXED_INIT_STATES, check_placement, default_placement, get_suite, load, parse_tasks, scenes, simulator
 
 from .config import parse
 from .paths import coverage_report_paths
@@ -27,11 +28,11 @@ from .paths import coverage_report_paths
 @dataclass
 class CoverageConfig:
     """Scripted-expert success rate per task over the fixed init states."""
-    suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90"})
+    suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90, calvin"})
     tasks: str = field(default="all", metadata={"help": "task indices or names, comma-separated, or all"})
     episodes: int = field(default=N_FIXED_INIT_STATES, metadata={"help": f"init states 0..episodes-1 per task (max {N_FIXED_INIT_STATES})"})
     first: int = field(default=0, metadata={"help": "first init state or placement seed (first..first+episodes-1)"})
-    placement: str = field(default="fixed", metadata={"help": "fixed (LIBERO's init states), sampled or wide (sims/placement.py)"})
+    placement: str | None = field(default=None, metadata={"help": "fixed (LIBERO's init states, its default), sampled or wide (sims/placement.py); CALVIN: seeded (its default)"})
     workers: int = field(default=2, metadata={"help": "parallel simulator processes (1 = in this process)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
 
@@ -42,15 +43,14 @@ def run_one(job: tuple[str, int, int, str]) -> dict:
     (env cached per task)."""
     import numpy as np
 
-    from sims.expert import run_episode
-    from sims.placement import initial_state
     suite, task, init, placement = job
+    run_episode = load(simulator(suite).expert)
     env = pool_env(EnvSpec(suite, task, render=False, hard_reset=False))
     t0 = time.perf_counter()
     if placement == "fixed":
         ok, steps, _, reason = run_episode(env, init, record=False)
-    else:
-        start = initial_state(env, placement, init)
+    else:   # a seed: the suite's simulator draws the scene
+        start = scenes(suite).initial_state(env, placement, init)
         ok, steps, _, reason = run_episode(env, start, rng=np.random.default_rng(init), record=False)
     return {"task": task, "init_state": init, "success": bool(ok), "steps": int(steps), "reason": reason,
             "seconds": time.perf_counter() - t0}
@@ -132,11 +132,11 @@ def merge_rows(json_path, rows: list[dict]) -> list[dict]:
 
 
 def coverage(suite: str, tasks: str = "all", episodes: int = N_FIXED_INIT_STATES, first: int = 0, workers: int = 2,
-             artifacts: str | None = None, placement: str = "fixed") -> list[dict]:
-    from sims.placement import check_placement
+             artifacts: str | None = None, placement: str | None = None) -> list[dict]:
     suite = get_suite(suite).name
     task_list = parse_tasks(suite, tasks)
-    check_placement(placement)
+    placement = check_placement(suite, default_placement(suite, placement))
+    default = placement == simulator(suite).placement   # the suite's default scenes: the report keeps the plain name
     if episodes < 1 or first < 0 or (placement == "fixed" and first + episodes > N_FIXED_INIT_STATES):
         raise ValueError(f"init states {first}..{first + episodes - 1} out of range; valid: 0..{N_FIXED_INIT_STATES - 1}")
     jobs = [(suite, t.index, i, placement) for t in task_list for i in range(first, first + episodes)]
@@ -147,14 +147,14 @@ def coverage(suite: str, tasks: str = "all", episodes: int = N_FIXED_INIT_STATES
     wall = time.perf_counter() - t0
     rows = [summarize(t, by_task[t.index]) for t in task_list]
 
-    md_path, json_path = coverage_report_paths(suite if placement == "fixed" else f"{suite}_{placement}", artifacts)
+    md_path, json_path = coverage_report_paths(suite if default else f"{suite}_{placement}", artifacts)
     all_rows = merge_rows(json_path, rows)
     write_json(json_path, {"suite": suite, "tasks": all_rows, "last_run_wall_s": wall, "last_run_workers": workers})
     write_text(md_path, f"# Scripted-expert coverage: {suite}\n\n" + markdown(suite, all_rows)
                + f"\n\nLast run: {len(jobs)} episodes in {wall:.0f} s with {workers} worker(s).\n"
                + f"Command: `make coverage SUITE={suite}"
                + (f" TASKS={tasks}" if tasks not in ("all", "", None) else "") + f" EPISODES={episodes}"
-               + ("" if placement == "fixed" else f" PLACEMENT={placement} FIRST={first}") + "`\n")
+               + ("" if default else f" PLACEMENT={placement} FIRST={first}") + "`\n")
     print(markdown(suite, rows))
     print(f"\n{len(jobs)} episodes in {wall:.0f} s; report: {md_path}")
     return rows

@@ -1,5 +1,8 @@
 """`make demos SUITE=object [TASKS=0,3] [N=50] [SEED=0] [WORKERS=2] [NOISE=0.0]`: N successful
 scripted-expert demos per task, in the official LIBERO HDF5 layout with the simulator states.
+`SUITE=calvin`: CALVIN env D's expert (sims/calvin_expert.py), try k on the seeded scene k, the same
+layout with CALVIN's values (sims/record.py: calvin_demo). `SRC=<dir>` (`--source`, `make import-calvin`)
+imports the official CALVIN dataset's annotated windows instead (sims/calvin_dataset.py).
 
     $ARTIFACTS/demos/<suite>/<task_name>_demo.hdf5        (or --data DIR)
     $ARTIFACTS/demos/<suite>/.parts/<task_name>/          work folder: ledger.jsonl, try_<k>.hdf5
@@ -26,7 +29,8 @@ from sims.demos import Demo, DemoFile, DemoWriter, demo_path
 from sims.conventions import EVAL_SEED_START
 from sims.pool import EnvSpec, SimPool
 from sims.pool import env as pool_env
-from sims.suites import N_FIXED_INIT_STATES, Task, get_suite, parse_tasks
+from sims.suites import (N_FIXED_INIT_STATES, Task, check_placement as check_suite_placement, default_placement,
+                         get_suite, load, parse_tasks, scenes, simulator)
 
 from .config import parse
 from .paths import demos_dir
@@ -37,18 +41,19 @@ GIVE_UP_AFTER = 10   # tries without a single success: the expert cannot do this
 @dataclass
 class DemosConfig:
     """Generate scripted-expert demos (official LIBERO HDF5 layout, states included)."""
-    suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90"})
+    suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90, calvin"})
     tasks: str = field(default="all", metadata={"help": "task indices or names, comma-separated, or all"})
     n: int = field(default=50, metadata={"help": "successful demos per task"})
     seed: int = field(default=0, metadata={"help": "seed of the action noise streams"})
     workers: int = field(default=2, metadata={"help": "parallel simulator processes (1 = in this process)"})
     noise: float = field(default=0.0, metadata={"help": "std of Gaussian noise on the executed xyz/rotation actions; the expert's own action is recorded (DART)"})
-    placement: str = field(default="fixed", metadata={"help": "initial scenes: fixed (try k starts from LIBERO's init state k mod 50), sampled or wide (try k from placement seed k); sims/placement.py"})
+    placement: str | None = field(default=None, metadata={"help": "initial scenes: fixed (try k starts from LIBERO's init state k mod 50; LIBERO's default), sampled or wide (try k from placement seed k; sims/placement.py); CALVIN: seeded (try k on the scene of seed k; its default)"})
     data: str | None = field(default=None, metadata={"help": "output folder (default $ARTIFACTS/demos/<suite>)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
     # Optional[...] rather than `int | None`: pipeline.config casts only typing.Union optionals to int
     max_tries: Optional[int] = field(default=None, metadata={"help": "tries per task before giving up (default 3*n)"})
-    image_size: int = field(default=128, metadata={"help": "camera resolution"})
+    image_size: Optional[int] = field(default=None, metadata={"help": "camera resolution (default: the simulator's, LIBERO 128, CALVIN 200)"})
+    source: str | None = field(default=None, metadata={"help": "official dataset folder to import instead of running the expert (CALVIN: a task_D_D split, e.g. task_D_D/training; sims/calvin_dataset.py)"})
 
 
 # ---- worker side -------------------------------------------------------------------------------
@@ -58,8 +63,7 @@ def attempt(job: dict) -> dict:
 
     import numpy as np
 
-    from sims.expert import run_episode
-    from sims.placement import initial_state, object_poses
+    run_episode = load(simulator(job["suite"]).expert)
     env = pool_env(EnvSpec(job["suite"], job["task"], image_size=job["image_size"], render=True, hard_reset=False))
     t0 = time.perf_counter()
     rng = np.random.default_rng([job["seed"], job["task"], job["try"]])
@@ -67,8 +71,9 @@ def attempt(job: dict) -> dict:
     if job["placement"] == "fixed":
         start = job["init_state"]
     else:   # the placement's scene, and where it put the objects (recorded with the demo)
-        start = initial_state(env, job["placement"], job["try"])
-        poses = object_poses(env)
+        sc = scenes(job["suite"])
+        start = sc.initial_state(env, job["placement"], job["try"])
+        poses = sc.object_poses(env)
     ok, steps, demo, reason = run_episode(env, start, noise=job["noise"], rng=rng, record=True)
     sim_s = time.perf_counter() - t0
     if ok:
@@ -239,9 +244,16 @@ def _with_attrs(df: DemoFile, key: str) -> Demo:
 
 
 # ---- driver ------------------------------------------------------------------------------------
+def resolved(cfg: DemosConfig) -> DemosConfig:
+    """The config with the suite's defaults filled in (placement, image size)."""
+    import dataclasses
+    sim = simulator(cfg.suite)
+    return dataclasses.replace(cfg, placement=default_placement(cfg.suite, cfg.placement),
+                               image_size=sim.render_size if cfg.image_size is None else cfg.image_size)
+
+
 def check_config(cfg: DemosConfig) -> None:
-    from sims.placement import check_placement
-    check_placement(cfg.placement)
+    check_suite_placement(cfg.suite, cfg.placement)
     if cfg.n < 1:
         raise ValueError(f"--n must be at least 1, got {cfg.n}")
     if cfg.noise < 0:
@@ -311,8 +323,11 @@ def run_tries(todo: list[TaskRun], cfg: DemosConfig, progress: Progress) -> None
 
 def generate(cfg: DemosConfig) -> dict[str, dict]:
     suite = get_suite(cfg.suite).name
-    check_config(cfg)
+    cfg = resolved(cfg)
     out_dir = Path(cfg.data) if cfg.data else demos_dir(suite, cfg.artifacts)
+    if cfg.source:
+        return import_official(cfg, suite, out_dir)
+    check_config(cfg)
     runs = [TaskRun(t, demo_path(out_dir, t.name), cfg) for t in parse_tasks(suite, cfg.tasks)]
     for r in runs:
         if r.complete and r.existing >= cfg.n:
@@ -339,6 +354,15 @@ def generate(cfg: DemosConfig) -> dict[str, dict]:
         raise ValueError("; ".join(errors))
     return {r.task.name: {"complete": r.complete, "tries": len(r.done), "successes": r.successes,
                           "failures": r.failures, "error": r.error, "file": str(r.out)} for r in runs}
+
+
+def import_official(cfg: DemosConfig, suite: str, out_dir: Path) -> dict[str, dict]:
+    """`--source DIR`: the suite's official dataset -> demo files (at most n per task), no simulator."""
+    sim = simulator(suite)
+    if sim.importer is None:
+        raise ValueError(f"--source: suite {suite!r} ({sim.title}) has no dataset importer; point DATA= at the "
+                         f"official *_demo.hdf5 files instead (make features DATA=<dir>)")
+    return load(sim.importer)(Path(cfg.source), out_dir, parse_tasks(suite, cfg.tasks), cfg.n, cfg.image_size)
 
 
 def main(argv: list[str] | None = None) -> None:

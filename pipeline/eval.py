@@ -1,10 +1,11 @@
 """`make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=aggregate|chunk]`
 
-Rollouts in LIBERO with the policy's inputs computed live (policy/rollout.py: the backbone for a
-vision policy). For each task x view x episode (fixed init states 0..EPISODES-1): reset, apply the
-view, settle, then query the policy every step, executing the temporal aggregate of all chunk
-predictions for the current step (weights exp(-0.01 i), i = 0 the oldest; BAKU) or, with EXEC=chunk,
-whole chunks open loop, until success or the suite's step limit.
+Rollouts in the suite's simulator (LIBERO, or CALVIN env D for SUITE=calvin) with the policy's inputs
+computed live (policy/rollout.py: the backbone for a vision policy). For each task x view x episode
+(fixed init states 0..EPISODES-1; CALVIN: the seeded scenes from 100000 on, disjoint from the demos'):
+reset, apply the view, settle, then query the policy every step, executing the temporal aggregate of
+all chunk predictions for the current step (weights exp(-0.01 i), i = 0 the oldest; BAKU) or, with
+EXEC=chunk, whole chunks open loop, until success or the suite's step limit (CALVIN: 360).
 
 Parallel: WORKERS simulator processes (sims/pool.py) step their episodes; the model runs once per
 step in this process on the batch of all workers' observations (one forward for N environments, on
@@ -31,7 +32,8 @@ from policy.rollout import EpisodeActor, RolloutPolicy
 from sims.conventions import EVAL_SEED_START
 from sims.files import atomic_path, write_json
 from sims.pool import EnvSpec, SimPool, reset_episode, step_episode
-from sims.suites import N_FIXED_INIT_STATES, Task, get_suite, parse_tasks
+from sims.suites import (N_FIXED_INIT_STATES, Task, check_placement as check_suite_placement, default_placement,
+                         get_suite, parse_tasks, simulator)
 from sims.views import View, resolve_views
 
 from .config import parse
@@ -43,19 +45,19 @@ TIMING_PARTS = ("sim", "render", "reset", "backbone", "policy")   # reset: env b
 
 @dataclass
 class EvalConfig:
-    """Evaluate a trained policy in LIBERO on the training view and unseen views."""
-    suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90"})
+    """Evaluate a trained policy in its simulator (LIBERO or CALVIN) on the training view and unseen views."""
+    suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90, calvin"})
     ckpt: str | None = field(default=None, metadata={"help": "checkpoint (default: the newest run of the suite)"})
     views: str = field(default="original", metadata={"help": "original, unseen, all, sweep, adapt3r, or a list"})
     tasks: str = field(default="all", metadata={"help": "task indices or names (must be tasks the policy was trained on)"})
-    episodes: int = field(default=10, metadata={"help": f"episodes per task and view: init states 0..N-1 (max {N_FIXED_INIT_STATES})"})
+    episodes: Optional[int] = field(default=None, metadata={"help": f"episodes per task and view (default: LIBERO 10, init states 0..N-1, max {N_FIXED_INIT_STATES}; CALVIN 50)"})
     max_steps: int | None = field(default=None, metadata={"help": "step limit (default: the suite's convention)"})
     workers: int = field(default=2, metadata={"help": "environment worker processes"})
     exec: str = field(default="aggregate", metadata={"help": "aggregate (temporal aggregation) or chunk (open loop)"})
     video: bool = field(default=False, metadata={"help": "MP4 of the first episode per task and view"})
     sample: bool = field(default=False, metadata={"help": "VQ-BeT head: sample the codes (default: argmax)"})
     temperature: float = field(default=1.0, metadata={"help": "VQ-BeT head: softmax temperature when sampling"})
-    placement: str = field(default="fixed", metadata={"help": "initial scenes: fixed (LIBERO's init states), sampled (LIBERO's sampler), wide (widened regions); sims/placement.py"})
+    placement: str | None = field(default=None, metadata={"help": "initial scenes: fixed (LIBERO's init states; its default), sampled (LIBERO's sampler), wide (widened regions); sims/placement.py; CALVIN: seeded (its default)"})
     first: Optional[int] = field(default=None, metadata={"help": f"first init state (fixed) or placement seed (default: 0 for fixed, {EVAL_SEED_START} for sampled/wide, disjoint from demo seeds)"})
     ablate: str = field(default="", metadata={"help": "zero:agentview, zero:wrist, shuffle:agentview or shuffle:wrist (a camera's tokens zeroed or taken from another episode)"})
     backbone: str | None = field(default=None, metadata={"help": "checkpoint path of the real backbone weights (default: vggt-1b from the hub cache)"})
@@ -91,11 +93,18 @@ def episode_key(task: str, view: str, episode: int) -> str:
 
 
 # ---- setup ----------------------------------------------------------------------------------------
+def resolved(cfg: EvalConfig) -> EvalConfig:
+    """The config with the suite's defaults filled in (placement, episodes)."""
+    import dataclasses
+    sim = simulator(cfg.suite)
+    return dataclasses.replace(cfg, placement=default_placement(cfg.suite, cfg.placement),
+                               episodes=sim.eval_episodes if cfg.episodes is None else cfg.episodes)
+
+
 def check_config(cfg: EvalConfig) -> None:
-    from sims.placement import check_placement
     if cfg.exec not in EpisodeActor.MODES:
         raise ValueError(f"exec must be 'aggregate' or 'chunk', got {cfg.exec!r}")
-    check_placement(cfg.placement)
+    check_suite_placement(cfg.suite, cfg.placement)
     if cfg.placement == "fixed" and not (0 <= first_index(cfg) and first_index(cfg) + cfg.episodes <= N_FIXED_INIT_STATES):
         raise ValueError(f"episodes must be in 1..{N_FIXED_INIT_STATES} (LIBERO's fixed init states) starting at "
                          f"--first {first_index(cfg)}, got {cfg.episodes}")
@@ -127,8 +136,19 @@ def check_held_out(cfg: EvalConfig, ckpt: dict, tasks: list[Task]) -> str:
             f"no episode starts where a training demo started")
 
 def trained_tasks(cfg: EvalConfig, suite: str, ckpt: dict, ckpt_path: Path) -> list[Task]:
-    """The requested tasks (default: every task the policy was trained on); refuses untrained ones."""
-    if ckpt.get("suite") != suite:
+    """The requested tasks (default: every task the policy was trained on); refuses untrained ones, and
+    a policy of another simulator (LIBERO on CALVIN or the reverse) in one line."""
+    trained_on = ckpt.get("suite")
+    try:
+        theirs = simulator(trained_on)
+    except ValueError:
+        theirs = None
+    ours = simulator(suite)
+    if theirs is not None and theirs.name != ours.name:
+        raise ValueError(f"{ckpt_path} is a {theirs.title} policy (suite {trained_on!r}); it cannot run in {ours.title} "
+                         f"(SUITE={suite}): other robot, cameras and action space; pass a checkpoint trained on "
+                         f"SUITE={suite} (make train SUITE={suite}) or SUITE={trained_on}")
+    if trained_on != suite:
         raise ValueError(f"{ckpt_path} was trained on suite {ckpt.get('suite')!r}, not {suite!r}")
     trained = {t["name"] for t in ckpt["tasks"]}
     tasks = [t for t in parse_tasks(suite, cfg.tasks) if cfg.tasks not in ("all", "") or t.name in trained]
@@ -151,7 +171,8 @@ def make_policy(cfg: EvalConfig, ckpt: dict, ckpt_path: Path, device: torch.devi
 
 
 def default_name(cfg: EvalConfig) -> str:
-    place = "" if cfg.placement == "fixed" else f"_{cfg.placement}{first_index(cfg)}"
+    plain = cfg.placement == "fixed" or (cfg.placement == simulator(cfg.suite).placement and cfg.first is None)
+    place = "" if plain else f"_{cfg.placement}{first_index(cfg)}"
     ablate = f"_ablate-{cfg.ablate.replace(':', '-')}" if cfg.ablate else ""
     return f"{cfg.views.replace(',', '+').replace('=', '')}_{cfg.exec}_{cfg.episodes}ep{place}{ablate}"[:100]
 
@@ -226,6 +247,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
     """Run the evaluation; returns the results folder. `env_factory` ('module:Class') builds the
     environments in the workers (tests substitute one that fails on purpose)."""
     suite = get_suite(cfg.suite)
+    cfg = resolved(cfg)
     check_config(cfg)
     ckpt_path = Path(cfg.ckpt) if cfg.ckpt else find_ckpt(suite.name, cfg.artifacts)
     ckpt = load_checkpoint(ckpt_path)
@@ -269,8 +291,10 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
             write_video(out / "videos" / f"{ep.task.name}__{ep.view.name}.mp4", r.frames)
 
     render = policy.needs_images or cfg.video   # the state control needs no images (10x faster steps)
-    spec_of = lambda task: EnvSpec(suite.name, task.index, render=render, max_steps=max_steps,  # noqa: E731
-                                   factory=env_factory)
+    # the camera resolution the training demos were recorded at (the live frames go through the same resize)
+    size = ckpt.get("store_fingerprint", {}).get("source_image_size") or simulator(suite).render_size
+    spec_of = lambda task: EnvSpec(suite.name, task.index, image_size=size, render=render,  # noqa: E731
+                                   max_steps=max_steps, factory=env_factory)
     if todo:
         threads = torch.get_num_threads()
         if device.type == "cpu":  # leave the workers their cores: oversubscribed OpenMP threads spin and stall

@@ -51,9 +51,9 @@ class ExperimentConfig:
     batch: Optional[int] = field(default=None, metadata={"help": "training batch (default: make train's)"})
     vq_steps: Optional[int] = field(default=None, metadata={"help": "VQ-BeT stage-1 steps (default: make train's)"})
     views: str = field(default="all", metadata={"help": "evaluation views"})
-    episodes: int = field(default=10, metadata={"help": "evaluation episodes per task and view"})
+    episodes: Optional[int] = field(default=None, metadata={"help": "evaluation episodes per task and view (default: the simulator's, LIBERO 10, CALVIN 50)"})
     max_steps: Optional[int] = field(default=None, metadata={"help": "evaluation step limit (default: the suite's)"})
-    placement: str = field(default="fixed", metadata={"help": "evaluation placements: fixed, sampled or wide"})
+    placement: Optional[str] = field(default=None, metadata={"help": "evaluation placements (default: the simulator's: LIBERO fixed, CALVIN seeded)"})
     workers: int = field(default=2, metadata={"help": "evaluation simulator processes"})
     shard: str = field(default="0/1", metadata={"help": "i/n: this machine's runs are i, i+n, ... of the plan"})
     dry: bool = field(default=False, metadata={"help": "1: print the plan and the disk it needs, run nothing"})
@@ -133,17 +133,18 @@ def demo_timesteps(data: Path, suite: str, tasks: str) -> int:
     return total
 
 
-def store_bytes(spec: StoreSpec, backbone: str, dtype: str, timesteps: int) -> int:
-    """Nominal size of a store for `timesteps` (the layout of cache/store.py)."""
+def store_bytes(spec: StoreSpec, backbone: str, dtype: str, timesteps: int, suite: str = "object") -> int:
+    """Nominal size of a store for `timesteps` (the layout of cache/store.py, the suite's image sizes)."""
     from cache.store import nominal_bytes_per_timestep
     from policy.backbones import CONFIGS, VGGT_1B, resolve_layers
-    from policy.preprocess import BACKBONE_IMAGE_SIZE, POLICY_IMAGE_SIZE
+    from sims.suites import simulator
+    sim = simulator(suite)
     name = backbone[len("random:"):] if backbone.startswith("random:") else backbone
     config = CONFIGS.get(name, VGGT_1B)                       # a weights path: VGGT-1B's layout
     layers = len(resolve_layers(spec.layers, config)) if spec.layers else 0
-    tokens = (BACKBONE_IMAGE_SIZE // config.patch_size) ** 2 + config.patch_start_idx
+    tokens = (sim.backbone_size // config.patch_size) ** 2 + config.patch_start_idx
     return timesteps * nominal_bytes_per_timestep(2, layers, tokens, config.out_dim, dtype,
-                                                  POLICY_IMAGE_SIZE if spec.images else None)
+                                                  sim.frame_size if spec.images else None)
 
 
 def free_bytes(path: Path) -> int:
@@ -157,11 +158,11 @@ def check_disk(cfg: ExperimentConfig, stores: list[StoreSpec], timesteps: int) -
     """{store name: bytes} of the stores still to build; refuses when they do not fit the disk."""
     fdir = features_dir(cfg.suite, cfg.artifacts)
     todo = [s for s in stores if not (fdir / f"{s.name}.zarr" / "zarr.json").is_file() or not store_complete(fdir / f"{s.name}.zarr")]
-    need = {s.name: store_bytes(s, cfg.backbone, cfg.dtype, timesteps) for s in todo}
+    need = {s.name: store_bytes(s, cfg.backbone, cfg.dtype, timesteps, cfg.suite) for s in todo}
     free = free_bytes(fdir)
     total = sum(need.values())
     if total > 0.95 * free:
-        int8 = sum(store_bytes(s, cfg.backbone, "int8", timesteps) for s in todo)
+        int8 = sum(store_bytes(s, cfg.backbone, "int8", timesteps, cfg.suite) for s in todo)
         raise ValueError(f"the plan's feature stores need {total / 1e9:.1f} GB ({', '.join(f'{k} {v / 1e9:.1f} GB' for k, v in need.items())}) "
                          f"for {timesteps} timesteps, and {fdir} has {free / 1e9:.1f} GB free; "
                          + (f"DTYPE=int8 would need {int8 / 1e9:.1f} GB" if cfg.dtype != "int8" else "free some space")
@@ -208,10 +209,13 @@ def execute(cfg: ExperimentConfig, run: RunSpec, store: Path, data: Path, progre
 
 
 def experiment(cfg: ExperimentConfig, progress: bool = True) -> Path | None:
-    from sims.suites import get_suite
+    from sims.suites import get_suite, simulator
 
     from .report import ReportConfig, report
     cfg.suite = get_suite(cfg.suite).name
+    sim = simulator(cfg.suite)
+    cfg.placement = cfg.placement or sim.placement
+    cfg.episodes = cfg.episodes or sim.eval_episodes
     runs = plan_runs(cfg)
     i, n = parse_shard(cfg.shard)
     mine = runs[i::n]

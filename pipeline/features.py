@@ -2,8 +2,8 @@
 
 Runs the frozen backbone once over every demo frame (both views together, agentview first) and
 stores the selected layers' tokens in a zarr feature store under `$ARTIFACTS/features/<suite>/`.
-`--images 1` also stores both views' uint8 frames at `--policy-image-size` (default 128, LIBERO's
-render size and BAKU's input), resized with `policy.preprocess.resize_frames` (INTER_AREA), for
+`--images 1` also stores both views' uint8 frames at `--policy-image-size` (default: the simulator's
+render size, BAKU's input: LIBERO 128, CALVIN 200), resized with `policy.preprocess.resize_frames` (INTER_AREA), for
 baselines that train their own image encoder; `--backbone none --images 1` stores only the frames
 (no backbone is built, no tokens: `images_<S>px.zarr`).
 Reading + preprocessing the next demo and writing the previous one run on their own threads,
@@ -25,6 +25,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 from tqdm import tqdm
@@ -32,7 +33,7 @@ from tqdm import tqdm
 from cache.store import DemoRef, FeatureStore, code_version, now_iso
 from sims.demos import DemoFile, list_demo_files
 from sims.files import file_stats, sha256_file
-from sims.suites import get_suite, list_tasks, parse_tasks
+from sims.suites import get_suite, list_tasks, parse_tasks, simulator
 
 from policy.preprocess import BACKBONE_IMAGE_SIZE, IMAGE_PREPROCESS_ID, POLICY_IMAGE_SIZE, policy_frames
 from sims.conventions import ACTION_DIM, HDF5_IMAGE_KEY, VIEW_ORDER
@@ -48,16 +49,16 @@ REQUEST_DEFAULTS = {"images": None}
 @dataclass
 class FeaturesConfig:
     """Cache frozen-backbone tokens of every demo frame in a zarr feature store."""
-    suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90"})
+    suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90, calvin"})
     data: str | None = field(default=None, metadata={"help": "folder of *_demo.hdf5 (default $ARTIFACTS/demos/<suite>)"})
     tasks: str = field(default="all", metadata={"help": "task indices or names, or all"})
     backbone: str = field(default="vggt-1b", metadata={"help": "vggt-1b (real weights), vggt-tiny (random, smoke runs), a checkpoint path, or none (no tokens: an image-only store, needs --images 1)"})
     layers: str = field(default="even4", metadata={"help": "even4, last4, all, or 4,11,17,23"})
     dtype: str = field(default="fp16", metadata={"help": "fp16, bf16 or int8"})
     batch: int = field(default=16, metadata={"help": "frames per backbone forward"})
-    image_size: int = field(default=BACKBONE_IMAGE_SIZE, metadata={"help": "backbone input size (multiple of 14)"})
+    image_size: Optional[int] = field(default=None, metadata={"help": f"backbone input size (multiple of 14; default: the simulator's, LIBERO {BACKBONE_IMAGE_SIZE}, CALVIN 196)"})
     images: bool = field(default=False, metadata={"help": "1: also store both views' uint8 frames at --policy-image-size (baselines that train their own image encoder)"})
-    policy_image_size: int = field(default=POLICY_IMAGE_SIZE, metadata={"help": "size of the stored frames with --images 1 (128: LIBERO's render size, BAKU's input)"})
+    policy_image_size: Optional[int] = field(default=None, metadata={"help": f"size of the stored frames with --images 1 (default: the simulator's render size, BAKU's input: LIBERO {POLICY_IMAGE_SIZE}, CALVIN 200)"})
     shard: str | None = field(default=None, metadata={"help": "i/n: this process's share of the demos (default RANK/WORLD_SIZE or 0/1)"})
     device: str = field(default="auto", metadata={"help": "auto, cpu or cuda"})
     out: str | None = field(default=None, metadata={"help": "store path (default $ARTIFACTS/features/<suite>/<name>.zarr)"})
@@ -84,6 +85,14 @@ class SourceDemos:
 def wants_tokens(cfg: FeaturesConfig) -> bool:
     """False for --backbone none (an image-only store)."""
     return str(cfg.backbone).strip().lower() != NO_BACKBONE
+
+
+def resolved(cfg: FeaturesConfig) -> FeaturesConfig:
+    """The config with the suite's simulator's default sizes filled in (backbone input, stored frames)."""
+    import dataclasses
+    sim = simulator(cfg.suite)
+    return dataclasses.replace(cfg, image_size=sim.backbone_size if cfg.image_size is None else cfg.image_size,
+                               policy_image_size=sim.frame_size if cfg.policy_image_size is None else cfg.policy_image_size)
 
 
 def check_config(cfg: FeaturesConfig) -> None:
@@ -282,7 +291,7 @@ def open_store(cfg: FeaturesConfig, suite: str, data: Path, src: SourceDemos, mo
     """Create (or reopen, after checking its fingerprint) the store for these demos and this backbone
     (`model` None: an image-only store)."""
     from policy.language import LANG_MODEL, embed_instructions
-    from sims.privileged import task_layout
+    from sims.suites import task_layout
     tok = token_fingerprint(cfg, model)
     fingerprint = {
         "suite": suite, **tok, "source_image_size": src.source_image_size, "views": list(VIEW_ORDER),
@@ -372,6 +381,7 @@ class Pipeline:
 
 def run(cfg: FeaturesConfig, progress: bool = True) -> FeaturesResult:
     suite = get_suite(cfg.suite).name
+    cfg = resolved(cfg)
     check_config(cfg)
     rank, world = parse_shard(cfg.shard)
     data = Path(cfg.data) if cfg.data else demos_dir(suite, cfg.artifacts)

@@ -2,9 +2,10 @@
 images at other camera views, from each step's stored simulator `states` (never by replaying
 actions, never from the stored `model_file` XML, which carries the original camera and would win).
 
-Output, next to the demo files: `<DATA>/views/<view>/<task>_demo.hdf5` (see sims/demos.py). Each
-(task, view) file is written under a temp name and renamed when complete, so a rerun skips finished
-files and redoes only interrupted ones.
+Output, next to the demo files: `<DATA>/views/<view>/<task>_demo.hdf5` (see sims/demos.py).
+SUITE=calvin re-renders CALVIN's static camera the same way (sims/calvin.py: render_camera; views
+unseen_left/right/high/low). Each (task, view) file is written under a temp name and renamed when
+complete, so a rerun skips finished files and redoes only interrupted ones.
 """
 from __future__ import annotations
 
@@ -17,8 +18,8 @@ from tqdm import tqdm
 
 from sims.conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, MOVABLE_CAMERA, upright
 from sims.demos import AtomicH5, DemoFile, list_demo_files, view_path
-from sims.env import LiberoEnv
-from sims.suites import get_suite, list_tasks, parse_tasks
+from sims.lerobot import no_states_reason
+from sims.suites import get_suite, list_tasks, make_env, parse_tasks
 from sims.views import View, resolve_views
 
 from .config import parse
@@ -28,7 +29,7 @@ from .paths import demos_dir
 @dataclass
 class RenderConfig:
     """Re-render stored demos at other camera views from their stored states."""
-    suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90"})
+    suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90, calvin"})
     views: str = field(default="unseen", metadata={"help": "views or sets: unseen, adapt3r, named, sweep, names, yaw=30,elev=10"})
     tasks: str = field(default="all", metadata={"help": "task indices or names, comma-separated, or all"})
     data: str | None = field(default=None, metadata={"help": "folder of *_demo.hdf5 (default $ARTIFACTS/demos/<suite>)"})
@@ -44,12 +45,15 @@ def render_file(demo_file: Path, suite: str, views: list[View], image_size: int 
         if df.task_name not in names:
             raise ValueError(f"{demo_file}: task {df.task_name!r} is not in suite {suite!r}")
         task = names[df.task_name]
+        reason = no_states_reason(demo_file)
+        if reason:
+            raise ValueError(f"{demo_file}: cannot re-render: {reason}; make render needs each step's stored simulator states")
         todo = [v for v in views if not v.is_original and not view_path(demo_file, v.name).exists()]
         if not todo:
             return [view_path(demo_file, v.name) for v in views if not v.is_original]
         size = image_size or df.frame_shape(df.keys[0])[0]
         n_frames = sum(df.length(k) for k in df.keys)
-        with LiberoEnv(suite, task, image_size=size) as env:
+        with make_env(suite, task, image_size=size) as env:   # LiberoEnv or CalvinEnv (sims/suites.py)
             env.reset(0)  # builds the scene (camera defaults, pivot)
             for view in todo:
                 env.set_view(view)

@@ -68,9 +68,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import views as _views
 from .calvin_install import CalvinNotInstalled, CalvinPaths, require
-from .views import CameraInfo, View, mat_to_quat, resolve_views
+from .views import CALVIN_UNSEEN, CameraInfo, View, mat_to_quat, resolve_views
 
 TASKS = ("open_drawer", "close_drawer", "turn_on_lightbulb", "turn_off_lightbulb",
          "turn_on_led", "turn_off_led", "move_slider_left", "move_slider_right")
@@ -109,31 +108,35 @@ PRECONDITIONS = {     # task -> the logical fixture state reset() forces (the re
 TABLE_TOP_Z = 0.44      # env D's table top: where the blocks rest (PyBullet's rays miss its concave mesh)
 BLOCK_MIN_DIST = 0.10   # metres between block centres when the seed places them (no initial contacts)
 
-# Unseen static-camera views: orbits about the pivot (yaw about the vertical, elevation, distance
-# factor). The default camera looks down 30 deg from 4.2 m with a 10 deg field of view, so the table
-# fills the image; the side orbits step back a little (dist > 1) to keep the whole table, the slider
-# cabinet, the lightbulb and the drawer in the picture.
-CALVIN_UNSEEN = {
-    "unseen_left": dict(yaw=30.0, dist=1.15),
-    "unseen_right": dict(yaw=-30.0, dist=1.15),
-    "unseen_high": dict(elev=20.0, dist=1.1),
-    "unseen_low": dict(elev=-15.0, dist=1.1),
-}
-# sims.views resolves names per scene family; registering ours makes resolve_views(spec, "calvin")
-# understand `unseen_*`, the sets (`unseen`, `all`, `sweep`) and parametric views for CALVIN.
-_views.FAMILY_UNSEEN.setdefault(FAMILY, dict(CALVIN_UNSEEN))
+# Unseen static-camera views (orbits about the pivot): sims/views.py's `calvin` family, CALVIN_UNSEEN.
 
 
 @dataclass(frozen=True)
 class CalvinTask:
+    """One of the 8 tasks, as `sims.suites.get_task("calvin", ...)` returns it (LIBERO's Task-like)."""
     suite: str
     index: int
     name: str
     language: str
     family: str = FAMILY
 
+    def file_attrs(self, image_size: int | None = None) -> dict:
+        """The `data` attributes of this task's demo file (sims/demos.py), LIBERO's keys with CALVIN's values."""
+        import json
+        env_kwargs = {"scene": "calvin_scene_D", "robot": "panda_longer_finger", "image_size": image_size,
+                      "wrist_render_size": WRIST_RENDER_SIZE, "control_freq": 30, "action": "rel_actions",
+                      "state": f"{STATE_DIM}-D: robot_obs 15, scene_obs 24, fingers 2, target pose 6 (sims/calvin.py)"}
+        return {"env_name": "calvin_scene_D",
+                "problem_info": json.dumps({"problem_name": f"calvin_{self.name}", "domain_name": "calvin",
+                                            "language_instruction": self.language}),
+                "bddl_file_name": "", "bddl_file_content": "",
+                "env_args": json.dumps({"type": "calvin", "env_name": "calvin_scene_D", "problem_name": self.name,
+                                        "env_kwargs": env_kwargs})}
 
-def _check_task(task: str | int) -> str:
+
+def _check_task(task) -> str:
+    if isinstance(task, CalvinTask):
+        task = task.name
     if isinstance(task, (int, np.integer)) and 0 <= int(task) < len(TASKS):
         return TASKS[int(task)]
     if isinstance(task, str) and task in TASKS:
@@ -156,6 +159,65 @@ def get_task(task: str | int) -> CalvinTask:
 
 def list_tasks() -> list[CalvinTask]:
     return [get_task(t) for t in TASKS]
+
+
+def suite_tasks(suite: str = SUITE) -> list[CalvinTask]:
+    """sims.suites' task list of the `calvin` suite (a one-line ValueError when calvin_env is missing)."""
+    if suite != SUITE:
+        raise ValueError(f"the CALVIN task list is suite {SUITE!r}'s, got {suite!r}")
+    try:
+        return list_tasks()
+    except CalvinNotInstalled as e:
+        raise ValueError(f"suite {SUITE!r}: {e}") from None
+
+
+# ---- initial scenes (sims.suites' `scenes` hooks of the calvin simulator) ---------------------------
+PLACEMENTS = ("seeded",)   # the scene of seed k: fixtures' logical states and blocks drawn from k (initial_state)
+
+
+def check_placement(placement: str) -> str:
+    if placement not in PLACEMENTS:
+        raise ValueError(f"unknown placement {placement!r} for CALVIN; valid: {', '.join(PLACEMENTS)} (env D's scene "
+                         f"drawn from the seed; fixed / sampled / wide are LIBERO's)")
+    return placement
+
+
+def initial_state(env: "CalvinEnv", placement: str, seed: int) -> np.ndarray:
+    """CALVIN's 39-D robot_obs + scene_obs of scene `seed` for env's task, to pass to env.reset()."""
+    check_placement(placement)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or int(seed) < 0:
+        raise ValueError(f"{placement} placement: seed must be an integer >= 0, got {seed!r}")
+    state = env.initial_state(int(seed))
+    env._set_state(state)   # loaded, as LIBERO's initial_state leaves its scene: object_poses(env) reads it
+    return state
+
+
+def object_poses(env: "CalvinEnv") -> dict[str, list[float]]:
+    """name -> world [x, y, z] of the three blocks and the fixtures' joint values, as the simulator holds them now."""
+    scene = env.get_state()[SCENE_OBS]
+    poses = {b: [round(float(v), 5) for v in scene[6 + 6 * i: 9 + 6 * i]] for i, b in enumerate(BLOCKS)}
+    for i, name in enumerate(("slider", "drawer", "button", "switch", "lightbulb", "led")):
+        poses[name] = [round(float(scene[i]), 5)]
+    return poses
+
+
+def task_layout(suite: str, task: int) -> tuple[tuple[int, ...], int, tuple[int, ...]]:
+    """The privileged object state of the POLICY=state control (sims/privileged.py's task_layout for
+    CALVIN): the 24 scene_obs values of the 47-D state, the state length, and where each block's xyz
+    starts in that object state. The same for every task; no simulator is built."""
+    return tuple(range(SCENE_OBS.start, SCENE_OBS.stop)), STATE_DIM, tuple(6 + 6 * i for i in range(len(BLOCKS)))
+
+
+def full_state(state39: np.ndarray, target: np.ndarray | None = None) -> np.ndarray:
+    """CALVIN's 39-D robot_obs + scene_obs (e.g. the official dataset's) -> this module's 47-D state, as
+    `reset` / `render_state` read a 39-vector: both fingers at half the opening width; the controller's
+    target = the TCP pose (or `target`, 6 values)."""
+    s = np.asarray(state39, dtype=np.float64)
+    if s.shape[-1] != ROBOT_OBS_DIM + SCENE_OBS_DIM:
+        raise ValueError(f"expected CALVIN's 39-D robot_obs + scene_obs, got shape {s.shape}")
+    width = s[..., 6:7] / 2
+    tgt = s[..., 0:6] if target is None else np.asarray(target, dtype=np.float64)
+    return np.concatenate([s, width, width, tgt], axis=-1)
 
 
 def calvin_views(spec: str | View | None) -> list[View]:
@@ -273,7 +335,11 @@ def orbit_pose(view: View, pos0: np.ndarray, R0: np.ndarray, pivot: np.ndarray) 
     else:   # translated camera: the smallest rotation that looks at the pivot again
         a, b = v0 / np.linalg.norm(v0), v1 / np.linalg.norm(v1)
         rot = _rotation(np.cross(a, b), math.acos(np.clip(a @ b, -1, 1)))
-    return pos, rot @ R0
+    R = rot @ R0
+    pan, tilt = getattr(view, "pan", 0.0), getattr(view, "tilt", 0.0)
+    if pan or tilt:   # in place, about the camera's own up (y) then right (x) axis, as views.View does
+        R = R @ _rotation([0, 1, 0], math.radians(pan)) @ _rotation([1, 0, 0], math.radians(tilt))
+    return pos, R
 
 
 class _Kinematics:
@@ -385,7 +451,8 @@ class CalvinEnv:
     def _apply_view(self) -> None:
         d = self._static_default
         v = self._view
-        if v.yaw == 0 and v.elev == 0 and v.dist == 1 and v.offset is None:
+        if v.yaw == 0 and v.elev == 0 and v.dist == 1 and v.offset is None and not (getattr(v, "pan", 0.0)
+                                                                                  or getattr(v, "tilt", 0.0)):
             self._static_pose = (d.pos.copy(), d.R.copy())
             self._static_view_matrix = d.view_matrix
         else:
@@ -565,6 +632,16 @@ class CalvinEnv:
             return False
         info = self.info if self.info is not None else self._env.get_info()
         return self.task.name in self._oracle.get_task_info_for_set(self.start_info, info, {self.task.name})
+
+    def render_camera(self, state: np.ndarray, camera: str = "agentview") -> np.ndarray:
+        """One camera's upright image of a stored state, no physics step (LiberoEnv.render_camera's
+        interface: `make render` re-renders demos with it)."""
+        self._set_state(state)
+        if camera in ("agentview", "static"):
+            return self._render_static()
+        if camera in ("wrist", "gripper"):
+            return self._render_wrist(self._read()[1])
+        raise ValueError(f"unknown camera {camera!r}; valid: agentview (static), wrist (gripper)")
 
     def render_state(self, state: np.ndarray) -> dict:
         """Observation for a stored state, no physics step (re-rendering a demo at another view)."""

@@ -1,7 +1,7 @@
 """A scripted expert for the 8 CALVIN env-D tasks of `sims.calvin`, from privileged PyBullet state.
 
     env = CalvinEnv("open_drawer", render=False)
-    ok, steps, episode, reason = run_episode(env, seed=3)
+    ok, steps, demo, reason = run_episode(env, seed=3)      # demo: a sims.demos.Demo with record=True
 
     expert = CalvinExpert(env); obs = env.reset(3); expert.reset()
     while not done: obs, success, done = env.step(expert.act(obs))
@@ -370,18 +370,25 @@ class CalvinExpert:
         yield from self._press_button()
 
 
-def run_episode(env: CalvinEnv, seed: int, noise: float = 0.0, rng: np.random.Generator | None = None,
+def run_episode(env: CalvinEnv, seed, noise: float = 0.0, rng: np.random.Generator | None = None,
                 record: bool = False, max_steps: int | None = None):
-    """One expert rollout from `env.reset(seed)`. Returns (success, steps, episode or None, reason).
+    """One expert rollout from `env.reset(seed)` (a seed, or a state: sims.calvin.initial_state).
+    Returns (success, steps, Demo or None, reason) like sims.expert.run_episode.
 
     `noise`: std of Gaussian noise added to the executed xyz/euler actions (the recorded label stays
-    the expert's, DART-style). `record`: keep {actions, states, proprio, agentview, wrist} per step.
+    the expert's, DART-style). `record`: keep the rollout as a `sims.demos.Demo` (sims.record.calvin_demo:
+    actions, 47-D states, both cameras, CALVIN proprio), returned when the episode succeeds.
     """
-    rng = rng if rng is not None else np.random.default_rng(seed)
+    from .record import CalvinRecorder
+    if rng is None:
+        rng = np.random.default_rng(int(seed) if isinstance(seed, (int, np.integer)) else 0)
     obs = env.reset(seed)
     expert = CalvinExpert(env)
     expert.reset()
-    keep = {"actions": [], "states": [], "proprio": [], "agentview": [], "wrist": []} if record else None
+    rec = None
+    if record:
+        rec = CalvinRecorder(env)
+        rec.start(obs)
     limit = max_steps or env.max_steps
     success, steps = False, 0
     for steps in range(1, limit + 1):
@@ -390,23 +397,16 @@ def run_episode(env: CalvinEnv, seed: int, noise: float = 0.0, rng: np.random.Ge
         if noise > 0:
             executed = action.copy()
             executed[:6] = np.clip(executed[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
-        if keep is not None:
-            keep["actions"].append(action)
-            for k in ("states", "proprio", "agentview", "wrist"):
-                src = "state" if k == "states" else k
-                if src in obs:
-                    keep[k].append(obs[src])
+        if rec is not None:
+            rec.add(obs, action)
         obs, success, done = env.step(executed)
         if success or expert.failure is not None:
             break
     reason = None
     if not success:
         reason = expert.failure or f"timeout after {steps} steps in phase {expert.phase}"
-    episode = None
-    if keep is not None and success:
-        episode = {k: np.stack(v) for k, v in keep.items() if v}
-        episode.update(task=env.task.name, language=env.language, seed=seed)
-    return success, steps, episode, reason
+    demo = rec.demo() if rec is not None and success else None
+    return success, steps, demo, reason
 
 
 def coverage(tasks=TASKS, episodes: int = 50, first_seed: int = 0, verbose: bool = False) -> list[dict]:

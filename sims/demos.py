@@ -237,19 +237,14 @@ class DemoWriter(AtomicH5):
         self.n = 0
         self.total = 0
         data = self.f.create_group("data")
-        bddl = Path(task.bddl_file)
-        data.attrs["env_name"] = task.problem
-        data.attrs["problem_info"] = json.dumps({"problem_name": task.problem.lower(),
-                                                 "domain_name": "robosuite",
-                                                 "language_instruction": task.language})
+        attrs = task.file_attrs(image_size)   # LIBERO's Task or CALVIN's CalvinTask (sims/suites.py)
+        if env_args:
+            attrs["env_args"] = json.dumps(env_args)
+        data.attrs["env_name"] = attrs.pop("env_name")
+        data.attrs["problem_info"] = attrs.pop("problem_info")
         data.attrs["macros_image_convention"] = IMAGE_CONVENTION
-        data.attrs["bddl_file_name"] = str(bddl)
-        data.attrs["bddl_file_content"] = bddl.read_text()
-        env_kwargs = {"bddl_file_name": str(bddl), "camera_heights": image_size, "camera_widths": image_size,
-                      "controller": "OSC_POSE", "control_freq": 20}
-        data.attrs["env_args"] = json.dumps(env_args or {"type": 1, "env_name": task.problem,
-                                                         "problem_name": task.problem.lower(),
-                                                         "bddl_file": str(bddl), "env_kwargs": env_kwargs})
+        for k, v in attrs.items():
+            data.attrs[k] = v
 
     def add(self, demo: Demo) -> str:
         T = len(demo)

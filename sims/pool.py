@@ -15,9 +15,10 @@ picklable arguments; the function runs in the worker and gets the cached environ
 A job that raises is reported as ("error", "<Type>: message") and the worker drops its environment;
 the pool keeps running.
 
-Simulators plug in by name: `SIMULATORS` maps a name to the environment class ("module:Class"), and
-`simulator_of(suite)` says which one a suite runs on. An `EnvSpec` names everything needed to build
-an environment, so the cache key is the spec itself.
+Simulators plug in by name: `SIMULATORS` maps a name to the environment class ("module:Class"), from
+sims/suites.py's simulator registry, and `simulator_of(suite)` says which one a suite runs on (its
+`Suite.simulator`). An `EnvSpec` names everything needed to build an environment, so the cache key is
+the spec itself.
 """
 from __future__ import annotations
 
@@ -30,17 +31,15 @@ import warnings
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
+from . import suites as _suites
+
 # name -> environment class ("module:callable" taking (suite, task, **build options))
-SIMULATORS = {"libero": "sims.env:LiberoEnv", "calvin": "sims.calvin:make_env"}
+SIMULATORS = {name: sim.env for name, sim in _suites.SIMULATORS.items()}
 
 
 def simulator_of(suite: str) -> str:
-    """The simulator a suite runs on: `calvin` (env D, sims/calvin.py) or one of LIBERO's suites."""
-    if suite == "calvin":
-        return "calvin"
-    from .suites import get_suite
-    get_suite(suite)   # validates the name
-    return "libero"
+    """The simulator a suite runs on: `calvin` (env D, sims/calvin.py) or `libero` (LIBERO's suites)."""
+    return _suites.get_suite(suite).simulator
 
 
 @dataclass(frozen=True)
@@ -236,9 +235,8 @@ def reset_episode(spec: EnvSpec, view, init, placement: str = "fixed") -> tuple[
     t0 = time.perf_counter()
     e = env(spec)
     e.set_view(view)
-    if placement != "fixed":
-        from .placement import initial_state
-        init = initial_state(e, placement, int(init))
+    if placement != "fixed":   # a seed: the suite's simulator draws the scene (sims/placement.py, sims/calvin.py)
+        init = _suites.scenes(spec.suite).initial_state(e, placement, int(init))
     obs = e.reset(init)
     e.timings = {"sim": 0.0, "render": 0.0, "reset": time.perf_counter() - t0}
     return obs, False, False, dict(e.timings)

@@ -1,10 +1,13 @@
-"""Record an environment rollout as a `Demo` in the official layout (obs t is seen before action t)."""
+"""Record an environment rollout as a `Demo` in the official layout (obs t is seen before action t).
+
+`Recorder` records a LIBERO rollout (sims/env.py); `CalvinRecorder` a CALVIN one (sims/calvin.py), into
+the same layout with CALVIN's values (see its docstring).
+"""
 from __future__ import annotations
 
 import numpy as np
 
 from .demos import Demo
-from .env import LiberoEnv
 
 
 class Recorder:
@@ -13,7 +16,7 @@ class Recorder:
            demo = rec.demo()
     """
 
-    def __init__(self, env: LiberoEnv):
+    def __init__(self, env):
         if not env.render_enabled:
             raise ValueError("Recorder needs an environment with rendering on (render=True)")
         self.env = env
@@ -52,3 +55,54 @@ class Recorder:
         return Demo(actions=a["actions"], states=a["states"], agentview=a["agentview"], wrist=a["wrist"],
                     ee_states=a["ee_states"], gripper_states=a["gripper_states"], joint_states=a["joint_states"],
                     robot_states=a["robot_states"], model_file=self.model_file, init_state=self.init_state)
+
+
+def calvin_demo(actions, states, agentview, wrist, init_state=None) -> Demo:
+    """A CALVIN trajectory as a `Demo` (the fields' CALVIN meaning, sims/calvin.py's state layout):
+
+        actions         rel_actions (T, 7): xyz x 2 cm, euler x 0.05 rad, gripper +1 open / -1 close
+        states          (T, 47) float64 (render_state re-renders them)
+        ee_states       TCP position + TCP euler xyz (T, 6)      = proprio[:6]
+        gripper_states  opening width (m), last gripper action   = proprio[6:8]
+        joint_states    the 7 arm joints (T, 7)
+        robot_states    CALVIN's 15-D robot_obs (T, 15)
+    so `Demo.proprio` is the environment's 8-D CALVIN proprio, exactly what a live policy sees."""
+    from .calvin import PROPRIO_INDEX, ROBOT_OBS
+    states = np.asarray(states, np.float64)
+    proprio = states[:, list(PROPRIO_INDEX)].astype(np.float32).astype(np.float64)   # as obs["proprio"] holds it
+    return Demo(actions=np.asarray(actions, np.float64), states=states, agentview=np.asarray(agentview, np.uint8),
+                wrist=np.asarray(wrist, np.uint8), ee_states=proprio[:, :6], gripper_states=proprio[:, 6:8],
+                joint_states=states[:, 7:14].copy(), robot_states=states[:, ROBOT_OBS].copy(),
+                init_state=np.array(states[0] if init_state is None else init_state, np.float64))
+
+
+class CalvinRecorder:
+    """A CALVIN rollout (sims.calvin.CalvinEnv), same interface as `Recorder`. Without rendering
+    (render=False: the expert's own checks) the demo's images are empty, (T, 0, 0, 3)."""
+
+    def __init__(self, env):
+        self.env = env
+        self.init_state: np.ndarray | None = None
+        self._rows: dict[str, list] = {k: [] for k in ("actions", "states", "agentview", "wrist")}
+
+    def start(self, obs: dict) -> None:
+        self.init_state = np.array(obs["state"])
+        for v in self._rows.values():
+            v.clear()
+
+    def add(self, obs: dict, action: np.ndarray) -> None:
+        r = self._rows
+        r["actions"].append(np.asarray(action, np.float64))
+        r["states"].append(obs["state"])
+        empty = np.zeros((0, 0, 3), np.uint8)
+        r["agentview"].append(obs.get("agentview", empty))
+        r["wrist"].append(obs.get("wrist", empty))
+
+    def __len__(self) -> int:
+        return len(self._rows["actions"])
+
+    def demo(self) -> Demo:
+        if not len(self):
+            raise ValueError("no steps recorded")
+        a = {k: np.stack(v) for k, v in self._rows.items()}
+        return calvin_demo(a["actions"], a["states"], a["agentview"], a["wrist"], self.init_state)

@@ -191,7 +191,7 @@ def test_expert_solves_and_zero_actions_do_not(headless, task):
     ok, steps, episode, reason = run_episode(e, seed=4, record=True)
     assert ok, reason
     assert steps < e.max_steps and e.check_success()
-    assert episode["actions"].shape == (steps, 7) and np.abs(episode["actions"]).max() <= 1.0
+    assert episode.actions.shape == (steps, 7) and np.abs(episode.actions).max() <= 1.0
     e.reset(4)
     for _ in range(e.max_steps):
         _, success, done = e.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))

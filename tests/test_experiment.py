@@ -28,6 +28,8 @@ def test_store_size_follows_the_layout():
     int8 = store_bytes(StoreSpec("even4", False), "vggt-1b", "int8", 1000)
     assert int8 == 1000 * (2 * 4 * 86 * 2048 + 2 * 4 * 2048 * 2)
     assert store_bytes(StoreSpec(None, True), "vggt-1b", "fp16", 10) == 10 * 2 * 128 * 128 * 3
+    # CALVIN: 196 px backbone input (14 x 14 patches + 5), 200 px frames
+    assert store_bytes(StoreSpec("even4", True), "vggt-1b", "fp16", 1, "calvin") == 2 * 4 * 201 * 2048 * 2 + 2 * 200 * 200 * 3
 
 
 def test_a_plan_that_does_not_fit_the_disk_is_refused_before_anything_runs(cache_demo_dir, tmp_path, monkeypatch):
