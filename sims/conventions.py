@@ -49,6 +49,16 @@ def upright(images: np.ndarray, convention: str = IMAGE_CONVENTION) -> np.ndarra
     return np.ascontiguousarray(images[..., ::-1, :, :])
 
 
+# LeRobot's LIBERO conversions (lerobot/libero, HuggingFaceVLA/libero) hold LIBERO's raw ("opengl") renders
+# rotated 180 degrees; `rot180` converts between the two (its own inverse); make export writes the same.
+LEROBOT_LIBERO_ROTATION = 180
+
+
+def rot180(images: np.ndarray) -> np.ndarray:
+    """Rotate image(s) `[..., H, W, 3]` by 180 degrees (both axes flipped); a contiguous copy."""
+    return np.ascontiguousarray(images[..., ::-1, ::-1, :])
+
+
 def quat_xyzw_to_axis_angle(quat: np.ndarray) -> np.ndarray:
     """Quaternion(s) `[..., 4]` in robosuite's (x, y, z, w) order -> axis-angle `[..., 3]`.
 
