@@ -3,7 +3,9 @@
 Reports per store: demos complete, timesteps, bytes on disk, bytes per timestep, and a fidelity
 check: a sample of timesteps is recomputed with the recorded backbone (float32) and compared with
 what the store serves, as cosine similarity per token and relative L2 error; for int8 and bf16
-stores also against the fp16 rounding of the same tokens.
+stores also against the fp16 rounding of the same tokens. A store with frames (IMAGES=1) has the same
+sample's frames recomputed from the demo files with the shared resize (policy_frames) and compared
+byte for byte: `frames equal` is the fraction of sampled frames that are identical.
 """
 from __future__ import annotations
 
@@ -50,20 +52,32 @@ def verify(path: Path, cfg: VerifyConfig) -> dict:
     rep = {"store": str(path), "dtype": s.dtype, "demos_done": int(done.sum()), "demos": len(done),
            "timesteps": steps, "disk_bytes": disk, "bytes_per_timestep": disk / max(steps, 1),
            "nominal_bytes_per_timestep": s.bytes_per_timestep}
-    if cfg.sample and done.any() and s.has_tokens:   # an image-only store has no tokens to recompute
+    if not (cfg.sample and done.any()):
+        return rep
+    data = Path(cfg.data) if cfg.data else demos_dir(s.fingerprint["suite"], cfg.artifacts)
+    batches = TimestepBatches(s, demos=np.flatnonzero(done), batch_size=cfg.sample, seed=1234,
+                              tokens=s.has_tokens, images=s.has_images)
+    demos, ts = batches.sample(0)
+    raw = []
+    for d, t in zip(demos, ts):
+        ref = s.demos[int(d)]
+        with DemoFile(data / ref.file) as df:
+            demo = df.demo(ref.key)
+        raw.append((demo.agentview[t], demo.wrist[t]))
+    if s.has_images:
+        from cache.reader import ChunkReader
+        from policy.preprocess import policy_frames
+        stored = ChunkReader(s, "images", threads=2).read(np.asarray(demos), np.asarray(ts))
+        fresh_frames = np.stack([policy_frames(a[None], w[None], s.image_size)[0] for a, w in raw])
+        equal = [bool(np.array_equal(x, y)) for x, y in zip(stored, fresh_frames)]
+        rep["frames_equal"] = float(np.mean(equal))
+        rep["frames_max_abs_diff"] = int(np.abs(stored.astype(np.int16) - fresh_frames.astype(np.int16)).max())
+    if s.has_tokens:   # an image-only store has no tokens to recompute
         from policy.backbones import backbone_from_fingerprint
         model = backbone_from_fingerprint(s.fingerprint["backbone"], s.fingerprint["layers"], source=cfg.backbone,
                                           device="cpu", precision="fp32")
-        data = Path(cfg.data) if cfg.data else demos_dir(s.fingerprint["suite"], cfg.artifacts)
-        batches = TimestepBatches(s, demos=np.flatnonzero(done), batch_size=cfg.sample, seed=1234)
-        demos, ts = batches.sample(0)
         served = to_torch(batches.batch_at(demos, ts))["tokens"].numpy()
-        frames = []
-        for d, t in zip(demos, ts):
-            ref = s.demos[int(d)]
-            with DemoFile(data / ref.file) as df:
-                demo = df.demo(ref.key)
-            frames.append(prepare_views(demo.agentview[t], demo.wrist[t], s.fingerprint["image_size"]))
+        frames = [prepare_views(a, w, s.fingerprint["image_size"]) for a, w in raw]
         with torch.inference_mode():
             fresh = model(torch.stack(frames)).float().numpy()
         rep["cosine_vs_fp32"], rep["rel_l2_vs_fp32"] = _metrics(fresh, served)
@@ -81,11 +95,11 @@ def main(argv: list[str] | None = None) -> None:
         if not stores:
             raise FileNotFoundError(f"no feature stores for suite {cfg.suite!r} under {cfg.artifacts or '$ARTIFACTS'}/features; "
                                     f"run `make features SUITE={cfg.suite}` first")
-    print("| store | dtype | demos done | timesteps | MiB on disk | bytes/timestep | cosine vs fp32 | rel. L2 vs fp32 | cosine vs fp16 | rel. L2 vs fp16 |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| store | dtype | demos done | timesteps | MiB on disk | bytes/timestep | cosine vs fp32 | rel. L2 vs fp32 | cosine vs fp16 | rel. L2 vs fp16 | frames equal |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for p in stores:
         r = verify(p, cfg)
         f = lambda k, fmt: (fmt % r[k]) if k in r else "-"  # noqa: E731
         print(f"| {p.name} | {r['dtype']} | {r['demos_done']}/{r['demos']} | {r['timesteps']} | {r['disk_bytes'] / 2**20:.1f} "
               f"| {r['bytes_per_timestep']:.0f} | {f('cosine_vs_fp32', '%.6f')} | {f('rel_l2_vs_fp32', '%.2e')} "
-              f"| {f('cosine_vs_fp16', '%.6f')} | {f('rel_l2_vs_fp16', '%.2e')} |")
+              f"| {f('cosine_vs_fp16', '%.6f')} | {f('rel_l2_vs_fp16', '%.2e')} | {f('frames_equal', '%.2f')} |")

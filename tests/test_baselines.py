@@ -69,3 +69,19 @@ def test_evo0_trains_on_tokens_and_frames(image_store, tmp_path):
 def test_a_policy_refuses_a_store_without_its_inputs(tiny_store, tmp_path):
     with pytest.raises(ValueError, match="holds no image frames; POLICY=baku trains its own image encoder"):
         train_run(tiny_store, tmp_path / "nope", policy="baku", steps=1)
+
+
+def test_features_verify_recomputes_the_stored_frames(image_store, cache_demo_dir, tmp_path):
+    from pipeline.features_verify import VerifyConfig, verify
+    rep = verify(image_store, VerifyConfig(data=str(cache_demo_dir), sample=4))
+    assert rep["frames_equal"] == 1.0 and rep["frames_max_abs_diff"] == 0        # byte-identical frames
+    assert rep["cosine_vs_fp32"] > 0.999                                           # and the tokens still check out
+    # the control: a store whose frames differ from the demos' is caught
+    import shutil
+    import zarr
+    copy = tmp_path / "corrupt.zarr"
+    shutil.copytree(image_store, copy)
+    arr = zarr.open_array(str(copy / "images"), mode="r+")
+    arr[:] = 255 - arr[:]                       # every byte changed (a zero fill would drop chunks)
+    bad = verify(copy, VerifyConfig(data=str(cache_demo_dir), sample=4))
+    assert bad["frames_equal"] == 0.0 and bad["frames_max_abs_diff"] > 0
