@@ -81,14 +81,15 @@ def select_frames(files: dict[str, Path], tasks: list[Task], n: int, seed: int) 
     and over time within each demo (stratified: the k frames of a demo fall in k equal time bins)."""
     if n < 2:
         raise ValueError(f"frames must be >= 2 (the invariance ratio compares different frames), got {n}")
+    from sims.lerobot import no_states_reason
     rng = np.random.default_rng(seed)
     demos = []
     for task in tasks:
+        if reason := no_states_reason(files[task.name]):
+            raise ValueError(f"{files[task.name]}: {reason}; analyze re-renders frames from simulator states "
+                             f"(demos made by `make demos` have them)")
         with DemoFile(files[task.name]) as df:
             for key in df.keys:
-                if "states" not in df._group(key):
-                    raise ValueError(f"{files[task.name]}: demo {key} has no simulator 'states'; analyze re-renders "
-                                     f"frames from them (demos made by `make demos` have them)")
                 demos.append((task, files[task.name], key, df.length(key)))
     order = rng.permutation(len(demos))
     per_demo = np.bincount(np.arange(n) % len(demos), minlength=len(demos))

@@ -191,6 +191,11 @@ def normalization_stats(batches: TimestepBatches, ids: np.ndarray, policy: str) 
     stats = {"proprio_mean": prop.mean(0).tolist(), "proprio_std": prop.std(0).tolist()}
     if policy == "state":
         st = batches.state[ids][valid]
+        if not np.isfinite(st).all():
+            bad = sorted({batches.store.demos[int(d)].file for d in ids[~np.isfinite(batches.state[ids]).all(axis=(1, 2))]})
+            raise ValueError(f"feature store {batches.store.path}: the object state of {len(bad)} demo file(s) is not finite "
+                             f"({', '.join(bad[:3])}): demos without simulator states (e.g. imported from LeRobot) "
+                             f"cannot train POLICY=state")
         stats.update(state_mean=st.mean(0).tolist(), state_std=st.std(0).tolist())
     return stats
 

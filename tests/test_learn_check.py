@@ -98,3 +98,15 @@ def test_learn_check_trains_baku_on_its_own_frames_store(cache_demo_dir, tmp_pat
     ck = load_checkpoint(root / summary["policies"]["baku"]["run"] / "last.pt")
     assert ck["inputs"] == ["images"] and FeatureStore(ck["store"]).image_size == 32 and not FeatureStore(ck["store"]).has_tokens
     assert "| **BAKU" in text and "BAKU (ResNet-18 + FiLM trained from scratch on frames) on `original`" in text
+
+
+def test_state_control_refuses_a_store_without_finite_object_states(tiny_store, tmp_path):
+    """Demos without simulator states (imported from LeRobot: NaN placeholders) cannot train POLICY=state."""
+    import pytest
+    import zarr
+    copy = tmp_path / "nan.zarr"
+    shutil.copytree(tiny_store, copy)
+    arr = zarr.open_array(str(copy / "object_state"), mode="r+")
+    arr[1, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="object state of 1 demo file.* is not finite"):
+        train_run(copy, tmp_path / "st", policy="state", steps=2, batch=4, val_frac=0.0, threads=2)
