@@ -276,7 +276,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
             "random_weights": uses_random_backbone(ckpt), "policy": policy.model.cfg.name,
             "head": policy.model.cfg.head, "inputs": ckpt["inputs"], "placement": cfg.placement,
             "first": first_index(cfg), "starts": starts, "view_independent": blind_to_views and not cfg.video,
-            "ablate": cfg.ablate or None, "config": asdict(cfg)}
+            "ablate": cfg.ablate or None, "config": asdict(cfg),
+            "layers": list(ckpt["layers"]) if "tokens" in ckpt["inputs"] else None,
+            "backbone": ckpt["backbone"]["weights"] if "tokens" in ckpt["inputs"] else None}
     timing = dict.fromkeys(TIMING_PARTS, 0.0)
 
     def record(r: Running, success: bool, reason: str | None) -> None:

@@ -106,7 +106,7 @@ def find_files(paths: list[Path], name: str) -> list[Path]:
 
 def checkpoint_facts(meta: dict, cache: dict) -> dict:
     """Layers and backbone of the evaluated checkpoint (eval.json's meta, else the checkpoint file)."""
-    if "layers" in meta:
+    if "layers" in meta:          # eval.json records them (older files: read the checkpoint)
         return {"layers": meta["layers"]}
     path = meta.get("ckpt")
     if path not in cache:
