@@ -6,9 +6,13 @@ cache:    the same step with the frozen backbone run live on the batch's images,
           saves. The live backbone cost is measured on a few timesteps and scaled to the batch (on the
           CPU its time is linear in timesteps).
 memory:   peak RSS of a short training run on a small and on a 4x larger store (must not grow).
-Synthetic fp16 tokens at the real size (2 x 4 x 86 x 2048), full-size policy.
+policies: train step per policy (GeoAware, BAKU, Evo-0 BAKU, blind; MLP head) at `--policy-batch`
+          (default 64, the paper's) on in-memory batches, as a ratio to the GeoAware step; and BAKU's
+          step with bf16 autocast against fp32 (is bf16 faster on this CPU?).
+Synthetic fp16 tokens at the real size (2 x 4 x 86 x 2048; Evo-0: the final layer, 2 x 1 x 86 x 2048),
+128 px uint8 frames, full-size policies.
 
-    python -m benchmarks.bench_train [--batch 16] [--steps 6]
+    python -m benchmarks.bench_train [--part all|loader|policies] [--batch 16] [--steps 6] [--policy-batch 64]
 """
 from __future__ import annotations
 
@@ -30,23 +34,26 @@ from cache.dataset import Prefetcher, TimestepBatches, to_torch
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _train_steps(store_path: Path, batch: int, steps: int, in_memory: bool) -> float:
+def _train_steps(store_path: Path, batch: int, steps: int, in_memory: bool, policy: str = "geoaware",
+                 bf16: bool = False) -> float:
     from policy.training import TrainConfig, make_optimizer, policy_config
     from cache.store import FeatureStore
     from policy.factory import build_policy
     store = FeatureStore(store_path)
     torch.manual_seed(0)
-    cfg = TrainConfig(batch=batch)
+    cfg = TrainConfig(batch=batch, policy=policy)
     model = build_policy(policy_config(cfg, store)).train()
     opt = make_optimizer(model, cfg)
-    data = TimestepBatches(store, batch_size=batch, chunk=10, seed=0)
+    data = TimestepBatches(store, batch_size=batch, chunk=10, seed=0, tokens="tokens" in model.obs_keys,
+                           images="images" in model.obs_keys)
     cached = [data.batch(s) for s in range(steps + 1)] if in_memory else None
     source = (lambda s: cached[s]) if in_memory else None
     pre = None if in_memory else Prefetcher(data.batch, 0, steps + 1)
 
     def one(s):
         b = to_torch(source(s) if in_memory else pre.get(s))
-        loss, _ = model(b)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss, _ = model(b)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -69,6 +76,44 @@ def _live_backbone_per_timestep(n: int = 2) -> float:
     return (time.perf_counter() - t) / n
 
 
+def synthetic_policy_store(root: Path, demos: int, steps: int, layers: list[int] | None, images: bool):
+    """A store of random tokens of `layers` (None: none) and / or random 128 px frames."""
+    from benchmarks.bench_cache import FRAMES
+    from cache.store import DemoRef, FeatureStore
+    rng = np.random.default_rng(0)
+    refs = [DemoRef(0, "synthetic_demo.hdf5", f"demo_{i}", steps) for i in range(demos)]
+    shape = (2, len(layers), 86, 2048) if layers else None
+    fp = {"suite": "object", "backbone": {"weights": "synthetic"} if layers else None, "layers": layers,
+          "image_size": 126 if layers else None, "views": ["agentview", "wrist"], "dtype": "fp16" if layers else None,
+          "sources": {}, "preprocess": "synthetic" if layers else None}
+    if images:
+        fp["images"] = {"size": FRAMES[1], "views": ["agentview", "wrist"], "preprocess": "synthetic"}
+    name = ("tokens" if layers else "") + ("images" if images else "")
+    store = FeatureStore.create_or_open(root / f"{name}.zarr", fp, refs, [{"name": "t", "instruction": "x"}],
+                                        np.zeros((1, 384), np.float32), shape)
+    for i in range(demos):
+        x = rng.standard_normal((steps, *shape), dtype=np.float32).astype(np.float16) if layers else None
+        im = rng.integers(0, 256, (steps, *FRAMES), dtype=np.uint8) if images else None
+        store.write_demo(i, x, rng.uniform(-1, 1, (steps, 7)), rng.standard_normal((steps, 8)), images=im)
+    return store.path
+
+
+def bench_policies(root: Path, batch: int, steps: int) -> None:
+    tokens = synthetic_policy_store(root, 4, 32, [4, 11, 17, 23], False)
+    frames = synthetic_policy_store(root, 4, 32, None, True)
+    evo = synthetic_policy_store(root, 4, 32, [23], True)
+    t = {"geoaware": _train_steps(tokens, batch, steps, True, "geoaware"),
+         "blind": _train_steps(tokens, batch, steps, True, "blind"),
+         "baku": _train_steps(frames, batch, steps, True, "baku"),
+         "evo0": _train_steps(evo, batch, steps, True, "evo0")}
+    bf16 = _train_steps(frames, batch, steps, True, "baku", bf16=True)
+    print(f"train step per policy, batch {batch}, in-memory batches, CPU ({torch.get_num_threads()} threads), {steps} steps:")
+    print("| policy | s/step | ratio to GeoAware |\n|---|---|---|")
+    for k, v in t.items():
+        print(f"| {k} | {v:.3f} | {v / t['geoaware']:.2f} |")
+    print(f"| baku, bf16 autocast | {bf16:.3f} | {bf16 / t['geoaware']:.2f} (bf16 / fp32 = {bf16 / t['baku']:.2f}) |")
+
+
 def _rss_child(store: str, batch: int) -> None:
     _train_steps(Path(store), batch, 3, in_memory=False)
     print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
@@ -78,6 +123,9 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--steps", type=int, default=6)
+    p.add_argument("--part", default="all", choices=("all", "loader", "policies"))
+    p.add_argument("--policy-batch", type=int, default=64)
+    p.add_argument("--policy-steps", type=int, default=3)
     p.add_argument("--rss-child", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.rss_child:
@@ -86,6 +134,10 @@ def main(argv=None) -> None:
     base.mkdir(parents=True, exist_ok=True)
     root = Path(tempfile.mkdtemp(dir=base))
     try:
+        if a.part in ("all", "policies"):
+            bench_policies(root, a.policy_batch, a.policy_steps)
+        if a.part == "policies":
+            return
         small = synthetic_store(root / "small", demos=4, steps=32).path
         large = synthetic_store(root / "large", demos=16, steps=32).path
         rss = {}  # first: Linux keeps a process's peak RSS across exec, so spawn before loading big models
