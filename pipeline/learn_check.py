@@ -96,8 +96,8 @@ class Stages:
     learn-check and the smoke run). A stage that finds its outputs complete keeps the time recorded
     when it did the work."""
 
-    def __init__(self, tag: str, root: Path, placement: str = "fixed"):
-        self.tag, self.root, self.placement = tag, root, placement
+    def __init__(self, tag: str, root: Path, placement: str = "fixed", suite: str = "object"):
+        self.tag, self.root, self.placement, self.suite = tag, root, placement, suite
         self.path = root / "times.json"
         self.times = json.loads(self.path.read_text()) if self.path.is_file() else {}
 
@@ -113,18 +113,18 @@ class Stages:
 
     def demos(self, tasks: str, n: int, noise: float, workers: int) -> None:
         from .demos import DemosConfig, generate
-        self("demos", lambda: generate(DemosConfig(suite="object", tasks=tasks, n=n, noise=noise, workers=workers,
+        self("demos", lambda: generate(DemosConfig(suite=self.suite, tasks=tasks, n=n, noise=noise, workers=workers,
                                                    placement=self.placement, artifacts=str(self.root))))
 
     def features(self, tasks: str, backbone: str, progress: bool) -> Path:
         from .features import FeaturesConfig, run
-        return self("features", lambda: run(FeaturesConfig(suite="object", tasks=tasks, backbone=backbone,
+        return self("features", lambda: run(FeaturesConfig(suite=self.suite, tasks=tasks, backbone=backbone,
                                                            artifacts=str(self.root)), progress=progress).path)
 
     def frames(self, tasks: str, size: int, progress: bool) -> Path:
         """An image-only store (both views' frames at `size`) for policies that train their encoder."""
         from .features import FeaturesConfig, run
-        return self("frames", lambda: run(FeaturesConfig(suite="object", tasks=tasks, backbone="none", images=True,
+        return self("frames", lambda: run(FeaturesConfig(suite=self.suite, tasks=tasks, backbone="none", images=True,
                                                          policy_image_size=size, artifacts=str(self.root)),
                                           progress=progress).path)
 

@@ -31,6 +31,7 @@ class SmokeConfig:
     batch: int = field(default=32, metadata={"help": "training batch"})
     views: str = field(default="original,unseen_left", metadata={"help": "evaluation views"})
     episodes: int = field(default=2, metadata={"help": "evaluation episodes per task and view"})
+    max_steps: int | None = field(default=None, metadata={"help": "evaluation step limit (default: the suite's, 280)"})
     workers: int = field(default=2, metadata={"help": "simulator worker processes"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (the smoke run uses <root>/smoke)"})
 
@@ -41,13 +42,14 @@ def run_smoke(cfg: SmokeConfig, progress: bool = True) -> Path:
     from .eval import EvalConfig
     root = smoke_root(cfg.artifacts)
     print(f"smoke: {BANNER}\nsmoke: everything under {root}")
-    stages = Stages("smoke")
-    stages.demos(root, cfg.tasks, cfg.n, 0.0, cfg.workers)
-    store = stages.features(root, cfg.tasks, "vggt-tiny", progress)
+    stages = Stages("smoke", root)
+    stages.demos(cfg.tasks, cfg.n, 0.0, cfg.workers)
+    store = stages.features(cfg.tasks, "vggt-tiny", progress)
     tc = TrainConfig(steps=cfg.steps, batch=cfg.batch, val_every=250, ckpt_every=500, log_every=50)
     ckpt = stages.train("train", tc, store, run_dir(f"smoke_tiny_{cfg.steps}", root), progress)
     out = stages.eval("eval", EvalConfig(suite="object", ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views,
-                                         episodes=cfg.episodes, workers=cfg.workers, artifacts=str(root)), progress)
+                                         episodes=cfg.episodes, max_steps=cfg.max_steps, workers=cfg.workers,
+                                         artifacts=str(root)), progress)
     return write_report(cfg, root, store, ckpt, out, stages.times)
 
 

@@ -110,3 +110,16 @@ def test_state_control_refuses_a_store_without_finite_object_states(tiny_store, 
     arr[1, 0, 0] = np.nan
     with pytest.raises(ValueError, match="object state of 1 demo file.* is not finite"):
         train_run(copy, tmp_path / "st", policy="state", steps=2, batch=4, val_frac=0.0, threads=2)
+
+
+def test_make_demo_smoke_run_end_to_end_small(cache_demo_dir, tmp_path):
+    """`make demo` (pipeline/smoke.py) runs its chain: demos (found complete), features, training, eval, report."""
+    from pipeline.smoke import SmokeConfig, run_smoke
+    root = tmp_path / "smoke"
+    shutil.copytree(cache_demo_dir, root / "demos" / "object")
+    report = run_smoke(SmokeConfig(tasks="0", n=6, steps=2, batch=4, views="original", episodes=1, max_steps=2,
+                                   workers=1, artifacts=str(tmp_path)), progress=False)
+    text = report.read_text()
+    assert "RANDOM WEIGHTS" in text and "2 steps, batch 4" in text
+    data = json.loads(next((root / "runs").glob("smoke_tiny_2/eval/*/eval.json")).read_text())
+    assert len(data["episodes"]) == 1 and all(e["steps"] == 2 for e in data["episodes"].values())
