@@ -24,7 +24,10 @@ basket spread over +-10 cm), evaluation from held-out `wide` placements (seeds f
 demo's). Protocol `fixed`: LIBERO's 50 fixed init states for demos and evaluation (the previous
 protocol, where the scenes barely differ and a blind policy can pass).
 
-Everything lives under `$ARTIFACTS/learn-check/<protocol>/`; every stage resumes. Output: `report.md`
+`SUITE=calvin`: the same check on two CALVIN env D tasks (open the drawer, move the slider left),
+CALVIN's seeded scenes (demo try k on seed k, evaluation from seed 100000), 196 px backbone input.
+
+Everything lives under `$ARTIFACTS/learn-check/<protocol>/` (CALVIN: `learn-check/calvin_seeded/`); every stage resumes. Output: `report.md`
 (tables with intervals, verdicts, command, seed, stage times), `curves.png`, `summary.json`.
 """
 from __future__ import annotations
@@ -53,14 +56,18 @@ POLICY_LABEL = {"geoaware": "GeoAware (vision, random-weight vggt-tiny)",
                 "state": "state control (privileged object poses, DIAGNOSTIC)",
                 "blind": "blind control (no observation)"}
 PROTOCOLS = ("wide", "fixed")
+# Per suite: its protocols (the first is the default), default tasks and how the report names them.
+SUITE_DEFAULTS = {"object": {"protocols": PROTOCOLS, "tasks": "0,1", "title": "LIBERO-Object"},
+                  "calvin": {"protocols": ("seeded",), "tasks": "open_drawer,move_slider_left", "title": "CALVIN env D"}}
 KEEP_RECORDED_BELOW_S = 10.0   # a stage that finds its outputs complete takes seconds: keep the time it ran
 
 
 @dataclass
 class LearnCheckConfig:
-    """Learning check: demos -> features -> train -> eval on two LIBERO-Object tasks, with controls."""
-    protocol: str = field(default="wide", metadata={"help": "wide (held-out wide placements) or fixed (LIBERO's 50 init states)"})
-    tasks: str = field(default="0,1", metadata={"help": "LIBERO-Object tasks"})
+    """Learning check: demos -> features -> train -> eval on two LIBERO-Object (or CALVIN) tasks, with controls."""
+    suite: str = field(default="object", metadata={"help": "object (LIBERO-Object) or calvin (CALVIN env D)"})
+    protocol: Optional[str] = field(default=None, metadata={"help": "object: wide (held-out wide placements, default) or fixed (LIBERO's 50 init states); calvin: seeded"})
+    tasks: Optional[str] = field(default=None, metadata={"help": "tasks (default: object 0,1; calvin open_drawer,move_slider_left)"})
     n: int = field(default=50, metadata={"help": "scripted demos per task"})
     noise: float = field(default=0.1, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label)"})
     policies: str = field(default="state,blind,geoaware", metadata={"help": "state and blind (controls, quick: no tokens read) and geoaware"})
@@ -140,8 +147,14 @@ class Stages:
 
 
 def check_config(cfg: LearnCheckConfig) -> list[str]:
-    if cfg.protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {cfg.protocol!r}; valid: {', '.join(PROTOCOLS)}")
+    """Validates the config and fills the suite's defaults (protocol, tasks); returns the policies."""
+    if cfg.suite not in SUITE_DEFAULTS:
+        raise ValueError(f"learn-check runs on suite {cfg.suite!r}? valid: {', '.join(SUITE_DEFAULTS)}")
+    d = SUITE_DEFAULTS[cfg.suite]
+    cfg.protocol = cfg.protocol or d["protocols"][0]
+    cfg.tasks = cfg.tasks or d["tasks"]
+    if cfg.protocol not in d["protocols"]:
+        raise ValueError(f"unknown protocol {cfg.protocol!r} for suite {cfg.suite}; valid: {', '.join(d['protocols'])}")
     policies = [p.strip() for p in cfg.policies.split(",") if p.strip()]
     if not policies or any(p not in POLICIES for p in policies):
         raise ValueError(f"policies {cfg.policies!r}: valid entries are {', '.join(POLICIES)}")
@@ -153,10 +166,10 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
 
     from .eval import EvalConfig
     policies = check_config(cfg)
-    root = learn_check_root(cfg.artifacts) / cfg.protocol
+    root = learn_check_root(cfg.artifacts) / (cfg.protocol if cfg.suite == "object" else f"{cfg.suite}_{cfg.protocol}")
     root.mkdir(parents=True, exist_ok=True)
-    print(f"learn-check: {BANNER}\nlearn-check: protocol {cfg.protocol}, everything under {root}")
-    stages = Stages("learn-check", root, cfg.protocol)
+    print(f"learn-check: {BANNER}\nlearn-check: {cfg.suite}, protocol {cfg.protocol}, everything under {root}")
+    stages = Stages("learn-check", root, cfg.protocol, cfg.suite)
     stages.demos(cfg.tasks, cfg.n, cfg.noise, cfg.workers)
     store = stages.features(cfg.tasks, cfg.backbone, progress)
     frames = stages.frames(cfg.tasks, cfg.baku_image_size, progress) if "baku" in policies else None
@@ -170,7 +183,7 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
         ckpt = stages.train(f"train {policy}", tc, frames if policy == "baku" else store,
                             run_dir(f"learncheck_{policy}_mlp_s{cfg.seed}_{steps}", root), progress)
         runs[policy] = ckpt.parent
-        ec = EvalConfig(suite="object", ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=cfg.episodes,
+        ec = EvalConfig(suite=cfg.suite, ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=cfg.episodes,
                         max_steps=cfg.max_steps, workers=cfg.workers, placement=cfg.protocol,
                         name=f"learncheck_{cfg.protocol}_{cfg.episodes}ep")
         evals[policy] = stages.eval(f"eval {policy}", ec, progress)
@@ -234,7 +247,7 @@ def verdicts(res: dict, views: list[str]) -> list[str]:
 def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, evals: dict, times: dict,
                  argv: list[str] | None) -> Path:
     from sims.suites import parse_tasks
-    tasks = [t.name for t in parse_tasks("object", cfg.tasks)]
+    tasks = [t.name for t in parse_tasks(cfg.suite, cfg.tasks)]
     views = [v.strip() for v in cfg.views.split(",")]
     res = {p: outcomes(out, views) for p, out in evals.items()}
     meta = {p: json.loads((out / "eval.json").read_text())["meta"] for p, out in evals.items()}
@@ -243,7 +256,7 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
              f"**{BANNER}** The state control is a DIAGNOSTIC on privileged simulator state and the blind control "
              "sees nothing: controls, never baselines.", "",
              f"Command: `python -m pipeline learn-check {' '.join(argv or [])}`".rstrip() + "  (`make learn-check`)",
-             f"Seed {cfg.seed}; {cfg.n} scripted demos per task ({cfg.protocol} placements) for LIBERO-Object tasks "
+             f"Seed {cfg.seed}; {cfg.n} scripted demos per task ({cfg.protocol} placements) for {SUITE_DEFAULTS[cfg.suite]['title']} tasks "
              f"{cfg.tasks}; evaluation: {cfg.episodes} episodes per task and view, {starts}; features "
              f"`{relative(store, root)}`. Cells: success (successes/episodes, Wilson 95% interval).", ""]
     head = ["policy", "task", *views]

@@ -216,3 +216,18 @@ def test_official_dataset_errors_name_the_file_and_key(tmp_path):
         generate(DemosConfig(suite="calvin", tasks="turn_off_led", source=str(tmp_path / "s"), data=str(tmp_path / "o")))
     with pytest.raises(ValueError, match="suite 'object' \\(LIBERO\\) has no dataset importer"):
         generate(DemosConfig(suite="object", source=str(tmp_path / "s"), data=str(tmp_path / "o")))
+
+
+def test_learn_check_runs_on_calvin(tmp_path):
+    """`make learn-check SUITE=calvin`: the same chain on CALVIN (seeded scenes), tiny settings."""
+    from pipeline.learn_check import LearnCheckConfig, run_check
+    cfg = LearnCheckConfig(suite="calvin", tasks=TASK, n=1, noise=0.0, policies="blind,geoaware", steps=2,
+                           state_steps=2, batch=2, views="original", episodes=1, max_steps=3, workers=1,
+                           artifacts=str(tmp_path))
+    text = run_check(cfg, [], progress=False).read_text()
+    root = tmp_path / "learn-check" / "calvin_seeded"
+    summary = json.loads((root / "summary.json").read_text())
+    assert set(summary["policies"]) == {"blind", "geoaware"} and "CALVIN env D tasks" in text
+    eps = json.loads((root / summary["policies"]["geoaware"]["eval"] / "eval.json").read_text())
+    assert eps["meta"]["suite"] == "calvin" and eps["meta"]["placement"] == "seeded"
+    assert [e["episode"] for e in eps["episodes"].values()] == [100000]        # held-out seeded scene
