@@ -23,7 +23,6 @@ random:..) every line of the output and the report says that a random-weight bac
 """
 from __future__ import annotations
 
-import json
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -32,7 +31,7 @@ from typing import Optional
 from sims.files import write_json
 
 from .config import parse
-from .paths import artifacts_root, demos_dir, features_dir, run_dir
+from .paths import demos_dir, features_dir, run_dir
 
 PLANS = ("paper", "layers")
 

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sims.files import atomic_path, write_text
+from sims.files import pyplot, save_figure, write_text
 from sims.views import view_level
 
 from .config import parse
@@ -288,9 +288,7 @@ def error_bars(rate: np.ndarray, ci: np.ndarray) -> np.ndarray:
 
 
 def plot_table1(path: Path, evals: list[Evaluation]) -> bool:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     keys = sorted({(e.protocol, e.suite) for e in evals if not e.meta.get("ablate")})
     if not keys:
         return False
@@ -309,16 +307,12 @@ def plot_table1(path: Path, evals: list[Evaluation]) -> bool:
         ax.set_ylabel("success rate")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     return True
 
 
 def plot_levels(path: Path, evals: list[Evaluation]) -> bool:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     suites = [s for s in sorted({e.suite for e in evals}) if level_rates([e for e in evals if e.suite == s])]
     if not suites:
         return False
@@ -337,9 +331,7 @@ def plot_levels(path: Path, evals: list[Evaluation]) -> bool:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     return True
 
 

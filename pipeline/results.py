@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sims.files import atomic_path, write_text
+from sims.files import pyplot, save_figure, write_text
 
 from .stats import wilson
 
@@ -83,9 +83,7 @@ def write_reports(out: Path, results: dict, tasks: list[str], views: list[str], 
 
 
 def plot_bars(path: Path, table: dict, tasks: list[str], views: list[str]) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     unseen = [v for v in views if v != "original"]
     fig, ax = plt.subplots(figsize=(max(5, 1.2 * len(tasks)), 3.5))
     x = np.arange(len(tasks))
@@ -99,9 +97,7 @@ def plot_bars(path: Path, table: dict, tasks: list[str], views: list[str]) -> No
     ax.set_ylabel("success rate")
     ax.legend()
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_sweep(path: Path, table: dict, tasks: list[str], views: list[str]) -> None:
@@ -109,9 +105,7 @@ def plot_sweep(path: Path, table: dict, tasks: list[str], views: list[str]) -> N
     sweep = [v for v in views if v.startswith("yaw=") or v == "original"]
     if len(sweep) <= 2:
         return
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     yaws = sorted((0.0 if v == "original" else float(v.split("=")[1].split(",")[0]), v) for v in sweep)
     rate = [np.mean([table[(t, v)][0] for t in tasks if (t, v) in table]) for _, v in yaws]
     fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -121,9 +115,7 @@ def plot_sweep(path: Path, table: dict, tasks: list[str], views: list[str]) -> N
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 # ---- view invariance of embeddings (make analyze) ----------------------------------------------------
@@ -165,9 +157,7 @@ def invariance_lines(result: dict) -> list[str]:
 
 def plot_similarity(path: Path, result: dict) -> None:
     """Bars: cosine similarity with the training view per run (groups) and view (bars), with intervals."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     meta = result["meta"]
     views = [v for v in meta["views"] if v != meta["reference_view"]]
     runs = list(result["runs"])
@@ -185,16 +175,12 @@ def plot_similarity(path: Path, result: dict) -> None:
     ax.set_ylim(min(0.0, ax.get_ylim()[0]), 1.05)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_tsne(path: Path, embeddings: dict, views: list[str], seed: int = 0) -> None:
     """t-SNE of each run's embeddings of every frame at every view, coloured by view, one panel per run."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from sklearn.manifold import TSNE
     runs = list(embeddings)
     cols = min(4, len(runs))
@@ -217,6 +203,4 @@ def plot_tsne(path: Path, embeddings: dict, views: list[str], seed: int = 0) -> 
         ax.axis("off")
     axes.flat[0].legend(fontsize=6, markerscale=2)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)

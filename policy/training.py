@@ -29,7 +29,7 @@ from tqdm import tqdm
 from cache.dataset import Prefetcher, TimestepBatches, to_torch
 from cache.store import FeatureStore, code_version
 from sims.conventions import VIEW_ORDER
-from sims.files import atomic_path, write_json, write_text
+from sims.files import pyplot, save_figure, write_json, write_text
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .device import select_device
@@ -223,9 +223,7 @@ def keep_rows_until(path: Path, key: str, step: int) -> None:
 
 def plot_losses(metrics: dict[str, Path] | Path, out: Path, title: str | None = None) -> None:
     """Training (and validation) loss against step; `metrics` is one metrics.jsonl or {label: path}."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     runs = metrics if isinstance(metrics, dict) else {"": metrics}
     fig, ax = plt.subplots(figsize=(6.5, 3.8) if len(runs) > 1 else (6, 3.5))
     for label, path in runs.items():
@@ -246,9 +244,7 @@ def plot_losses(metrics: dict[str, Path] | Path, out: Path, title: str | None = 
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=120)
-    plt.close(fig)
+    save_figure(fig, out, dpi=120)
 
 
 # ---- VQ-BeT stage 1 -------------------------------------------------------------------------------

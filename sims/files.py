@@ -90,3 +90,19 @@ def file_stats(path: str | os.PathLike) -> list[int]:
     """[size, mtime_ns]: a cheap identity of a file's content, to skip work on unchanged inputs."""
     st = Path(path).stat()
     return [st.st_size, st.st_mtime_ns]
+
+
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend (imported when a plot is drawn, not before)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
+    """Write a matplotlib figure atomically (temp name, then rename) and close it."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    pyplot().close(fig)
+    return Path(path)
