@@ -4,7 +4,10 @@
 Builds a tiny pipeline on the spot (a recorded rollout -> vggt-tiny features -> a few training
 steps: random weights, a smoke policy) so that the numbers measure the loop, not the policy.
 
-    python -m benchmarks.bench_eval [--workers 2] [--episodes 4] [--max-steps 40]
+With `--policies geoaware,baku,blind` (default: geoaware only), also the per-step breakdown of each
+policy with one worker (BAKU: frames resized and its ResNet encoder; blind: nothing rendered).
+
+    python -m benchmarks.bench_eval [--workers 2] [--episodes 4] [--max-steps 40] [--policies geoaware,baku,blind]
 """
 from __future__ import annotations
 
@@ -45,11 +48,25 @@ def _tiny_checkpoint(root: Path) -> Path:
                  progress=False)
 
 
+def _policy_checkpoint(root: Path, policy: str) -> Path:
+    """A 2-step run of `policy` on the demos _tiny_checkpoint wrote (BAKU: a 128 px frames store)."""
+    from pipeline.features import FeaturesConfig, run
+    from policy.training import TrainConfig, train
+    if policy == "geoaware":
+        return root / "runs" / "bench" / "last.pt"
+    store = root / "tiny.zarr"
+    if policy == "baku":
+        store = run(FeaturesConfig(suite="object", data=str(root / "demos"), backbone="none", images=True,
+                                   out=str(root / "frames.zarr")), progress=False).path
+    return train(TrainConfig(steps=2, batch=4, policy=policy), store, root / "runs" / f"bench_{policy}", progress=False)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2)
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--max-steps", type=int, default=40)
+    p.add_argument("--policies", default="geoaware", help="policies whose 1-worker step breakdown to print")
     a = p.parse_args(argv)
     from pipeline.eval import EvalConfig, evaluate
     base = ROOT / "artifacts" / "bench"
@@ -58,7 +75,7 @@ def main(argv=None) -> None:
     try:
         ckpt = _tiny_checkpoint(root)
         rows = {}
-        for n in (1, a.workers):
+        for n in sorted({1, a.workers}):
             t = time.perf_counter()
             out = evaluate(EvalConfig(suite="object", ckpt=str(ckpt), views="original", episodes=a.episodes,
                                       max_steps=a.max_steps, workers=n, name=f"w{n}"), progress=False)
@@ -73,6 +90,16 @@ def main(argv=None) -> None:
         for n, (sps, _) in rows.items():
             print(f"| {n} | {sps:.2f} | {sps / (n * one):.2f} |")
         print("per-step breakdown, 1 worker: " + ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in rows[1][1].items()))
+        policies = [x.strip() for x in a.policies.split(",") if x.strip()]
+        if policies != ["geoaware"]:
+            print("\nper-step breakdown per policy, 1 worker (ms):")
+            print("| policy | " + " | ".join(rows[1][1]) + " |\n|" + "---|" * (len(rows[1][1]) + 1))
+            for pol in policies:
+                out = evaluate(EvalConfig(suite="object", ckpt=str(_policy_checkpoint(root, pol)), views="original",
+                                          episodes=a.episodes, max_steps=a.max_steps, workers=1, name=f"p_{pol}"),
+                               progress=False)
+                timing = json.loads((out / "eval.json").read_text())["meta"]["timing"]
+                print(f"| {pol} | " + " | ".join(f"{1e3 * timing.get(k, float('nan')):.1f}" for k in rows[1][1]) + " |")
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
