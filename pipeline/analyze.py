@@ -106,8 +106,9 @@ def select_frames(files: dict[str, Path], tasks: list[Task], n: int, seed: int) 
 
 
 def render_frames(suite: str, frames: list[Frame], views: list[View], progress: bool = True) -> Rendered:
-    """Every frame at every view, rendered from its stored simulator state (one scene per task)."""
-    from sims.env import LiberoEnv
+    """Every frame at every view, rendered from its stored simulator state (one scene per task; LIBERO
+    or CALVIN, sims/suites.py make_env)."""
+    from sims.suites import make_env
     t0 = time.perf_counter()
     scene = 0.0
     agentview = {v.name: [None] * len(frames) for v in views}
@@ -122,7 +123,7 @@ def render_frames(suite: str, frames: list[Frame], views: list[View], progress: 
             size = df.frame_shape(frames[idx[0]].demo)[0]
             states = {i: df.states(frames[i].demo)[frames[i].t] for i in idx}
         t_scene = time.perf_counter()
-        with LiberoEnv(suite, task, image_size=size) as env:
+        with make_env(suite, task, image_size=size) as env:
             env.reset(0)
             scene += time.perf_counter() - t_scene
             for view in views:

@@ -231,3 +231,13 @@ def test_learn_check_runs_on_calvin(tmp_path):
     eps = json.loads((root / summary["policies"]["geoaware"]["eval"] / "eval.json").read_text())
     assert eps["meta"]["suite"] == "calvin" and eps["meta"]["placement"] == "seeded"
     assert [e["episode"] for e in eps["episodes"].values()] == [100000]        # held-out seeded scene
+
+
+def test_analyze_on_calvin_gives_cosine_one_at_the_training_view(ckpt, demos, tmp_path):
+    from pipeline.analyze import AnalyzeConfig, analyze
+    out = analyze(AnalyzeConfig(suite="calvin", ckpt=str(ckpt), data=str(demos.parent), views="original,unseen_high",
+                                frames=4, tsne=False, artifacts=str(tmp_path)), progress=False)
+    runs = json.loads((out / "analysis.json").read_text())["runs"]
+    for name, r in runs.items():
+        assert r["views"]["original"]["cosine"] == pytest.approx(1.0, abs=1e-6), name
+        assert r["views"]["unseen_high"]["cosine"] < 1 - 1e-5, name
