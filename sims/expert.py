@@ -47,6 +47,9 @@ KR = 1.0 / 0.065           # rotation: full action for 0.065 rad error (~ one st
 # Far from the base the arm cannot hold the hand vertical (elbow at its limit): lean the hand's top
 # back toward the robot by up to TILT_MAX, starting at TILT_FROM metres (horizontal, base to target).
 TILT_FROM, TILT_GAIN, TILT_MAX = 0.62, 2.0, 0.4
+# Pushing a drawer shut: the hand's approach axis tipped this far (rad) from straight down toward the
+# push, finger tips on the drawer front (keeps the forearm off the cabinet top, adds reach).
+PUSH_LEAN = 0.8
 
 
 class ExpertFailure(Exception):
@@ -351,16 +354,32 @@ class Expert:
         if float(m @ (self.base_xy - base_xy)) > 0:         # the face looks away from the robot: pull
             yield from self._pull_handle(goal, j, target, s, m)
             return
-        z = max(s.lo[2] + FINGER_BELOW_EEF + 0.01, s.hi[2] - 0.022)
-        start = np.r_[base_xy - 0.025 * m, z]
-        yaw = _wrap_half_pi(np.arctan2(m[1], m[0]))          # closing axis across the push: thin palm
-        yield from self.transit(np.r_[start[:2], s.hi[2] + 0.06], yaw, GRIP_CLOSE)
-        yield from self.move(start, GRIP_CLOSE, yaw, tol=0.006, speed=0.6, max_steps=60)
+        # the hand leans back (top away from the push) with the finger tips on the face: a vertical
+        # hand far from the base runs out of reach and lays the forearm over the cabinet top
+        R = self._lean_rot(m, PUSH_LEAN)
+        approach = R[:, 2]
+        tip_z = max(s.lo[2] + 0.012, s.hi[2] - 0.022 - FINGER_BELOW_EEF)
+        contact = np.r_[base_xy, tip_z] - FINGER_BELOW_EEF * approach - np.r_[0.004 * m, 0.0]
+        start = contact - np.r_[0.025 * m, 0.0]
+        above = np.r_[start[:2], max(start[2], s.hi[2]) + 0.06]
+        yield from self.transit(above, None, GRIP_CLOSE)
+        yield from self.move(above, GRIP_CLOSE, R, tol=0.01, max_steps=40)
+        yield from self.move(start, GRIP_CLOSE, R, tol=0.006, speed=0.6, max_steps=60)
         push = abs(dq) + 0.02
-        yield from self.move(start + np.r_[m * (push + 0.025), 0.0], GRIP_CLOSE, yaw, tol=0.005, speed=0.5,
+        yield from self.move(start + np.r_[m * (push + 0.025), 0.0], GRIP_CLOSE, R, tol=0.005, speed=0.5,
                              max_steps=80)
-        yield from self.move(self.eef - np.r_[m * 0.04, 0.0], GRIP_CLOSE, yaw, tol=0.01, max_steps=20)
+        yield from self.move(self.eef - np.r_[m * 0.04, 0.0], GRIP_CLOSE, R, tol=0.01, max_steps=20)
         yield from self.move(self.eef + np.r_[0, 0, 0.06], GRIP_CLOSE, None, tol=0.01, max_steps=30)
+
+    def _lean_rot(self, m: np.ndarray, lean: float) -> np.ndarray:
+        """Hand rotation for pushing along horizontal unit m: fingers side by side across the push
+        (closing axis horizontal, perpendicular to m, the sign nearest the current one), the approach
+        axis tipped from straight down toward m by `lean` rad."""
+        closing = np.r_[-m[1], m[0], 0.0]
+        if float(closing @ self.eef_rot[:, 1]) < 0:
+            closing = -closing
+        approach = np.r_[np.sin(lean) * m, -np.cos(lean)]
+        return np.c_[np.cross(closing, approach), closing, approach]
 
     def _pull_handle(self, goal: Goal, j, target: float, s, m: np.ndarray):
         """Open a drawer by its handle: the hand turned horizontal, pointing into the drawer front,
@@ -379,7 +398,7 @@ class Expert:
         yield from self.move(pre, GRIPPER_OPEN, R, tol=0.01, max_steps=80)
         yield from self.move(grasp, GRIPPER_OPEN, R, tol=0.005, speed=0.5, max_steps=60)
         yield from self.close_gripper()
-        pull = abs(target - j.qpos) + 0.01
+        pull = abs(target - j.qpos) + 0.03        # the handle slips a centimetre or two; the joint limit stops it
         yield from self.move(grasp + np.r_[m * pull, 0.0], GRIP_CLOSE, R, tol=0.006, speed=0.5, max_steps=80)
         yield from self.open_gripper()
         yield from self.move(self.eef + np.r_[m * 0.06, 0.0], GRIPPER_OPEN, R, tol=0.01, max_steps=30)
@@ -425,12 +444,37 @@ class Expert:
         center = s.center
         short_ax = np.array([-long_ax[1], long_ax[0]])
         if ext_short <= MAX_OPENING:
-            # close across the short side; a round footprint (cans) may take any yaw: keep the current one
-            if ext_long - ext_short < 0.01:
-                yaw = _wrap_half_pi(self.eef_yaw)
-            else:
-                yaw = _wrap_half_pi(np.arctan2(short_ax[1], short_ax[0]) - np.pi / 2)
+            # close across the short side; a round footprint (cans) may take any yaw: the current one
+            # unless the open hand would come down on a neighbour (wide placements put a tall can next
+            # to the target): then the clear yaw nearest to it, else a higher grasp
             z = max(support + FINGER_BELOW_EEF + 0.002, s.hi[2] - min(0.035, 0.55 * h))
+            if ext_long - ext_short < 0.01:
+                yaw0 = _wrap_half_pi(self.eef_yaw)
+                yaws = [_wrap_half_pi(yaw0 + d) for d in (0.0, 0.26, -0.26, 0.52, -0.52, 0.79, -0.79, 1.05, -1.05,
+                                                          1.31, -1.31, np.pi / 2)]
+            else:
+                yaw0 = _wrap_half_pi(np.arctan2(short_ax[1], short_ax[0]) - np.pi / 2)
+                yaws = [yaw0]    # the closing axis is fixed by the shape; only the height can change
+            p = np.r_[center[:2], z]
+            # the finger tips just over the support read as a few mm of overlap: not a neighbour
+            tol = max(0.0, support - (z - FINGER_BELOW_EEF)) + 0.006
+            best = None
+            for yaw in yaws:
+                hit = self._hand_collision(p, yaw, name)
+                if hit <= tol:
+                    best = (yaw, z, 0.0)
+                    break
+                if best is None or hit < best[2]:
+                    best = (yaw, z, hit)
+            yaw, z, hit = best
+            if hit > 0.0:
+                z_hi = max(z, s.hi[2] - 0.012)     # keep at least 12 mm of the object between the pads
+                z = min(z + hit, z_hi)
+                hit = self._hand_collision(np.r_[center[:2], z], yaw, name)
+                self._note(f"across grasp {name}: hand blocked at every yaw; grasp raised to z {z:.3f}, "
+                           f"overlap left {1000 * hit:.0f} mm")
+            elif yaw != yaws[0]:
+                self._note(f"across grasp {name}: yaw {yaws[0]:.2f} blocked, using {yaw:.2f}")
             return Grasp(np.r_[center[:2], z], yaw, "across")
         return self._rim_grasp(name, s, place_xy)
 
@@ -540,6 +584,7 @@ class Expert:
         if self._pushable(goal):
             yield from self._push(goal)
             return
+        yield from self._open_wider(goal)
         for attempt in range(self.max_retries + 1):
             if sc.holds(goal):
                 return
@@ -614,15 +659,20 @@ class Expert:
         s = sc.shape(goal.subject)
         floor = sc.surface_z(reg.center[:2], reg.center[2] + half[2], exclude=(goal.subject,), depth=0.5)
         floor = reg.center[2] - half[2] if floor is None else floor
-        # the object's own footprint (points around its body position, as it is held now)
+        # the object's own footprint (its outline around its body position, as it is held now),
+        # as a convex polygon: support distance along 24 directions
         rel = s.points[:, :2] - sc.pos(goal.subject)[:2]
-        pick = np.linspace(0, len(rel) - 1, min(len(rel), 40)).astype(int)
-        rel = np.r_[np.zeros((1, 2)), rel[pick]]
+        dirs = np.c_[np.cos(np.linspace(0, 2 * np.pi, 24, endpoint=False)),
+                     np.sin(np.linspace(0, 2 * np.pi, 24, endpoint=False))]
+        support = (rel @ dirs.T).max(0)
+        cells, bad = self._region_map(goal, floor, float(support.max()) + 0.02)
 
         def blocked(xy, margin) -> int:
-            pts = rel * (1.0 + margin / max(1e-3, float(np.linalg.norm(rel, axis=1).max()))) + xy
-            return sum(sc.surface_z(q, floor + 0.005, exclude=(goal.subject,), depth=1.0, up=True) is not None
-                       for q in pts)
+            """Map cells under the footprint (grown by margin) with something above them (a closed
+            drawer over this one) or, going into a container, higher than its floor (a drawer's
+            front wall, a basket's rim): the object would not go down there and sit flat."""
+            inside = ((cells - xy) @ dirs.T <= support + margin).all(1)
+            return int((inside & bad).sum())
 
         # several objects go onto one region (two moka pots on a stove): give each its own slot
         # along the region's longer side, so the first does not take the middle
@@ -634,17 +684,101 @@ class Expert:
             prefer[ax] += -0.6 * half[ax] + 1.2 * half[ax] * k / (K - 1)
         cands = [prefer] + [reg.center[:2] + np.r_[fx * half[0], fy * half[1]] * 0.8
                             for fx in np.linspace(-1, 1, 7) for fy in np.linspace(-1, 1, 7)]
+        fine = [reg.center[:2] + np.r_[fx * half[0], fy * half[1]] * 0.9
+                for fx in np.linspace(-1, 1, 19) for fy in np.linspace(-1, 1, 19)]
         cands.sort(key=lambda c: float(np.linalg.norm(c - prefer)))
-        for margin in (0.015, 0.008, 0.0):   # room around the object, as much as the region allows
-            for c in cands:
+        fine.sort(key=lambda c: float(np.linalg.norm(c - prefer)))
+        self.spot_free = True
+        # room around the object, as much as the region allows; a tight fit (a bowl in a drawer)
+        # needs a finer search
+        for margin, grid in ((0.015, cands), (0.008, cands), (0.004, fine), (0.0, fine)):
+            for c in grid:
                 if blocked(c, margin) == 0:
                     if np.linalg.norm(c - reg.center[:2]) > 1e-6:
                         self._note(f"{goal}: placing at {np.round(c, 3)} (region centre "
                                    f"{np.round(reg.center[:2], 3)}, margin {1000 * margin:.0f} mm)")
                     return c
         best = min(cands, key=lambda c: blocked(c, 0.0))
+        self.spot_free = False
         self._note(f"{goal}: no open spot in the region; least covered {np.round(best, 3)}")
         return best
+
+    def _region_map(self, goal: Goal, floor: float, pad: float, step: float = 0.005):
+        """Cells (x, y) over the target region grown by `pad`, and whether each is covered from above
+        (ray up from just over the floor) or, for `in`, stands higher than the floor (ray down)."""
+        sc = self.scene
+        key = (self.env.steps, str(goal), round(pad, 3))
+        if getattr(self, "_map_key", None) == key:
+            return self._map
+        reg = sc.region(goal.target)
+        half = reg.half_extent_world()[:2] + pad
+        xs = np.arange(-half[0], half[0] + 1e-9, step) + reg.center[0]
+        ys = np.arange(-half[1], half[1] + 1e-9, step) + reg.center[1]
+        cells = np.array([(x, y) for x in xs for y in ys])
+        bad = np.zeros(len(cells), bool)
+        ex = (goal.subject,)
+        for i, q in enumerate(cells):
+            if sc.surface_z(q, floor + 0.005, exclude=ex, depth=1.0, up=True) is not None:
+                bad[i] = True
+            elif goal.predicate == "in":
+                under = sc.surface_z(q, floor + 0.08, exclude=ex, depth=0.2)
+                bad[i] = under is not None and under > floor + 0.008
+        self._map_key, self._map = key, (cells, bad)
+        return cells, bad
+
+    def _open_wider(self, goal: Goal):
+        """Placing into a drawer that is open but not enough for the object to go down flat: pull
+        the drawer out to the end of its joint range first."""
+        sc = self.scene
+        if goal.predicate != "in" or not sc.is_region(goal.target) or not sc.joints(goal.target):
+            return
+        self._target_xy(goal)
+        if self.spot_free:
+            return
+        opener = Goal("open", (goal.target,))
+        rng = sc.articulation_range(opener)
+        for j in sc.joints(goal.target):
+            if j.kind != "slide" or rng is None:
+                continue
+            # the open end of the range: the joint limit on the side of the open interval
+            lim = j.limits[0] if abs(rng[0] - j.limits[0]) <= abs(rng[1] - j.limits[1]) else j.limits[1]
+            if abs(lim - j.qpos) < 0.004:
+                continue
+            target = lim - np.sign(lim - j.qpos) * 0.001
+            self._note(f"{goal}: no room for {goal.subject}; opening {j.name} {j.qpos:.3f} -> {target:.3f}")
+            self.phase = f"{goal}: open wider"
+            yield from self._push_front_wall(goal, j, target)
+
+    def _push_front_wall(self, goal: Goal, j, target: float):
+        """Slide an open drawer further out: the closed fingers go down inside it, just behind its
+        front wall (found by rays along the slide axis from the region's centre: where the floor
+        rises), and push the wall outward."""
+        sc = self.scene
+        m = np.sign(target - j.qpos) * j.axis[:2]
+        m = m / max(1e-6, np.linalg.norm(m))
+        reg = sc.region(goal.target)
+        half = reg.half_extent_world()
+        floor = sc.surface_z(reg.center[:2], reg.center[2] + half[2], depth=0.5)
+        if floor is None:
+            return
+        wall = None
+        for t in np.arange(0.0, 0.3, 0.003):
+            z = sc.surface_z(reg.center[:2] + t * m, floor + 0.1, depth=0.3)
+            if z is not None and z > floor + 0.02:
+                wall = t
+                break
+        if wall is None:
+            self._note(f"{goal}: no front wall found along {np.round(m, 2)}")
+            return
+        p = reg.center[:2] + (wall - FINGER_B - 0.006) * m
+        yaw = _wrap_half_pi(np.arctan2(m[1], m[0]))          # fingers side by side across the push
+        z = floor + 0.02 + FINGER_BELOW_EEF
+        self._note(f"{goal}: pushing the front wall at {np.round(p, 3)} by {abs(target - j.qpos):.3f}")
+        yield from self.transit(np.r_[p, floor + 0.12], yaw, GRIP_CLOSE)
+        yield from self.move(np.r_[p, z], GRIP_CLOSE, yaw, tol=0.006, speed=0.6, max_steps=60)
+        yield from self.move(np.r_[p + m * (abs(target - j.qpos) + 0.01), z], GRIP_CLOSE, yaw, tol=0.005,
+                             speed=0.4, max_steps=40)
+        yield from self.move(self.eef + np.r_[0, 0, 0.1], GRIP_CLOSE, None, tol=0.01, max_steps=30)
 
     def _surface_below(self, xy: np.ndarray, obj: str) -> float:
         z = self.scene.surface_z(xy, 2.0, exclude=(obj,), depth=3.0)

@@ -174,3 +174,51 @@ def test_unsolvable_task_gives_up_after_ten_tries_and_cli_exits_2(tmp_path, monk
                    "--data", str(tmp_path)])
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert rc == 2 and err.startswith("error: task") and "failed all 10 tries" in err
+
+
+# ---- expert geometry without a simulator (stub env / scene) ------------------------------------
+class _StubEnv:
+    steps = 0
+    raw_obs = {"robot0_eef_quat": np.array([1.0, 0.0, 0.0, 0.0]),   # xyzw: hand pointing down, yaw 0
+               "robot0_eef_pos": np.array([0.0, 0.0, 1.1])}
+
+
+def _stub_expert():
+    from sims.expert import Expert
+    ex = Expert.__new__(Expert)
+    ex.env, ex.log = _StubEnv(), []
+    return ex
+
+
+def test_drawer_push_rotation_leans_the_hand_toward_the_push():
+    from sims.expert import PUSH_LEAN
+    ex = _stub_expert()
+    m = np.array([1.0, 0.0])
+    R = ex._lean_rot(m, PUSH_LEAN)
+    assert np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+    assert np.allclose(R[:, 2], [np.sin(PUSH_LEAN), 0.0, -np.cos(PUSH_LEAN)])   # tips forward and down
+    assert abs(R[2, 1]) < 1e-9 and abs(R[:2, 1] @ m) < 1e-9                       # fingers side by side
+    assert R[:, 1] @ ex.eef_rot[:, 1] > 0                                          # least wrist turn
+
+
+def test_across_grasp_turns_away_from_a_neighbour_that_blocks_the_hand():
+    """A round can whose default yaw puts the open hand on a neighbour is taken at a clear yaw; with
+    every yaw blocked the grasp is raised instead (never below the support)."""
+    from sims.bddl_goals import Shape
+    ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    ring = np.c_[0.03 * np.cos(ang), 0.03 * np.sin(ang)]
+    pts = np.r_[np.c_[ring, np.full(16, 0.90)], np.c_[ring, np.full(16, 1.00)]]
+
+    class Sc:
+        def shape(self, name):
+            return Shape(pts, pts.min(0), pts.max(0))
+
+    ex = _stub_expert()
+    ex.scene = Sc()
+    ex._hand_collision = lambda p, yaw, obj: 0.03 if abs(yaw) < 0.1 else 0.0
+    g = ex._grasp_for("can")
+    assert g.kind == "across" and abs(g.yaw) >= 0.2
+    z_free = g.pos[2]
+    ex._hand_collision = lambda p, yaw, obj: 0.03 if p[2] < z_free + 0.02 else 0.0
+    g2 = ex._grasp_for("can")
+    assert g2.pos[2] > z_free and g2.pos[2] <= pts[:, 2].max() - 0.012 + 1e-9
