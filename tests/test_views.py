@@ -76,7 +76,7 @@ def test_resolve_views_sets_lists_and_parametric_groups():
 @pytest.mark.parametrize("spec,needle", [
     ("sideways", "unknown view 'sideways'; valid: original, unseen_left"),
     ("yaw=abc", "yaw='abc' is not a number"),
-    ("tilt=5", "unknown parameter 'tilt'"),
+    ("roll=5", "unknown parameter 'roll'"),
     ("dist=0", "dist must be > 0"),
 ])
 def test_bad_view_names_give_one_line_errors(spec, needle):
@@ -96,3 +96,36 @@ def test_intrinsics_and_extrinsics_project_the_pivot_to_the_image_centre():
     right = pivot + np.array([0, 0.1, 0])    # the camera looks along -x, so +y is image right
     (u_up, v_up), (u_r, v_r) = cam.project(np.stack([up, right]))
     assert v_up < 64 and u_r > 64
+
+
+def test_pan_and_tilt_turn_the_camera_in_place_by_their_angles():
+    from sims.views import quat_to_mat
+    pos, quat, z = DEFAULTS["tabletop"]
+    pos, quat = np.array(pos), np.array(quat)
+    pivot = optical_axis_pivot(pos, quat, z)
+    R0 = quat_to_mat(View("o").pose(pos, quat, pivot)[1])
+    for kw, angle in ((dict(pan=10.0), 10.0), (dict(tilt=-7.0), 7.0)):
+        p, q = View("t", **kw).pose(pos, quat, pivot)
+        R = quat_to_mat(q)
+        assert np.array_equal(p, pos)                                            # in place
+        cos = float(np.clip(R[:, 2] @ R0[:, 2], -1, 1))                         # optical axis turned by the angle
+        assert math.degrees(math.acos(cos)) == pytest.approx(angle, abs=1e-3)
+    left = quat_to_mat(View("l", pan=10.0).pose(pos, quat, pivot)[1])
+    assert float(-left[:, 2] @ R0[:, 0]) < 0                                     # positive pan looks to the left
+    up = quat_to_mat(View("u", tilt=5.0).pose(pos, quat, pivot)[1])
+    assert float(-up[:, 2] @ R0[:, 1]) > 0                                       # positive tilt looks up
+
+
+def test_camera_shift_levels_grow_with_the_level():
+    from sims.views import level_views, view_level
+    views = resolve_views("levels")
+    assert [v.name for v in views] == [f"level{L}{v}" for L in range(1, 6) for v in "ab"]
+    assert [v.name for v in resolve_views("level3")] == ["level3a", "level3b"]
+    a = [v for v in views if v.name.endswith("a")]
+    assert [v.yaw for v in a] == [15, 30, 45, 60, 75] and a[-1].dist == 2.0 and a[-1].pan == 10
+    b = [v for v in views if v.name.endswith("b")]
+    assert all(v.elev == 15 for v in b) and b[-1].yaw == -75 and b[-1].tilt == 10
+    assert [view_level(v.name) for v in level_views()] == [1, 1, 2, 2, 3, 3, 4, 4, 5, 5]
+    assert view_level("original") == 0 and view_level("unseen_left") is None
+    with pytest.raises(ValueError, match="valid: level1..level5"):
+        resolve_views("level6")
