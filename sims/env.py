@@ -94,6 +94,11 @@ class LiberoEnv:
     def sim(self):
         return self._env.sim
 
+    @property
+    def objects_of_interest(self) -> tuple[str, ...]:
+        """The BDDL problem's `obj_of_interest` (object names, e.g. the target and its container)."""
+        return tuple(self._env.env.obj_of_interest)
+
     def _camera_id(self) -> int:
         return self.sim.model.camera_name2id(MOVABLE_CAMERA)
 

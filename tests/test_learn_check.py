@@ -26,9 +26,21 @@ def test_object_state_layout_reads_object_poses_from_the_flat_state(object_env):
     assert np.all(obj[49:] == 0)                                                 # zero padding
 
 
+def test_state_layout_keeps_the_objects_of_interest_in_their_order(object_env):
+    env = object_env
+    assert env.objects_of_interest == ("alphabet_soup_1", "basket_1")
+    index, names = object_state_layout(env.sim.model, ["basket_1", "alphabet_soup_1"])
+    assert len(index) == 14 and names[0] == "basket_1_joint0[0]" and names[7] == "alphabet_soup_1_joint0[0]"
+    assert position_offsets(names) == [0, 7]
+    obj = object_state(env.sim_state()[None], index, 14)[0]
+    for k, body in ((0, "basket_1_main"), (7, "alphabet_soup_1_main")):
+        assert np.allclose(obj[k:k + 3], env.sim.data.body_xpos[env.sim.model.body_name2id(body)], atol=1e-6)
+    assert object_state_layout(env.sim.model, ["no_such_object"]) == ([], [])
+
+
 def test_store_holds_the_object_state_of_every_step(tiny_store, cache_demo_dir):
     store = FeatureStore(tiny_store)
-    assert store.state_dim == 49
+    assert store.state_dim == 14                  # task 0's objects of interest: alphabet soup, basket
     index = store.tasks[0]["object_state_index"]
     with DemoFile(list_demo_files(cache_demo_dir)[0]) as df:
         d = df.demo(store.demos[2].key)
@@ -44,10 +56,10 @@ def test_state_policy_trains_without_tokens_and_normalises_its_input(tiny_store,
     assert rows[-1]["train_loss"] < rows[0]["train_loss"] / 5, (rows[0], rows[-1])
     ck = load_checkpoint(ckpt)
     assert ck["inputs"] == ["state"]
-    assert ck["policy_config"]["name"] == "state" and ck["policy_config"]["state_dim"] == 49
-    assert ck["policy_config"]["state_pos_offsets"] == [0, 7, 14, 21, 28, 35, 42]
+    assert ck["policy_config"]["name"] == "state" and ck["policy_config"]["state_dim"] == 14
+    assert ck["policy_config"]["state_pos_offsets"] == [0, 7]
     model = build_from_checkpoint(ck)
-    assert model.state_encoder[0].in_features == 49 + 7 * 3        # + each object's offset to the hand
+    assert model.state_encoder[0].in_features == 14 + 2 * 3        # + each object's offset to the hand
     st = np.asarray(FeatureStore(tiny_store).root["object_state"][0, :12])
     assert torch.allclose(model.state_mean, torch.tensor(ck["normalization"]["state_mean"]))
     assert float(model.state_std.min()) >= model.STATE_STD_FLOOR * 0.999  # constant coordinates are not blown up
