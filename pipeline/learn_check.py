@@ -53,7 +53,7 @@ TARGETS = {"state": 0.80, "geoaware": 0.50, "baku": 0.50}   # success on the ori
 POLICIES = ("state", "blind", "geoaware", "baku")
 POLICY_LABEL = {"geoaware": "GeoAware (vision, random-weight vggt-tiny)",
                 "baku": "BAKU (ResNet-18 + FiLM trained from scratch on frames)",
-                "state": "state control (privileged object poses, DIAGNOSTIC)",
+                "state": "state control (privileged poses of the task's objects, DIAGNOSTIC)",
                 "blind": "blind control (no observation)"}
 PROTOCOLS = ("wide", "fixed")
 # Per suite: its protocols (the first is the default), default tasks and how the report names them.

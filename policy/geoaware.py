@@ -33,6 +33,7 @@ class PolicyConfig:
     head_options: dict = field(default_factory=dict)   # extra fields of the head's config (e.g. VQ-BeT's)
     state_dim: int = 0       # POLICY=state only: width of the privileged object state
     state_pos_offsets: list = field(default_factory=list)  # POLICY=state: where free objects' xyz start in it
+    state_fine_scale: float = 0.0   # POLICY=state: > 0 adds tanh(offset to the hand / scale) (0: checkpoints before it)
     baku: dict = field(default_factory=dict)   # POLICY=baku / evo0: fields of policy.baku.BakuConfig
 
     def to_dict(self) -> dict:
@@ -114,7 +115,7 @@ class StatePolicy(GeoAwarePolicy):
         if cfg.state_dim < 1:
             raise ValueError("policy 'state' needs state_dim >= 1 (the store's object_state width)")
         e = cfg.encoders
-        n_in = cfg.state_dim + 3 * len(cfg.state_pos_offsets)
+        n_in = cfg.state_dim + 3 * len(cfg.state_pos_offsets) * (2 if cfg.state_fine_scale > 0 else 1)
         self.state_encoder = nn.Sequential(nn.Linear(n_in, e.hidden), nn.ReLU(), nn.Linear(e.hidden, e.d_repr))
         self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
         self.register_buffer("state_std", torch.ones(cfg.state_dim))
@@ -123,12 +124,17 @@ class StatePolicy(GeoAwarePolicy):
 
     def observation(self, obs: dict, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         """Object state, z-scored, plus every free object's position relative to the hand (robosuite's
-        `<obj>_to_eef_pos` idea, scaled by 1/REL_SCALE): grasp and release depend on that difference."""
+        `<obj>_to_eef_pos` idea, scaled by 1/REL_SCALE): grasp and release depend on that difference.
+        With `state_fine_scale` (training's default 1 cm) also tanh(offset / scale): millimetres of
+        misalignment above a grasp are 0.1-0.3 units here where they are 0.01-0.03 in the coarse copy
+        (a hand 1 cm off the can descended onto its lid and stalled, issue 14)."""
         state = obs["state"]
         x = [(state - self.state_mean) / self.state_std]
         if len(self.pos_index):
             rel = state[:, self.pos_index].view(len(state), -1, 3) - proprio[:, None, :3]
             x.append(rel.flatten(1) / self.REL_SCALE)
+            if self.cfg.state_fine_scale > 0:
+                x.append(torch.tanh(rel.flatten(1) / self.cfg.state_fine_scale))
         return self.state_encoder(torch.cat(x, dim=-1))[:, None]                          # [B, 1, D]
 
     def set_normalization(self, proprio_mean, proprio_std, state_mean=None, state_std=None, **extra) -> None:

@@ -55,6 +55,7 @@ class TrainConfig:
     vq_lr: float = field(default=1e-3, metadata={"help": "VQ-BeT stage 1: Adam learning rate (reference: 1e-3)"})
     vq_batch: int = field(default=512, metadata={"help": "VQ-BeT stage 1: chunks per step"})
     chunk: int = field(default=10, metadata={"help": "action chunk length K"})
+    state_fine_scale: float = field(default=0.01, metadata={"help": "POLICY=state: also tanh(object offset to the hand / this, m); 0 = off"})
     d_conv: int = field(default=256, metadata={"help": "projector conv channels"})
     conv_layers: int = field(default=1, metadata={"help": "projector conv layers per backbone layer"})
     shared_projector: bool = field(default=True, metadata={"help": "one projector for both views"})
@@ -162,6 +163,7 @@ def policy_config(cfg: TrainConfig, store: FeatureStore) -> PolicyConfig:
         pc.state_dim = store.state_dim
         # free objects' positions common to every task (same offsets): also given relative to the hand
         pc.state_pos_offsets = state_pos_offsets(store)
+        pc.state_fine_scale = cfg.state_fine_scale
     pc.head_options = parse_head_options(cfg.head, cfg.head_options)
     if "images" in POLICIES[cfg.policy].obs_keys:
         pc.baku = {"image_size": store.image_size, "aug": cfg.aug}

@@ -59,11 +59,36 @@ def test_state_policy_trains_without_tokens_and_normalises_its_input(tiny_store,
     assert ck["policy_config"]["name"] == "state" and ck["policy_config"]["state_dim"] == 14
     assert ck["policy_config"]["state_pos_offsets"] == [0, 7]
     model = build_from_checkpoint(ck)
-    assert model.state_encoder[0].in_features == 14 + 2 * 3        # + each object's offset to the hand
+    # + each object's offset to the hand, coarse (/ 10 cm) and fine (tanh of / 1 cm)
+    assert ck["policy_config"]["state_fine_scale"] == 0.01
+    assert model.state_encoder[0].in_features == 14 + 2 * 3 * 2
     st = np.asarray(FeatureStore(tiny_store).root["object_state"][0, :12])
     assert torch.allclose(model.state_mean, torch.tensor(ck["normalization"]["state_mean"]))
     assert float(model.state_std.min()) >= model.STATE_STD_FLOOR * 0.999  # constant coordinates are not blown up
     assert np.allclose(ck["normalization"]["state_mean"], st.mean(0), atol=0.05)
+
+
+def test_fine_offsets_resolve_millimetres_that_the_coarse_copy_hardly_shows():
+    from policy.geoaware import PolicyConfig, StatePolicy
+    torch.manual_seed(0)
+    coarse, fine = (StatePolicy(PolicyConfig(name="state", state_dim=7, state_pos_offsets=[0], state_fine_scale=s))
+                    for s in (0.0, 0.01))
+    assert coarse.state_encoder[0].in_features == 10 and fine.state_encoder[0].in_features == 13
+    proprio = torch.zeros(2, 8)
+    state = torch.zeros(2, 7)
+    state[1, 1] = 0.003                                     # the object 3 mm off the hand in y
+    seen = {}
+
+    def grab(module, inputs, output):
+        seen["x"] = inputs[0]
+    fine.state_encoder[0].register_forward_hook(grab)
+    fine.observation({"state": state}, torch.zeros(2, 384), proprio)
+    d = (seen["x"][1] - seen["x"][0]).abs()
+    assert abs(float(d[7 + 1]) - 0.03) < 1e-5                       # coarse copy: 3 mm / 10 cm
+    assert abs(float(d[10 + 1]) - np.tanh(0.3)) < 1e-5              # fine copy: tanh(3 mm / 1 cm)
+    assert float(torch.tanh(torch.tensor(0.5 / 0.01))) > 0.999      # and saturates far away (50 cm)
+    # checkpoints written before the fine copy existed load as before (the config field defaults to 0)
+    assert PolicyConfig.from_dict({k: v for k, v in fine.cfg.to_dict().items() if k != "state_fine_scale"}).state_fine_scale == 0.0
 
 
 def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
