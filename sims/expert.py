@@ -50,6 +50,9 @@ TILT_FROM, TILT_GAIN, TILT_MAX = 0.62, 2.0, 0.4
 # Pushing a drawer shut: the hand's approach axis tipped this far (rad) from straight down toward the
 # push, finger tips on the drawer front (keeps the forearm off the cabinet top, adds reach).
 PUSH_LEAN = 0.8
+# Pushing a dish from inside: the finger tips are commanded this far (m) below its floor, so the hand
+# presses down and does not ride up the inner slope of the rim.
+PUSH_PRESS = 0.015
 
 
 class ExpertFailure(Exception):
@@ -538,38 +541,19 @@ class Expert:
         return abs(sc.region(goal.target).center[2] - s.lo[2]) < 0.03
 
     def _push(self, goal: Goal):
-        """Slide the object over the surface with the closed fingers held low behind it, steering
-        so that the pushing point stays on the line from the target through the object."""
+        """Slide the object over the surface to the target region. A dish (its floor lower than its
+        rim) is pushed from inside; anything else from behind."""
         sc = self.scene
         obj = goal.subject
         for attempt in range(self.max_retries + 1):
             if sc.holds(goal):
                 return
             s = sc.shape(obj)
-            radius = 0.5 * float(np.max(s.hi[:2] - s.lo[:2]))
-            z = s.lo[2] + FINGER_BELOW_EEF + 0.006
-            tgt = sc.region(goal.target).center[:2]
-            pos = sc.pos(obj)[:2]
-            u = (tgt - pos) / max(1e-6, np.linalg.norm(tgt - pos))
-            yaw = _wrap_half_pi(np.arctan2(u[1], u[0]))      # fingers side by side across the push
-            start = pos - u * (radius + 0.03)
-            yield from self.transit(np.r_[start, s.hi[2] + 0.05], yaw, GRIP_CLOSE)
-            yield from self.move(np.r_[start, z], GRIP_CLOSE, yaw, tol=0.006, speed=0.6, max_steps=50)
-            trail = []
-            for _ in range(150):
-                pos = sc.pos(obj)[:2]
-                err = tgt - pos
-                if sc.holds(goal) or np.linalg.norm(err) < 0.01:
-                    break
-                u = err / np.linalg.norm(err)
-                behind = pos - u * (radius + 0.004)          # contact point, slightly pressing
-                rel = self.eef[:2] - pos
-                if float(rel @ u) > -0.6 * radius or abs(float(rel @ np.r_[-u[1], u[0]])) > 0.03:
-                    break                                     # lost the object: set up again
-                if self._stalled(trail, window=12, eps=0.001):
-                    break
-                step = behind + u * min(0.03, float(np.linalg.norm(err)))
-                yield self._servo(np.r_[step, z], yaw, GRIP_CLOSE, speed=0.5)
+            floor = sc.surface_z(sc.pos(obj)[:2], s.hi[2] + 0.05, depth=0.2)
+            if floor is not None and floor < s.hi[2] - 0.008:
+                yield from self._push_inside(goal, s, floor)
+            else:
+                yield from self._push_behind(goal, s)
             yield from self.move(self.eef + np.r_[0, 0, 0.06], GRIP_CLOSE, None, tol=0.01, max_steps=30)
             for _ in range(3):
                 if sc.holds(goal):
@@ -577,6 +561,63 @@ class Expert:
                 yield self._hold()
             self.phase = f"{goal}: push again {attempt + 1}"
         raise ExpertFailure(f"{goal}: not reached after {self.max_retries + 1} pushes")
+
+    def _push_inside(self, goal: Goal, s, floor: float):
+        """The closed fingers go down onto the dish's floor, pressing on it, and move toward the
+        target: they meet the inner slope of the rim ahead and carry the dish along (pressed down,
+        they cannot ride up the slope; a concave contact keeps the push centred). The hand stays
+        over the dish, so it needs no room beside it (a plate next to a cabinet)."""
+        sc = self.scene
+        obj = goal.subject
+        tgt = sc.region(goal.target).center[:2]
+        radius = 0.5 * float(np.max(s.hi[:2] - s.lo[:2]))
+        yaw = _wrap_half_pi(self.eef_yaw)
+        z = floor + FINGER_BELOW_EEF - PUSH_PRESS
+        self._note(f"push {obj} from inside: floor {floor:.3f}, rim top {s.hi[2]:.3f}")
+        # the closed hand is narrow: a tall fixture beside the dish need not be cleared
+        yield from self.transit(np.r_[sc.pos(obj)[:2], s.hi[2] + 0.05], yaw, GRIP_CLOSE, radius=0.05)
+        yield from self.move(np.r_[sc.pos(obj)[:2], z], GRIP_CLOSE, yaw, tol=0.005, speed=0.6, max_steps=40)
+        trail = []
+        for _ in range(200):
+            pos = sc.pos(obj)[:2]
+            err = tgt - pos
+            if sc.holds(goal) or np.linalg.norm(err) < 0.008:
+                break
+            if np.linalg.norm(self.eef[:2] - pos) > radius or self._stalled(trail, window=12, eps=0.001):
+                self._note(f"push {obj}: lost it or blocked at {np.round(sc.pos(obj), 3)}")
+                break
+            step = self.eef[:2] + err / np.linalg.norm(err) * min(0.03, float(np.linalg.norm(err)) + 0.01)
+            yield self._servo(np.r_[step, z], yaw, GRIP_CLOSE, speed=0.5)
+
+    def _push_behind(self, goal: Goal, s):
+        """The closed fingers held low behind the object, steering so that the pushing point stays
+        on the line from the target through the object."""
+        sc = self.scene
+        obj = goal.subject
+        radius = 0.5 * float(np.max(s.hi[:2] - s.lo[:2]))
+        z = s.lo[2] + FINGER_BELOW_EEF + 0.006
+        tgt = sc.region(goal.target).center[:2]
+        pos = sc.pos(obj)[:2]
+        u = (tgt - pos) / max(1e-6, np.linalg.norm(tgt - pos))
+        yaw = _wrap_half_pi(np.arctan2(u[1], u[0]))      # fingers side by side across the push
+        start = pos - u * (radius + 0.03)
+        yield from self.transit(np.r_[start, s.hi[2] + 0.05], yaw, GRIP_CLOSE)
+        yield from self.move(np.r_[start, z], GRIP_CLOSE, yaw, tol=0.006, speed=0.6, max_steps=50)
+        trail = []
+        for _ in range(150):
+            pos = sc.pos(obj)[:2]
+            err = tgt - pos
+            if sc.holds(goal) or np.linalg.norm(err) < 0.01:
+                break
+            u = err / np.linalg.norm(err)
+            behind = pos - u * (radius + 0.004)          # contact point, slightly pressing
+            rel = self.eef[:2] - pos
+            if float(rel @ u) > -0.6 * radius or abs(float(rel @ np.r_[-u[1], u[0]])) > 0.03:
+                break                                     # lost the object: set up again
+            if self._stalled(trail, window=12, eps=0.001):
+                break
+            step = behind + u * min(0.03, float(np.linalg.norm(err)))
+            yield self._servo(np.r_[step, z], yaw, GRIP_CLOSE, speed=0.5)
 
     def _pick_place(self, goal: Goal):
         sc = self.scene
@@ -784,12 +825,14 @@ class Expert:
         z = self.scene.surface_z(xy, 2.0, exclude=(obj,), depth=3.0)
         return 0.0 if z is None else z
 
-    def transit(self, target: np.ndarray, yaw: float | None, grip: float = GRIPPER_OPEN, obj: str | None = None):
+    def transit(self, target: np.ndarray, yaw: float | None, grip: float = GRIPPER_OPEN, obj: str | None = None,
+                radius: float = 0.10):
         """Go to `target` over whatever lies between: rise to a height at which the hand (and a held
-        `obj`) clears the obstacles under the straight path, cross, then descend to the target."""
+        `obj`) clears the obstacles under the straight path (within `radius` of it), cross, then
+        descend to the target."""
         start = self.eef
         below = 0.0 if obj is None else self.eef[2] - self.scene.shape(obj).lo[2]
-        clear = self._obstacle_top(start[:2], target[:2], obj or "", 0.10, end_disc=False)
+        clear = self._obstacle_top(start[:2], target[:2], obj or "", radius, end_disc=False)
         safe_z = max(target[2], clear + FINGER_BELOW_EEF + 0.02 + below)
         if start[2] < safe_z - 0.01:
             yield from self.move(np.r_[start[:2], safe_z], grip, None, tol=0.015)

@@ -222,3 +222,40 @@ def test_across_grasp_turns_away_from_a_neighbour_that_blocks_the_hand():
     ex._hand_collision = lambda p, yaw, obj: 0.03 if p[2] < z_free + 0.02 else 0.0
     g2 = ex._grasp_for("can")
     assert g2.pos[2] > z_free and g2.pos[2] <= pts[:, 2].max() - 0.012 + 1e-9
+
+
+def test_push_goes_inside_a_dish_and_behind_a_flat_box():
+    """A dish (floor below its rim: a plate) is pushed from inside, so the hand needs no room beside
+    it; an object without a rim is pushed from behind. A push that never gets there gives up."""
+    from sims.bddl_goals import Goal, Shape
+    from sims.expert import ExpertFailure
+    pts = np.array([[x, y, z] for x in (-0.07, 0.07) for y in (-0.07, 0.07) for z in (0.90, 0.92)])
+    chosen = []
+
+    class Sc:
+        floor = 0.908
+
+        def holds(self, goal):
+            return False
+
+        def shape(self, name):
+            return Shape(pts, pts.min(0), pts.max(0))
+
+        def pos(self, name):
+            return np.array([0.0, 0.0, 0.90])
+
+        def surface_z(self, xy, z_from, exclude=(), depth=1.0, up=False):
+            return self.floor
+
+    ex = _stub_expert()
+    ex.scene, ex.max_retries = Sc(), 0
+    ex._push_inside = lambda goal, s, floor: iter(chosen.append(("inside", floor)) or ())
+    ex._push_behind = lambda goal, s: iter(chosen.append(("behind",)) or ())
+    ex.move = lambda *a, **k: iter(())
+    goal = Goal("on", ("plate_1", "front_region"))
+    with pytest.raises(ExpertFailure, match="not reached after 1 pushes"):
+        list(ex._push(goal))
+    ex.scene.floor = 0.92          # the ray meets the top: no rim to push from inside
+    with pytest.raises(ExpertFailure):
+        list(ex._push(goal))
+    assert chosen == [("inside", 0.908), ("behind",)]
