@@ -289,11 +289,12 @@ class Expert:
                 break
             prev = o
 
-    def open_gripper(self, max_steps: int = 10):
+    def open_gripper(self, max_steps: int = 10, until: float = 0.07):
+        """Open until the fingers are `until` (m) apart."""
         target, rot = self.eef, self.eef_rot
         for _ in range(max_steps):
             yield self._servo(target, rot, GRIPPER_OPEN, speed=0.3)
-            if self.opening > 0.07:
+            if self.opening > until:
                 break
 
     # ---- plan -------------------------------------------------------------------------------
@@ -303,6 +304,7 @@ class Expert:
             if goal.predicate in ("in", "on"):
                 yield from self._pick_place(goal)
             else:
+                yield from self._clear_under_drawer(goal)
                 yield from self._articulate(goal)
         self.phase = "done"
         yield from self.wait(1000, self._grip)
@@ -332,6 +334,48 @@ class Expert:
                 yield self._hold()
             self.phase = f"{goal}: retry {attempt + 1}"
         raise ExpertFailure(f"{goal}: not reached after {self.max_retries + 1} attempts")
+
+    @staticmethod
+    def _open_end(j, rng: tuple[float, float]) -> float:
+        """The joint limit on the side of the goal's interval (where an opened drawer ends up)."""
+        return j.limits[0] if abs(rng[0] - j.limits[0]) <= abs(rng[1] - j.limits[1]) else j.limits[1]
+
+    def _clear_under_drawer(self, goal: Goal):
+        """Before pulling a drawer out: an object to be picked later that the pulled-out drawer would
+        overhang (the hand could not come down beside it any more) is pushed out of the drawer's
+        footprint first, far enough for the palm (which reaches PALM_A[1] from the grasp point)."""
+        sc = self.scene
+        joints = sc.joints(goal.subject) if goal.predicate == "open" else []
+        rng = sc.articulation_range(goal)
+        if not joints or joints[0].kind != "slide" or rng is None or sc.holds(goal):
+            return
+        j = joints[0]
+        d = sc.body_shape(self._owner(goal), j.body)
+        shift = (self._open_end(j, rng) - j.qpos) * j.axis
+        lo = np.minimum(d.lo, d.lo + shift)[:2]            # the drawer's swept footprint
+        hi = np.maximum(d.hi, d.hi + shift)[:2]
+        later = self.goals[self.goals.index(goal) + 1:]
+        for g in later:
+            obj = g.subject
+            if g.predicate not in ("in", "on") or sc.is_fixture(obj):
+                continue
+            o = sc.shape(obj)
+            if o.hi[2] > d.lo[2]:                           # not under the drawer
+                continue
+            radius = 0.5 * float(np.max(o.hi[:2] - o.lo[:2]))
+            room = max(0.0, PALM_A[1] - radius) + 0.015     # centre to footprint
+            c = sc.pos(obj)[:2]
+            glo, ghi = lo - room, hi + room
+            if not ((c > glo) & (c < ghi)).all():
+                continue
+            # out through the nearest side of the grown footprint
+            exits = [(c[0] - glo[0], np.r_[glo[0] - 0.005, c[1]]), (ghi[0] - c[0], np.r_[ghi[0] + 0.005, c[1]]),
+                     (c[1] - glo[1], np.r_[c[0], glo[1] - 0.005]), (ghi[1] - c[1], np.r_[c[0], ghi[1] + 0.005])]
+            dist, tgt = min(exits, key=lambda e: e[0])
+            self._note(f"{goal}: {obj} would be under the open drawer; pushing it {1000 * dist:.0f} mm to {np.round(tgt, 3)}")
+            self.phase = f"{goal}: clear {obj}"
+            yield from self._push_behind(g, o, tgt=tgt)
+        self.phase = str(goal)
 
     @staticmethod
     def _joint_target(j, rng: tuple[float, float]) -> float:
@@ -399,13 +443,27 @@ class Expert:
         self._note(f"{goal}: handle at {np.round(hc, 3)} (bar {1000 * depth:.0f} mm deep)")
         yield from self.transit(np.r_[pre[:2], max(pre[2], s.hi[2] + 0.03)], None)
         yield from self.move(pre, GRIPPER_OPEN, R, tol=0.01, max_steps=80)
-        yield from self.move(grasp, GRIPPER_OPEN, R, tol=0.005, speed=0.5, max_steps=60)
+        yield from self.move(grasp, GRIPPER_OPEN, R, tol=0.005, speed=0.8, max_steps=60)
         yield from self.close_gripper()
         pull = abs(target - j.qpos) + 0.03        # the handle slips a centimetre or two; the joint limit stops it
-        yield from self.move(grasp + np.r_[m * pull, 0.0], GRIP_CLOSE, R, tol=0.006, speed=0.5, max_steps=80)
-        yield from self.open_gripper()
+        # stop as soon as the drawer is at the end of its range (not after the hand has stalled there)
+        lim = j.limits[0] if target < j.qpos else j.limits[1]
+        trail = []
+        for _ in range(80):
+            q = self.scene.joints(goal.subject)[0].qpos
+            if abs(lim - q) < 0.003 or self._stalled(trail):
+                break
+            yield self._servo(grasp + np.r_[m * pull, 0.0], R, GRIP_CLOSE, speed=1.0)
+        self._note(f"{goal}: pulled {j.name} to {self.scene.joints(goal.subject)[0].qpos:.3f}")
+        yield from self.open_gripper(until=0.045)         # enough to let go of the bar
         yield from self.move(self.eef + np.r_[m * 0.06, 0.0], GRIPPER_OPEN, R, tol=0.01, max_steps=30)
-        yield from self.move(self.eef + np.r_[0, 0, 0.08], GRIPPER_OPEN, None, tol=0.015, max_steps=40)
+        # up, turning the hand down about the horizontal axis across the pull (a fixed target: the
+        # yaw of a horizontal hand is ill-defined, and chasing it swung the hand back into the drawer)
+        a = self.eef_rot[:, 2]
+        axis = np.cross(a, [0.0, 0.0, -1.0])
+        angle = float(np.arccos(np.clip(-a[2], -1.0, 1.0)))
+        down = _axis_angle_to_mat(axis, angle) @ self.eef_rot if np.linalg.norm(axis) > 1e-6 else self.eef_rot
+        yield from self.move(self.eef + np.r_[0, 0, 0.08], GRIPPER_OPEN, down, tol=0.015, max_steps=40)
 
     def _twist(self, goal: Goal, j, target: float):
         """Turn a knob about its vertical axis: grasp its raised bar over the axis, turn the wrist."""
@@ -589,14 +647,15 @@ class Expert:
             step = self.eef[:2] + err / np.linalg.norm(err) * min(0.03, float(np.linalg.norm(err)) + 0.01)
             yield self._servo(np.r_[step, z], yaw, GRIP_CLOSE, speed=0.5)
 
-    def _push_behind(self, goal: Goal, s):
+    def _push_behind(self, goal: Goal, s, tgt: np.ndarray | None = None):
         """The closed fingers held low behind the object, steering so that the pushing point stays
-        on the line from the target through the object."""
+        on the line from the target through the object. `tgt`: where its body goes (default: the
+        goal's region centre)."""
         sc = self.scene
         obj = goal.subject
         radius = 0.5 * float(np.max(s.hi[:2] - s.lo[:2]))
         z = s.lo[2] + FINGER_BELOW_EEF + 0.006
-        tgt = sc.region(goal.target).center[:2]
+        tgt = sc.region(goal.target).center[:2] if tgt is None else tgt
         pos = sc.pos(obj)[:2]
         u = (tgt - pos) / max(1e-6, np.linalg.norm(tgt - pos))
         yaw = _wrap_half_pi(np.arctan2(u[1], u[0]))      # fingers side by side across the push
@@ -781,8 +840,7 @@ class Expert:
         for j in sc.joints(goal.target):
             if j.kind != "slide" or rng is None:
                 continue
-            # the open end of the range: the joint limit on the side of the open interval
-            lim = j.limits[0] if abs(rng[0] - j.limits[0]) <= abs(rng[1] - j.limits[1]) else j.limits[1]
+            lim = self._open_end(j, rng)
             if abs(lim - j.qpos) < 0.004:
                 continue
             target = lim - np.sign(lim - j.qpos) * 0.001

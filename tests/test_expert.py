@@ -259,3 +259,60 @@ def test_push_goes_inside_a_dish_and_behind_a_flat_box():
     with pytest.raises(ExpertFailure):
         list(ex._push(goal))
     assert chosen == [("inside", 0.908), ("behind",)]
+
+
+def test_object_under_the_opening_drawer_is_pushed_out_first():
+    """A bowl that the pulled-out drawer would overhang is pushed out of the drawer's swept footprint
+    (grown by the palm's reach) through its nearest side before the drawer is opened; one clear of
+    it, or standing higher than the drawer's bottom, is left alone."""
+    from sims.bddl_goals import Joint, Shape
+    drawer = np.array([[x, y, z] for x in (-0.07, 0.15) for y in (-0.33, -0.13) for z in (1.05, 1.12)])
+    bowl_at = {"bowl_1": np.array([-0.08, 0.01, 0.90])}
+
+    class Sc:
+        def joints(self, name):
+            return [Joint("top_level", "slide", 0.0, 7, np.zeros(3), np.array([0.0, -1.0, 0.0]), (-0.16, 0.01))]
+
+        def articulation_range(self, goal):
+            return (-0.16, -0.14)
+
+        def holds(self, goal):
+            return False
+
+        def is_region(self, name):
+            return name.endswith("_region")
+
+        def region(self, name):
+            return type("R", (), {"parent": "cabinet_1"})()
+
+        def is_fixture(self, name):
+            return False
+
+        def body_shape(self, name, body):
+            return Shape(drawer, drawer.min(0), drawer.max(0))
+
+        def shape(self, name):
+            c = bowl_at[name]
+            pts = np.array([[c[0] + dx, c[1] + dy, c[2] + dz] for dx in (-0.053, 0.053) for dy in (-0.053, 0.053)
+                            for dz in (0.0, 0.05)])
+            return Shape(pts, pts.min(0), pts.max(0))
+
+        def pos(self, name):
+            return bowl_at[name]
+
+    ex = _stub_expert()
+    ex.scene = Sc()
+    pushed = []
+    ex._push_behind = lambda goal, s, tgt=None: iter(pushed.append((goal.subject, tgt)) or ())
+    opener = Goal("open", ("cabinet_1_top_region",))
+    ex.goals = [opener, Goal("in", ("bowl_1", "cabinet_1_top_region"))]
+    list(ex._clear_under_drawer(opener))
+    # open, the drawer spans x >= -0.07, y <= 0.03: the bowl goes out in -x, beyond the palm's reach
+    (name, tgt), = pushed
+    assert name == "bowl_1" and np.isclose(tgt[1], 0.01) and tgt[0] < -0.07 - (0.10 - 0.053)
+    pushed.clear()
+    bowl_at["bowl_1"] = np.array([-0.25, 0.01, 0.90])        # already clear
+    list(ex._clear_under_drawer(opener))
+    bowl_at["bowl_1"] = np.array([-0.08, 0.01, 1.03])        # its top above the drawer's bottom
+    list(ex._clear_under_drawer(opener))
+    assert pushed == []
