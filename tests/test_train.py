@@ -52,6 +52,32 @@ def test_padded_chunk_positions_do_not_contribute():
     assert torch.allclose(loss_a, manual)
 
 
+def test_l1_head_fits_the_median_where_mse_fits_the_mean():
+    """Two demos disagree at one state (0.9 and -0.9) and a third agrees with the first: MSE settles at
+    their mean (0.3), L1 at their median (0.9, one of the demos' actions), which is why ACT uses it."""
+    from policy.training import parse_head_options
+    assert parse_head_options("mlp", "loss=l1") == {"loss": "l1"}
+    with pytest.raises(ValueError, match="valid: mse, l1"):
+        MLPHead(MLPHeadConfig(d_in=4, hidden=8, chunk=1, loss="huber"))
+    target = torch.tensor([0.9, -0.9, 0.9]).view(3, 1, 1).expand(3, 1, 7)
+    mask = torch.ones(3, 1, dtype=torch.bool)
+    fitted = {}
+    for loss in ("mse", "l1"):
+        torch.manual_seed(0)
+        head = MLPHead(MLPHeadConfig(d_in=4, hidden=8, chunk=1, loss=loss))
+        h = torch.ones(3, 4)                     # one state, three labels
+        opt = torch.optim.Adam(head.parameters(), lr=1e-2)
+        for _ in range(1500):
+            opt.zero_grad()
+            value, info = head.loss(h, target, mask)
+            value.backward()
+            opt.step()
+        assert loss in info
+        fitted[loss] = head(h[:1]).mean().item()
+    assert abs(fitted["mse"] - 0.3) < 0.03, fitted
+    assert abs(fitted["l1"] - 0.9) < 0.03, fitted
+
+
 def test_resume_reproduces_the_uninterrupted_losses_exactly(tiny_store, tmp_path):
     full = train_run(tiny_store, tmp_path / "full")
     part = train_run(tiny_store, tmp_path / "part", steps=6)
