@@ -72,7 +72,7 @@ demo: setup
 
 # ~90 min on 2 CPU cores: demos, features, vision + state-control training, evaluation (issue 9)
 learn-check: setup
-	$(PY) -m pipeline learn-check $(call opt,suite,$(SUITE)) $(call opt,protocol,$(PROTOCOL)) $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS))
+	$(PY) -m pipeline learn-check $(call opt,suite,$(SUITE)) $(call opt,protocol,$(PROTOCOL)) $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,loss,$(LOSS)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS))
 
 help:
 	@echo "make demo                        the whole pipeline small (random-weight backbone: a smoke run)"

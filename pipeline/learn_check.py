@@ -77,6 +77,7 @@ class LearnCheckConfig:
     baku_image_size: int = field(default=128, metadata={"help": "BAKU's frame size (the paper: 128)"})
     state_steps: int = field(default=4000, metadata={"help": "training steps of each control"})
     batch: int = field(default=64, metadata={"help": "training batch"})
+    loss: str = field(default="l1", metadata={"help": "MLP head loss of every policy: l1 (ACT's; state control 75% vs 58% with mse on the defaults, issue 14) or mse (BAKU's, make train's default)"})
     lr: float = field(default=1e-4, metadata={"help": "learning rate"})
     views: str = field(default="original,unseen_left", metadata={"help": "evaluation views"})
     episodes: int = field(default=20, metadata={"help": "evaluation episodes per task and view"})
@@ -146,6 +147,11 @@ class Stages:
         return self(name, lambda: evaluate(cfg, progress=progress))
 
 
+def head_tag(cfg: LearnCheckConfig) -> str:
+    """The head in run names: 'mlp' (MSE, the runs before the loss option), 'mlp-l1'."""
+    return "mlp" if cfg.loss == "mse" else f"mlp-{cfg.loss}"
+
+
 def check_config(cfg: LearnCheckConfig) -> list[str]:
     """Validates the config and fills the suite's defaults (protocol, tasks); returns the policies."""
     if cfg.suite not in SUITE_DEFAULTS:
@@ -155,6 +161,9 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     cfg.tasks = cfg.tasks or d["tasks"]
     if cfg.protocol not in d["protocols"]:
         raise ValueError(f"unknown protocol {cfg.protocol!r} for suite {cfg.suite}; valid: {', '.join(d['protocols'])}")
+    from policy.heads import MLP_LOSSES
+    if cfg.loss not in MLP_LOSSES:
+        raise ValueError(f"unknown loss {cfg.loss!r}; valid: {', '.join(MLP_LOSSES)}")
     policies = [p.strip() for p in cfg.policies.split(",") if p.strip()]
     if not policies or any(p not in POLICIES for p in policies):
         raise ValueError(f"policies {cfg.policies!r}: valid entries are {', '.join(POLICIES)}")
@@ -177,11 +186,11 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     for policy in policies:
         steps = cfg.state_steps if policy in CONTROLS else cfg.baku_steps if policy == "baku" else cfg.steps
         batch = cfg.baku_batch if policy == "baku" else cfg.batch
-        tc = TrainConfig(policy=policy, head="mlp", steps=steps, batch=batch, lr=cfg.lr, seed=cfg.seed,
+        tc = TrainConfig(policy=policy, head="mlp", head_options=f"loss={cfg.loss}", steps=steps, batch=batch, lr=cfg.lr, seed=cfg.seed,
                          val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
                          log_every=max(1, min(100, steps)))
         ckpt = stages.train(f"train {policy}", tc, frames if policy == "baku" else store,
-                            run_dir(f"learncheck_{policy}_mlp_s{cfg.seed}_{steps}", root), progress)
+                            run_dir(f"learncheck_{policy}_{head_tag(cfg)}_s{cfg.seed}_{steps}", root), progress)
         runs[policy] = ckpt.parent
         ec = EvalConfig(suite=cfg.suite, ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=cfg.episodes,
                         max_steps=cfg.max_steps, workers=cfg.workers, placement=cfg.protocol,
@@ -273,7 +282,7 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     lines += ["", "Verdicts (computed from the episodes above):", "", *verdicts(res, views), ""]
     for policy, s in summary["policies"].items():
         target = TARGETS.get(policy)
-        lines.append(f"* {POLICY_LABEL[policy]}: {s['steps']} steps, train loss {s['train_loss_first']:.4f} -> "
+        lines.append(f"* {POLICY_LABEL[policy]}: {s['steps']} steps, MLP head ({cfg.loss.upper()} loss), train loss {s['train_loss_first']:.4f} -> "
                      f"{s['train_loss_last']:.4f}" + (f", validation {s['val_loss_last']:.4f}" if s["val_loss_last"] else "")
                      + ("" if target is None else f"; target >= {100 * target:.0f}% on `{views[0]}`: "
                         f"{'met' if s['success'][views[0]] >= target else 'NOT met'}") + f"; run `{s['run']}`")

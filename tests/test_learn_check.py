@@ -102,6 +102,10 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     assert "RANDOM WEIGHTS" in text and "DIAGNOSTIC" in text
     summary = json.loads((root / "summary.json").read_text())
     assert set(summary["policies"]) == {"geoaware", "state", "blind"}
+    for p in summary["policies"].values():                                             # the check's loss: L1
+        assert p["run"].endswith("_mlp-l1_s0_3")
+        assert load_checkpoint(root / p["run"] / "last.pt")["policy_config"]["head_options"] == {"loss": "l1"}
+    assert "MLP head (L1 loss)" in text
     for name, p in summary["policies"].items():
         assert p["steps"] == 3 and set(p["success"]) == {"original", "unseen_left"}
         data = json.loads((root / p["eval"] / "eval.json").read_text())               # paths relative to the root
@@ -120,6 +124,15 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     first = json.loads((root / "times.json").read_text())
     run_check(cfg, ["--tasks", "0"], progress=False)
     assert json.loads((root / "times.json").read_text()) == first
+
+
+def test_learn_check_refuses_an_unknown_loss_and_names_runs_by_it():
+    import pytest
+
+    from pipeline.learn_check import LearnCheckConfig, check_config, head_tag
+    with pytest.raises(ValueError, match="unknown loss 'huber'; valid: mse, l1"):
+        check_config(LearnCheckConfig(loss="huber"))
+    assert head_tag(LearnCheckConfig(loss="mse")) == "mlp" and head_tag(LearnCheckConfig(loss="l1")) == "mlp-l1"
 
 
 def test_learn_check_trains_baku_on_its_own_frames_store(cache_demo_dir, tmp_path):
