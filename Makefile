@@ -76,7 +76,7 @@ learn-check: setup
 
 help:
 	@echo "make demo                        the whole pipeline small (random-weight backbone: a smoke run)"
-	@echo "make learn-check [SUITE=object|calvin] [PROTOCOL=wide|fixed] [POLICY=state,blind,geoaware[,baku]] [STEPS=..] [SEED=0]   does the loop learn, does it see? (~2 h on 2 cores)"
+	@echo "make learn-check [SUITE=object|calvin] [PROTOCOL=wide|fixed] [POLICY=state,blind,geoaware[,baku]] [STEPS=..] [LOSS=l1|mse] [SEED=0]   does the loop learn, does it see? (~2 h on 2 cores)"
 	@echo "make setup                       create .venv and install everything (idempotent)"
 	@echo "make test                        run the test suite (sets up first if needed)"
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
