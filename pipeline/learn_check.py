@@ -77,7 +77,7 @@ class LearnCheckConfig:
     baku_image_size: int = field(default=128, metadata={"help": "BAKU's frame size (the paper: 128)"})
     state_steps: int = field(default=4000, metadata={"help": "training steps of each control"})
     batch: int = field(default=64, metadata={"help": "training batch"})
-    loss: str = field(default="l1", metadata={"help": "MLP head loss of every policy: l1 (ACT's; state control 75% vs 58% with mse on the defaults, issue 14) or mse (BAKU's, make train's default)"})
+    loss: str = field(default="l1", metadata={"help": "MLP head loss of every policy: l1 (ACT's; README, learning check) or mse (BAKU's, make train's default)"})
     lr: float = field(default=1e-4, metadata={"help": "learning rate"})
     views: str = field(default="original,unseen_left", metadata={"help": "evaluation views"})
     episodes: int = field(default=20, metadata={"help": "evaluation episodes per task and view"})
@@ -186,8 +186,8 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     for policy in policies:
         steps = cfg.state_steps if policy in CONTROLS else cfg.baku_steps if policy == "baku" else cfg.steps
         batch = cfg.baku_batch if policy == "baku" else cfg.batch
-        tc = TrainConfig(policy=policy, head="mlp", head_options=f"loss={cfg.loss}", steps=steps, batch=batch, lr=cfg.lr, seed=cfg.seed,
-                         val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
+        tc = TrainConfig(policy=policy, head="mlp", head_options=f"loss={cfg.loss}", steps=steps, batch=batch,
+                         lr=cfg.lr, seed=cfg.seed, val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
                          log_every=max(1, min(100, steps)))
         ckpt = stages.train(f"train {policy}", tc, frames if policy == "baku" else store,
                             run_dir(f"learncheck_{policy}_{head_tag(cfg)}_s{cfg.seed}_{steps}", root), progress)
