@@ -95,7 +95,7 @@ help:
 	@echo "make experiment PLAN=paper|layers SUITE=object [SEEDS=0,1,2] [BACKBONE=..] [STEPS=..] [SHARD=i/n] [DRY=1]   a grid of runs, resumable, then the report"
 	@echo "make ablation SUITE=object [LAYERS=even4,last4,all] [DTYPE=int8]   the layer ablation (disk checked first)"
 	@echo "make report [RUNS='artifacts/runs/* artifacts/analysis/*/*'] [OUT=report]   the paper's tables and plots from eval.json / analysis.json"
-	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|levels|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk] [SAMPLE=1 TEMPERATURE=1.0] [PLACEMENT=wide [FIRST=100000]] [ABLATE=zero:agentview|shuffle:wrist|..]"
+	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|levels|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk|first] [SAMPLE=1 TEMPERATURE=1.0] [PLACEMENT=wide [FIRST=100000]] [ABLATE=zero:agentview|shuffle:wrist|..]"
 
 setup: sysdeps $(STAMP)
 

@@ -53,7 +53,7 @@ class EvalConfig:
     episodes: Optional[int] = field(default=None, metadata={"help": f"episodes per task and view (default: LIBERO 10, init states 0..N-1, max {N_FIXED_INIT_STATES}; CALVIN 50)"})
     max_steps: int | None = field(default=None, metadata={"help": "step limit (default: the suite's convention)"})
     workers: int = field(default=2, metadata={"help": "environment worker processes"})
-    exec: str = field(default="aggregate", metadata={"help": "aggregate (temporal aggregation) or chunk (open loop)"})
+    exec: str = field(default="aggregate", metadata={"help": "aggregate (temporal aggregation), chunk (open loop) or first (each step the newest chunk's first action)"})
     video: bool = field(default=False, metadata={"help": "MP4 of the first episode per task and view"})
     sample: bool = field(default=False, metadata={"help": "VQ-BeT head: sample the codes (default: argmax)"})
     temperature: float = field(default=1.0, metadata={"help": "VQ-BeT head: softmax temperature when sampling"})
@@ -103,7 +103,7 @@ def resolved(cfg: EvalConfig) -> EvalConfig:
 
 def check_config(cfg: EvalConfig) -> None:
     if cfg.exec not in EpisodeActor.MODES:
-        raise ValueError(f"exec must be 'aggregate' or 'chunk', got {cfg.exec!r}")
+        raise ValueError(f"exec must be one of {', '.join(EpisodeActor.MODES)}, got {cfg.exec!r}")
     check_suite_placement(cfg.suite, cfg.placement)
     if cfg.placement == "fixed" and not (0 <= first_index(cfg) and first_index(cfg) + cfg.episodes <= N_FIXED_INIT_STATES):
         raise ValueError(f"episodes must be in 1..{N_FIXED_INIT_STATES} (LIBERO's fixed init states) starting at "

@@ -100,10 +100,12 @@ class TemporalAggregator:
 
 
 class EpisodeActor:
-    """Per-episode action selection: `aggregate` (query every step, execute the temporal aggregate)
-    or `chunk` (query once per chunk, execute it open loop). Actions are clipped to [-1, 1]."""
+    """Per-episode action selection: `aggregate` (query every step, execute the temporal aggregate),
+    `chunk` (query once per chunk, execute it open loop) or `first` (query every step, execute the
+    newest chunk's first action: closed loop, no lag; the aggregate of a 10-step chunk with BAKU's
+    decay 0.01 is a near-even mean of predictions made up to 9 steps ago). Actions are clipped to [-1, 1]."""
 
-    MODES = ("aggregate", "chunk")
+    MODES = ("aggregate", "chunk", "first")
 
     def __init__(self, chunk: int, mode: str = "aggregate"):
         if mode not in self.MODES:
@@ -122,6 +124,8 @@ class EpisodeActor:
     def action(self, t: int, chunk: np.ndarray) -> np.ndarray:
         if self.mode == "chunk":
             self.plan = list(chunk[1:])
+            return np.clip(chunk[0], -1.0, 1.0)
+        if self.mode == "first":
             return np.clip(chunk[0], -1.0, 1.0)
         return np.clip(self.aggregator(t, chunk), -1.0, 1.0)
 

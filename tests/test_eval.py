@@ -45,8 +45,16 @@ def test_open_loop_chunks_query_once_per_chunk_and_clip():
     assert not actor.needs_query()
     assert np.allclose(actor.planned(), 1.0) and np.allclose(actor.planned(), -1.0)   # clipped to [-1, 1]
     assert actor.needs_query()
-    with pytest.raises(ValueError, match="exec must be one of aggregate, chunk"):
+    with pytest.raises(ValueError, match="exec must be one of aggregate, chunk, first"):
         EpisodeActor(chunk=3, mode="replan")
+
+
+def test_first_mode_executes_each_new_chunks_first_action_without_lag():
+    actor = EpisodeActor(chunk=3, mode="first")
+    for t, v in enumerate((0.25, -0.5, 4.0)):
+        assert actor.needs_query()                       # a query every step, nothing planned ahead
+        got = actor.action(t, np.full((3, 7), v) + np.arange(3)[:, None])
+        assert np.allclose(got, np.clip(v, -1.0, 1.0))   # the newest chunk's step 0 only, clipped
 
 
 class FlakyEnv(LiberoEnv):
