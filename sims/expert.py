@@ -106,6 +106,7 @@ class Grasp:
     pos: np.ndarray        # eef target at the grasp
     yaw: float             # gripper yaw (closing axis = world direction (-sin yaw, cos yaw))
     kind: str              # "across" (fingers span the object) or "rim" (one finger inside a wall)
+    side: np.ndarray | None = None   # rim: unit xy direction from the container's centre to the grasp
 
 
 class Expert:
@@ -130,6 +131,7 @@ class Expert:
         self.phase = "start"
         self.failure = None
         self._prev_pos = None
+        self._failed_sides: dict[str, list[np.ndarray]] = {}   # rim sides whose carry stalled, per object
         self.log: list[tuple[int, str]] = []
         self._plan = self._run()
 
@@ -560,7 +562,8 @@ class Expert:
                 # reach: the hand sits r*u off the bowl centre, at the pick and at the place
                 reach = np.linalg.norm(p[:2] - base) + np.linalg.norm(place + r * u - base)
                 cost = (0.5 * abs(_wrap_half_pi(yaw - self.eef_yaw)) + 10.0 * reach + 1000.0 * collide
-                        + 20.0 * (0.016 - depth))
+                        + 20.0 * (0.016 - depth)
+                        + sum(5.0 * max(0.0, float(u @ f)) for f in self._failed_sides.get(name, ())))
                 if cost < best_cost:
                     best, best_cost = (u, yaw, collide, z), cost
             if best[2] == 0.0:
@@ -568,7 +571,7 @@ class Expert:
         u, yaw, collide, z = best
         self._note(f"rim grasp {name}: side {np.degrees(np.arctan2(u[1], u[0])):.0f} deg, yaw {yaw:.2f}, "
                    f"depth {s.hi[2] - z:.3f}, hand overlap {1000 * collide:.0f} mm")
-        return Grasp(np.r_[c + r * u, z], yaw, "rim")
+        return Grasp(np.r_[c + r * u, z], yaw, "rim", side=u)
 
     def _hand_collision(self, p: np.ndarray, yaw: float, obj: str) -> float:
         """How deep (m) the open hand at eef position p / yaw would sink into anything but `obj`
@@ -700,6 +703,7 @@ class Expert:
             yield from self.move(g.pos, GRIPPER_OPEN, g.yaw, tol=0.004, speed=0.6, max_steps=60)
             yield from self.close_gripper()
             obj_z0 = sc.pos(obj)[2]
+            pick_xy = sc.pos(obj)[:2].copy()
             # -- lift
             lift_to = self.eef + np.r_[0, 0, 0.06]
             yield from self.move(lift_to, GRIP_CLOSE, None, tol=0.01, speed=0.7, max_steps=40)
@@ -722,6 +726,21 @@ class Expert:
             if not held and not self._in_hand(obj):
                 self.phase = f"{goal}: dropped, retry {attempt + 1}"
                 yield from self.open_gripper()
+                continue
+            short = float(np.linalg.norm(tgt_xy - sc.pos(obj)[:2]))
+            if not held and short > 0.02 and g.side is not None:
+                # the arm ran out of reach with this grasp (a mug held by its far rim over a plate at
+                # the table's edge): released here it would land on the target's edge and topple.
+                # Put it back where it was picked and regrasp from another side.
+                self.phase = f"{goal}: out of reach, set back, retry {attempt + 1}"
+                self._note(f"{goal}: carry stalled {1000 * short:.0f} mm short; set back down, next grasp "
+                           f"avoids side {np.degrees(np.arctan2(g.side[1], g.side[0])):.0f} deg")
+                self._failed_sides.setdefault(obj, []).append(g.side)
+                yield from self.carry(obj, pick_xy, carry_z, g.yaw, tol=0.01)
+                down = self._surface_below(pick_xy, obj) + 0.015 - bottom_off
+                yield from self.carry(obj, pick_xy, down, g.yaw, tol=0.006, speed=0.6, max_steps=60)
+                yield from self.open_gripper()
+                yield from self.move(self.eef + np.r_[0, 0, 0.06], GRIPPER_OPEN, None, tol=0.01, max_steps=30)
                 continue
             # -- lower and release
             surf = self._surface_below(tgt_xy, obj)
@@ -757,8 +776,7 @@ class Expert:
         reg = sc.region(goal.target)
         half = reg.half_extent_world()
         s = sc.shape(goal.subject)
-        floor = sc.surface_z(reg.center[:2], reg.center[2] + half[2], exclude=(goal.subject,), depth=0.5)
-        floor = reg.center[2] - half[2] if floor is None else floor
+        floor = self._region_floor(goal)
         # the object's own footprint (its outline around its body position, as it is held now),
         # as a convex polygon: support distance along 24 directions
         rel = s.points[:, :2] - sc.pos(goal.subject)[:2]
@@ -798,10 +816,34 @@ class Expert:
                         self._note(f"{goal}: placing at {np.round(c, 3)} (region centre "
                                    f"{np.round(reg.center[:2], 3)}, margin {1000 * margin:.0f} mm)")
                     return c
-        best = min(cands, key=lambda c: blocked(c, 0.0))
         self.spot_free = False
+        if goal.predicate == "on":   # onto a fixture's region: where it was made to hold things (a
+            # wine rack's cradle: its bars cover every spot, and the centre line holds the bottle upright
+            # where the least covered spot, 1 cm off it, let it topple in 14 of 50 init states)
+            self._note(f"{goal}: no open spot in the region; its centre {np.round(prefer, 3)}")
+            return prefer
+        best = min(cands, key=lambda c: blocked(c, 0.0))
         self._note(f"{goal}: no open spot in the region; least covered {np.round(best, 3)}")
         return best
+
+    # a fixture's top may stand above the BDDL region it carries: LIBERO's flat stove has its cook
+    # region at z 0.905 and its burner plate at 0.925 (measured, KITCHEN_SCENE3)
+    ON_REGION_REACH = 0.03
+
+    def _region_floor(self, goal: Goal) -> float:
+        """The surface the subject goes down onto in a target region: below the region's top for
+        `in` (a drawer's bottom, under the drawer above it), the fixture's top up to ON_REGION_REACH
+        above the region for `on`, movable objects ignored. Found from the region's centre; the
+        region's bottom when nothing is hit."""
+        sc = self.scene
+        reg = sc.region(goal.target)
+        top = reg.center[2] + reg.half_extent_world()[2]
+        if goal.predicate == "on":
+            floor = sc.surface_z(reg.center[:2], top + self.ON_REGION_REACH,
+                                 exclude=tuple(sc.problem.objects_dict), depth=0.5)
+        else:
+            floor = sc.surface_z(reg.center[:2], top, exclude=(goal.subject,), depth=0.5)
+        return 2 * reg.center[2] - top if floor is None else floor
 
     def _region_map(self, goal: Goal, floor: float, pad: float, step: float = 0.005):
         """Cells (x, y) over the target region grown by `pad`, and whether each is covered from above

@@ -316,3 +316,34 @@ def test_object_under_the_opening_drawer_is_pushed_out_first():
     bowl_at["bowl_1"] = np.array([-0.08, 0.01, 1.03])        # its top above the drawer's bottom
     list(ex._clear_under_drawer(opener))
     assert pushed == []
+
+
+@pytest.mark.parametrize("task, subject, region, free", [
+    (1, "akita_black_bowl_1", "flat_stove_1_cook_region", True),     # LIBERO-Goal: bowl on the stove
+    (9, "wine_bottle_1", "wine_rack_1_top_region", False),           # LIBERO-Goal: bottle on the rack
+])
+def test_placing_on_a_fixture_region_aims_at_its_top_and_centre(task, subject, region, free):
+    """The stove's burner plate stands 2 cm over its cook region: found as the floor, the region is
+    open and the pot goes to its centre (the floor under it made every spot read as covered, and the
+    'least covered' corner let the moka pot topple, Long task 2 at 30/50). The wine rack's bars cover
+    every spot of its cradle: the fallback is the region's centre, not a spot 1 cm off it."""
+    from sims.env import LiberoEnv
+    from sims.expert import Expert, reset_env
+    env = LiberoEnv("goal", task, render=False)
+    try:
+        reset_env(env, 0, 1)
+        ex = Expert(env)
+        ex.reset()
+        goal = Goal("on", (subject, region))
+        reg = ex.scene.region(region)
+        top = reg.center[2] + reg.half_extent_world()[2]
+        floor = ex._region_floor(goal)
+        xy = ex._target_xy(goal)
+        assert ex.spot_free is free
+        if free:
+            assert top + 0.01 < floor < top + ex.ON_REGION_REACH     # the burner plate, not the base under it
+            assert np.linalg.norm(xy - reg.center[:2]) < 0.02
+        else:
+            assert np.allclose(xy, reg.center[:2])
+    finally:
+        env.close()
