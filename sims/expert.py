@@ -737,19 +737,11 @@ class Expert:
                            f"avoids side {np.degrees(np.arctan2(g.side[1], g.side[0])):.0f} deg")
                 self._failed_sides.setdefault(obj, []).append(g.side)
                 yield from self.carry(obj, pick_xy, carry_z, g.yaw, tol=0.01)
-                down = self._surface_below(pick_xy, obj) + 0.015 - bottom_off
-                yield from self.carry(obj, pick_xy, down, g.yaw, tol=0.006, speed=0.6, max_steps=60)
-                yield from self.open_gripper()
+                yield from self._lower_and_release(obj, pick_xy, bottom_off, g.yaw)
                 yield from self.move(self.eef + np.r_[0, 0, 0.06], GRIPPER_OPEN, None, tol=0.01, max_steps=30)
                 continue
             # -- lower and release
-            surf = self._surface_below(tgt_xy, obj)
-            release_z = surf + 0.015 - bottom_off
-            self._note(f"release: surface {surf:.3f} bottom_off {bottom_off:.3f} -> eef z {release_z:.3f}")
-            # down with the object kept over the target (a swinging bowl drifts); a blocked descent
-            # (stall) means the object already rests on something: release there
-            yield from self.carry(obj, tgt_xy, release_z, g.yaw, tol=0.006, speed=0.6, max_steps=60)
-            yield from self.open_gripper()
+            yield from self._lower_and_release(obj, tgt_xy, bottom_off, g.yaw)
             # retreat straight up until the finger tips clear the container's rim
             up = max(self.eef[2] + 0.06, self._container_top(goal) + FINGER_BELOW_EEF + 0.03)
             yield from self.move(np.r_[self.eef[:2], up], GRIPPER_OPEN, None, tol=0.01, max_steps=40)
@@ -759,6 +751,16 @@ class Expert:
                 yield self._hold()
         if not sc.holds(goal):
             raise ExpertFailure(f"{goal}: not reached after {self.max_retries + 1} attempts")
+
+    def _lower_and_release(self, obj: str, xy: np.ndarray, bottom_off: float, yaw: float):
+        """Down with the object kept over xy (a swinging bowl drifts) until its bottom is 15 mm over the
+        surface there, then open; a blocked descent (stall) means it already rests on something:
+        released there."""
+        surf = self._surface_below(xy, obj)
+        release_z = surf + 0.015 - bottom_off
+        self._note(f"release: surface {surf:.3f} bottom_off {bottom_off:.3f} -> eef z {release_z:.3f}")
+        yield from self.carry(obj, xy, release_z, yaw, tol=0.006, speed=0.6, max_steps=60)
+        yield from self.open_gripper()
 
     def _in_hand(self, obj: str, held: np.ndarray | None = None) -> bool:
         """The object still moves with the hand (within 4 cm of where it was held) and the fingers are
