@@ -328,8 +328,10 @@ class Expert:
                 yield from self._slide(goal, j, target)
             elif abs(j.axis[2]) > 0.9 and goal.predicate in ("turnon", "turnoff"):
                 yield from self._twist(goal, j, target)
-            else:
-                raise ExpertFailure(f"{goal}: {j.kind} joint {j.name} (doors) is not supported")
+            elif abs(j.axis[2]) > 0.9 and goal.predicate == "close":
+                yield from self._swing(goal, j, target)
+            else:   # opening a shut door needs a grip on its handle
+                raise ExpertFailure(f"{goal}: {j.kind} joint {j.name} (opening doors) is not supported")
             for _ in range(5):
                 if sc.holds(goal):
                     return
@@ -492,6 +494,46 @@ class Expert:
             yield self._servo(p, step_yaw, GRIP_CLOSE, speed=0.5)
         yield from self.open_gripper()
         yield from self.move(self.eef + np.r_[0, 0, 0.06], GRIPPER_OPEN, None, tol=0.01, max_steps=30)
+
+    def _swing(self, goal: Goal, j, target: float):
+        """Swing a door about its vertical hinge by pushing its face with the closed hand, a point 3/4
+        out along the door kept just outside the face and a little ahead along the arc (a microwave's
+        door, open 80-110 deg at the start, pushed shut)."""
+        sc = self.scene
+        owner = self._owner(goal)
+        a = j.anchor[:2]
+        sgn = float(np.sign(target - j.qpos) * np.sign(j.axis[2]))   # +1: the door turns counter-clockwise
+
+        def frame():
+            door = sc.body_shape(owner, j.body)
+            rel = door.points[:, :2] - a
+            far = rel[np.argmax(np.linalg.norm(rel, axis=1))]
+            u = far / np.linalg.norm(far)                  # along the door, hinge -> free edge
+            t = sgn * np.r_[-u[1], u[0]]                   # the way the door's points move
+            behind = float(np.max(-(rel @ t)))             # the face the hand pushes, behind the motion
+            return u, t, behind, float(np.linalg.norm(far)), door
+
+        u, t, behind, L, door = frame()
+        z = 0.5 * (door.lo[2] + door.hi[2]) + FINGER_BELOW_EEF
+        yaw = _wrap_half_pi(np.arctan2(u[1], u[0]) - np.pi / 2)   # closing axis along the door: broad side on it
+        rho, clear = 0.75 * L, 0.025
+        start = a + rho * u - t * (behind + clear)
+        yield from self.transit(np.r_[start, z], yaw, GRIP_CLOSE)
+        yield from self.close_gripper()
+        trail = []
+        for _ in range(160):
+            q = sc.joints(goal.subject)[0].qpos
+            if sc.holds(goal) or (target - q) * sgn * np.sign(j.axis[2]) <= 0:
+                break
+            u, t, behind, L, _ = frame()
+            ahead = np.cos(0.25) * u + np.sin(0.25) * np.r_[-u[1], u[0]] * sgn   # 0.25 rad further along
+            p = a + rho * ahead - t * max(behind - 0.01, 0.0)
+            if self._stalled(trail, window=15):
+                self._note(f"{goal}: door push stalled at qpos {q:.3f}")
+                break
+            yield self._servo(np.r_[p, z], _wrap_half_pi(np.arctan2(u[1], u[0]) - np.pi / 2), GRIP_CLOSE, speed=0.6)
+        yield from self.move(self.eef - t * 0.05, GRIP_CLOSE, None, tol=0.01, max_steps=20)
+        yield from self.move(self.eef + np.r_[0, 0, 0.08], GRIP_CLOSE, None, tol=0.01, max_steps=30)
 
     def _owner(self, goal: Goal) -> str:
         sc = self.scene
@@ -688,6 +730,10 @@ class Expert:
             yield from self._push(goal)
             return
         yield from self._open_wider(goal)
+        opening = self._roofed_opening(goal)
+        if opening is not None:
+            yield from self._insert_sideways(goal, *opening)
+            return
         for attempt in range(self.max_retries + 1):
             if sc.holds(goal):
                 return
@@ -751,6 +797,86 @@ class Expert:
                 yield self._hold()
         if not sc.holds(goal):
             raise ExpertFailure(f"{goal}: not reached after {self.max_retries + 1} attempts")
+
+    def _roofed_opening(self, goal: Goal):
+        """For `in` a fixture's region with a roof low over it (a microwave's cavity): (floor, roof,
+        outward unit xy normal of the open side, distance from the region's centre to the roof's
+        edge on that side); None for a region open from above."""
+        sc = self.scene
+        if goal.predicate != "in" or not sc.is_region(goal.target):
+            return None
+        reg = sc.region(goal.target)
+        c, half = reg.center, reg.half_extent_world()
+        # from the region's centre, in the cavity's air: down to its floor, up to its roof
+        floor = sc.surface_z(c[:2], c[2], exclude=(goal.subject,), depth=2 * half[2] + 0.05)
+        roof = sc.surface_z(c[:2], c[2], exclude=(goal.subject,), depth=2 * half[2] + 0.05, up=True)
+        if floor is None or roof is None or roof - floor > sc.shape(goal.subject).height + 0.08:
+            return None
+        # the open side: walking out from the centre, the roof ends first there (rays down from over it)
+        best = None
+        for ang in np.linspace(0, 2 * np.pi, 16, endpoint=False):
+            n = np.r_[np.cos(ang), np.sin(ang)]
+            for d in np.arange(0.0, 0.4, 0.005):
+                hit = sc.surface_z(c[:2] + d * n, roof + 0.05, exclude=(goal.subject,), depth=0.2)
+                if hit is None or hit < roof - 0.005:
+                    break
+            wall = sc.surface_z(c[:2] + (d - 0.01) * n, roof - 0.005, exclude=(goal.subject,), depth=roof - floor - 0.01)
+            if wall is None and (best is None or d < best[1]):   # no wall under the roof's edge there
+                best = (n, d)
+        if best is None:
+            return None
+        self._note(f"{goal}: roofed region (floor {floor:.3f}, roof {roof:.3f}); open toward "
+                   f"{np.round(best[0], 2)}, roof edge {best[1]:.3f} m out")
+        return floor, roof, best[0], best[1]
+
+    def _insert_sideways(self, goal: Goal, floor: float, roof: float, n: np.ndarray, edge: float):
+        """Into a roofed cavity through its open side: grasp the object's handle (pointing out of the
+        opening) across, lift it just over the cavity's floor, slide it in along -n with the hand kept
+        outside the roof's edge, set it down, back out."""
+        sc = self.scene
+        obj = goal.subject
+        s = sc.shape(obj)
+        reg = sc.region(goal.target)
+        if s.height > roof - floor - 0.02:
+            raise ExpertFailure(f"{goal}: {obj} ({s.height:.3f} m) does not fit under the roof ({roof - floor:.3f} m)")
+        top = s.points[s.points[:, 2] > s.hi[2] - 0.012]
+        c = (top[:, :2].min(0) + top[:, :2].max(0)) / 2
+        r = float(np.median(np.linalg.norm(top[:, :2] - c, axis=1)))
+        handle = s.points[np.linalg.norm(s.points[:, :2] - c, axis=1) > r + 0.012]
+        if len(handle) == 0:
+            raise ExpertFailure(f"{goal}: {obj} has no handle to hold it by from outside the cavity")
+        hc = handle[:, :2].mean(0)
+        if float((hc - c) @ n) < 0.7 * float(np.linalg.norm(hc - c)):
+            raise ExpertFailure(f"{goal}: {obj}'s handle does not point out of the opening")
+        reach = float((hc - c) @ n)                       # hand ahead of the rim centre along n
+        yaw = _wrap_half_pi(np.arctan2(n[1], n[0]))       # closing axis across n: pads on the handle's sides
+        gz = float(handle[:, 2].max()) - 0.018 + FINGER_BELOW_EEF   # pads over the handle's top bar
+        yield from self.transit(np.r_[hc, s.hi[2] + 0.06], yaw)
+        yield from self.move(np.r_[hc, gz], GRIPPER_OPEN, yaw, tol=0.004, speed=0.6, max_steps=60)
+        yield from self.close_gripper()
+        off = sc.pos(obj)[:2] - c                         # body position relative to the rim centre
+        lift = floor + 0.016 - s.lo[2]
+        carry_z = self.eef[2] + lift
+        yield from self.move(np.r_[self.eef[:2], carry_z], GRIP_CLOSE, yaw, tol=0.008, speed=0.6, max_steps=40)
+        if sc.pos(obj)[2] - s.lo[2] < 0.5 * lift:
+            raise ExpertFailure(f"{goal}: {obj} not lifted by its handle")
+        # in front of the opening, then in: the rim centre as deep as the hand may go
+        ctr = reg.center[:2]
+        stage = ctr + n * (edge + reach + 0.04) - n * reach     # the hand 4 cm outside the roof's edge
+        deep = ctr + n * (edge + 0.02 - reach)                  # the hand 2 cm outside it
+        held = yield from self.carry(obj, stage + off, carry_z, yaw, tol=0.01)
+        held = (yield from self.carry(obj, deep + off, carry_z, yaw, tol=0.008, speed=0.5)) or held
+        self._note(f"insert: {obj} at {np.round(sc.pos(obj), 3)} (region centre {np.round(reg.center, 3)})")
+        yield from self.move(self.eef - np.r_[0, 0, lift - 0.006], GRIP_CLOSE, yaw, tol=0.005, speed=0.4, max_steps=30)
+        yield from self.open_gripper()
+        yield from self.move(self.eef + np.r_[n * 0.06, 0.0], GRIPPER_OPEN, yaw, tol=0.01, max_steps=30)
+        yield from self.move(self.eef + np.r_[0, 0, 0.08], GRIPPER_OPEN, None, tol=0.01, max_steps=30)
+        for _ in range(5):
+            if sc.holds(goal):
+                return
+            yield self._hold()
+        if not sc.holds(goal):
+            raise ExpertFailure(f"{goal}: not inside after the sideways insertion (at {np.round(sc.pos(obj), 3)})")
 
     def _lower_and_release(self, obj: str, xy: np.ndarray, bottom_off: float, yaw: float):
         """Down with the object kept over xy (a swinging bowl drifts) until its bottom is 15 mm over the

@@ -347,3 +347,27 @@ def test_placing_on_a_fixture_region_aims_at_its_top_and_centre(task, subject, r
             assert np.allclose(xy, reg.center[:2])
     finally:
         env.close()
+
+
+def test_mug_goes_into_the_microwave_by_its_handle_and_the_door_is_pushed_shut(object_env):
+    """LIBERO-Long task 9: the cavity (floor 0.944, roof 1.088) opens toward -y, the roof's edge 10 cm
+    out from the region's centre; a basket open from above is not roofed. The whole task from init
+    state 0: the mug inside and the door shut (it was 0/50 before the sideways insertion and the swing)."""
+    from sims.env import LiberoEnv
+    from sims.expert import Expert, reset_env, run_episode
+    basket = Expert(object_env)
+    basket.reset()
+    assert basket._roofed_opening(basket.scene.goals[0]) is None
+    env = LiberoEnv("long", 9, render=False)
+    try:
+        reset_env(env, 0, 1)
+        ex = Expert(env)
+        ex.reset()
+        floor, roof, n, edge = ex._roofed_opening(Goal("in", ("white_yellow_mug_1", "microwave_1_heating_region")))
+        assert abs(floor - 0.944) < 0.005 and abs(roof - 1.088) < 0.005
+        assert np.allclose(n, [0.0, -1.0], atol=1e-6) and 0.08 < edge < 0.12
+        ok, steps, _, reason = run_episode(env, 0, record=False)
+        assert ok, reason
+        assert env._env.check_success() and steps < 400
+    finally:
+        env.close()
