@@ -820,7 +820,8 @@ class Expert:
                 hit = sc.surface_z(c[:2] + d * n, roof + 0.05, exclude=(goal.subject,), depth=0.2)
                 if hit is None or hit < roof - 0.005:
                     break
-            wall = sc.surface_z(c[:2] + (d - 0.01) * n, roof - 0.005, exclude=(goal.subject,), depth=roof - floor - 0.01)
+            wall = sc.surface_z(c[:2] + (d - 0.01) * n, roof - 0.005, exclude=(goal.subject,),
+                                depth=roof - floor - 0.01)
             if wall is None and (best is None or d < best[1]):   # no wall under the roof's edge there
                 best = (n, d)
         if best is None:
@@ -862,12 +863,13 @@ class Expert:
             raise ExpertFailure(f"{goal}: {obj} not lifted by its handle")
         # in front of the opening, then in: the rim centre as deep as the hand may go
         ctr = reg.center[:2]
-        stage = ctr + n * (edge + reach + 0.04) - n * reach     # the hand 4 cm outside the roof's edge
-        deep = ctr + n * (edge + 0.02 - reach)                  # the hand 2 cm outside it
-        held = yield from self.carry(obj, stage + off, carry_z, yaw, tol=0.01)
-        held = (yield from self.carry(obj, deep + off, carry_z, yaw, tol=0.008, speed=0.5)) or held
+        stage = ctr + n * (edge + 0.04)              # the rim centre 4 cm outside the roof's edge
+        deep = ctr + n * (edge + 0.02 - reach)       # the hand 2 cm outside it
+        yield from self.carry(obj, stage + off, carry_z, yaw, tol=0.01)
+        yield from self.carry(obj, deep + off, carry_z, yaw, tol=0.008, speed=0.5)
         self._note(f"insert: {obj} at {np.round(sc.pos(obj), 3)} (region centre {np.round(reg.center, 3)})")
-        yield from self.move(self.eef - np.r_[0, 0, lift - 0.006], GRIP_CLOSE, yaw, tol=0.005, speed=0.4, max_steps=30)
+        yield from self.move(self.eef - np.r_[0, 0, lift - 0.006], GRIP_CLOSE, yaw, tol=0.005, speed=0.4,
+                             max_steps=30)
         yield from self.open_gripper()
         yield from self.move(self.eef + np.r_[n * 0.06, 0.0], GRIPPER_OPEN, yaw, tol=0.01, max_steps=30)
         yield from self.move(self.eef + np.r_[0, 0, 0.08], GRIPPER_OPEN, None, tol=0.01, max_steps=30)
