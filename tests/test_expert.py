@@ -371,3 +371,28 @@ def test_mug_goes_into_the_microwave_by_its_handle_and_the_door_is_pushed_shut(o
         assert env._env.check_success() and steps < 400
     finally:
         env.close()
+
+
+def test_a_carry_out_of_reach_sets_the_object_back_and_regrasps_from_another_side():
+    """LIBERO-Long task 4, init state 5: held by its -180 deg rim, the yellow-and-white mug stalls 43 mm
+    short of plate 2 at the table's edge (released there it toppled off the plate's edge: the task
+    failed). It is set back where it was picked, regrasped from another side, and placed."""
+    from sims.env import LiberoEnv
+    from sims.expert import Expert, reset_env
+    env = LiberoEnv("long", 4, render=False)
+    try:
+        rng = np.random.default_rng(5)
+        obs = reset_env(env, 5, int(rng.integers(2**31 - 1)))
+        ex = Expert(env)
+        ex.reset()
+        for _ in range(env.max_steps):
+            obs, ok, _ = env.step(ex.act(obs))
+            if ok or ex.failure:
+                break
+        assert ok, ex.failure
+        notes = [m for _, m in ex.log if "carry stalled" in m]
+        sides = [m for _, m in ex.log if m.startswith("rim grasp white_yellow_mug_1")]
+        assert len(notes) == 1 and "avoids side -180 deg" in notes[0]
+        assert "side -180 deg" in sides[0] and "side -180 deg" not in sides[-1]
+    finally:
+        env.close()
