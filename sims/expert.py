@@ -15,8 +15,10 @@ a height that keeps the finger tips above the support (flat boxes) and below the
 containers too wide for the hand (bowls, mugs) are grasped at the rim wall. Lift, carry at a height
 that clears the target, lower until the object's bottom is just above the surface a ray finds
 under the target, release, retreat. A grasp that did not lift the object, or an object dropped in
-transit, is retried from its new pose (also when it toppled); a sub-goal that still fails after
-the retries ends the episode with a reason.
+transit, is retried from its new pose (also when it toppled); a carry that runs out of reach is set
+back and regrasped from another rim side; a sub-goal that still fails after the retries ends the
+episode with a reason. A region with a roof low over it (a microwave's cavity) is entered from its
+open side, the object held by its handle; a hinged door is closed by pushing it along its arc.
 
 Action convention (sims.conventions): xyz in [-1, 1] (x 0.05 m commanded; the arm moves about
 1 cm per step at 1.0), axis-angle in [-1, 1] (x 0.5 rad), gripper -1 open / +1 close.
