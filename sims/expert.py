@@ -809,9 +809,11 @@ class Expert:
             return None
         reg = sc.region(goal.target)
         c, half = reg.center, reg.half_extent_world()
+        # the roof is the region owner's: movable objects (a can already in the basket) are not
+        movable = tuple(o for o in sc.problem.objects_dict if o != reg.parent)
         # from the region's centre, in the cavity's air: down to its floor, up to its roof
-        floor = sc.surface_z(c[:2], c[2], exclude=(goal.subject,), depth=2 * half[2] + 0.05)
-        roof = sc.surface_z(c[:2], c[2], exclude=(goal.subject,), depth=2 * half[2] + 0.05, up=True)
+        floor = sc.surface_z(c[:2], c[2], exclude=movable, depth=2 * half[2] + 0.05)
+        roof = sc.surface_z(c[:2], c[2], exclude=movable, depth=2 * half[2] + 0.05, up=True)
         if floor is None or roof is None or roof - floor > sc.shape(goal.subject).height + 0.08:
             return None
         # the open side: walking out from the centre, the roof ends first there (rays down from over it)
@@ -819,10 +821,10 @@ class Expert:
         for ang in np.linspace(0, 2 * np.pi, 16, endpoint=False):
             n = np.r_[np.cos(ang), np.sin(ang)]
             for d in np.arange(0.0, 0.4, 0.005):
-                hit = sc.surface_z(c[:2] + d * n, roof + 0.05, exclude=(goal.subject,), depth=0.2)
+                hit = sc.surface_z(c[:2] + d * n, roof + 0.05, exclude=movable, depth=0.2)
                 if hit is None or hit < roof - 0.005:
                     break
-            wall = sc.surface_z(c[:2] + (d - 0.01) * n, roof - 0.005, exclude=(goal.subject,),
+            wall = sc.surface_z(c[:2] + (d - 0.01) * n, roof - 0.005, exclude=movable,
                                 depth=roof - floor - 0.01)
             if wall is None and (best is None or d < best[1]):   # no wall under the roof's edge there
                 best = (n, d)

@@ -396,3 +396,25 @@ def test_a_carry_out_of_reach_sets_the_object_back_and_regrasps_from_another_sid
         assert "side -180 deg" in sides[0] and "side -180 deg" not in sides[-1]
     finally:
         env.close()
+
+
+def test_an_object_already_in_the_basket_is_not_a_roof_over_it():
+    """LIBERO-Long task 0 (two cans into one basket): once the alphabet soup is in, a ray up from the
+    basket's centre hits it; only the region owner's geometry makes a roof, so the tomato sauce goes
+    in from above (read as a 7.3 cm cavity, the second can was refused and the task failed)."""
+    from sims.env import LiberoEnv
+    from sims.expert import Expert, reset_env
+    env = LiberoEnv("long", 0, render=False)
+    try:
+        rng = np.random.default_rng(0)
+        obs = reset_env(env, 0, int(rng.integers(2**31 - 1)))
+        ex = Expert(env)
+        ex.reset()
+        for _ in range(env.max_steps):
+            obs, ok, _ = env.step(ex.act(obs))
+            if ok or ex.failure:
+                break
+        assert ok, ex.failure
+        assert not [m for _, m in ex.log if "roofed" in m]
+    finally:
+        env.close()
