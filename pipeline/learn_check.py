@@ -68,7 +68,7 @@ class LearnCheckConfig:
     suite: str = field(default="object", metadata={"help": "object (LIBERO-Object) or calvin (CALVIN env D)"})
     protocol: Optional[str] = field(default=None, metadata={"help": "object: wide (held-out wide placements, default) or fixed (LIBERO's 50 init states); calvin: seeded"})
     tasks: Optional[str] = field(default=None, metadata={"help": "tasks (default: object 0,1; calvin open_drawer,move_slider_left)"})
-    n: int = field(default=50, metadata={"help": "scripted demos per task"})
+    n: int = field(default=50, metadata={"help": "scripted demos per task (100 meets the state control's >= 80% target: README)"})
     noise: float = field(default=0.1, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label)"})
     policies: str = field(default="state,blind,geoaware", metadata={"help": "state and blind (controls, quick: no tokens read) and geoaware"})
     steps: int = field(default=6000, metadata={"help": "training steps of the vision policy (~25 min on 2 CPU cores)"})
