@@ -373,48 +373,42 @@ def test_mug_goes_into_the_microwave_by_its_handle_and_the_door_is_pushed_shut(o
         env.close()
 
 
-def test_a_carry_out_of_reach_sets_the_object_back_and_regrasps_from_another_side():
-    """LIBERO-Long task 4, init state 5: held by its -180 deg rim, the yellow-and-white mug stalls 43 mm
-    short of plate 2 at the table's edge (released there it toppled off the plate's edge: the task
-    failed). It is set back where it was picked, regrasped from another side, and placed."""
+def _expert_episode(suite: str, task: int, init: int):
+    """The expert from init state `init` as coverage runs it (reset seed drawn from the init state's
+    rng): (success, the expert with its log)."""
     from sims.env import LiberoEnv
     from sims.expert import Expert, reset_env
-    env = LiberoEnv("long", 4, render=False)
+    env = LiberoEnv(suite, task, render=False)
     try:
-        rng = np.random.default_rng(5)
-        obs = reset_env(env, 5, int(rng.integers(2**31 - 1)))
+        obs = reset_env(env, init, int(np.random.default_rng(init).integers(2**31 - 1)))
         ex = Expert(env)
         ex.reset()
+        ok = False
         for _ in range(env.max_steps):
             obs, ok, _ = env.step(ex.act(obs))
             if ok or ex.failure:
                 break
-        assert ok, ex.failure
-        notes = [m for _, m in ex.log if "carry stalled" in m]
-        sides = [m for _, m in ex.log if m.startswith("rim grasp white_yellow_mug_1")]
-        assert len(notes) == 1 and "avoids side -180 deg" in notes[0]
-        assert "side -180 deg" in sides[0] and "side -180 deg" not in sides[-1]
+        return ok, ex
     finally:
         env.close()
+
+
+def test_a_carry_out_of_reach_sets_the_object_back_and_regrasps_from_another_side():
+    """LIBERO-Long task 4, init state 5: held by its -180 deg rim, the yellow-and-white mug stalls 43 mm
+    short of plate 2 at the table's edge (released there it toppled off the plate's edge: the task
+    failed). It is set back where it was picked, regrasped from another side, and placed."""
+    ok, ex = _expert_episode("long", 4, 5)
+    assert ok, ex.failure
+    notes = [m for _, m in ex.log if "carry stalled" in m]
+    sides = [m for _, m in ex.log if m.startswith("rim grasp white_yellow_mug_1")]
+    assert len(notes) == 1 and "avoids side -180 deg" in notes[0]
+    assert "side -180 deg" in sides[0] and "side -180 deg" not in sides[-1]
 
 
 def test_an_object_already_in_the_basket_is_not_a_roof_over_it():
     """LIBERO-Long task 0 (two cans into one basket): once the alphabet soup is in, a ray up from the
     basket's centre hits it; only the region owner's geometry makes a roof, so the tomato sauce goes
     in from above (read as a 7.3 cm cavity, the second can was refused and the task failed)."""
-    from sims.env import LiberoEnv
-    from sims.expert import Expert, reset_env
-    env = LiberoEnv("long", 0, render=False)
-    try:
-        rng = np.random.default_rng(0)
-        obs = reset_env(env, 0, int(rng.integers(2**31 - 1)))
-        ex = Expert(env)
-        ex.reset()
-        for _ in range(env.max_steps):
-            obs, ok, _ = env.step(ex.act(obs))
-            if ok or ex.failure:
-                break
-        assert ok, ex.failure
-        assert not [m for _, m in ex.log if "roofed" in m]
-    finally:
-        env.close()
+    ok, ex = _expert_episode("long", 0, 0)
+    assert ok, ex.failure
+    assert not [m for _, m in ex.log if "roofed" in m]
