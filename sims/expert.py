@@ -195,6 +195,15 @@ class Expert:
         q = self.raw["robot0_gripper_qpos"]
         return float(q[0] - q[1])
 
+    def _settled(self, goal: Goal, steps: int = 5):
+        """Hold still up to `steps` steps until the goal holds (the scene settles after a release or a
+        push); returns whether it does."""
+        for _ in range(steps):
+            if self.scene.holds(goal):
+                return True
+            yield self._hold()
+        return self.scene.holds(goal)
+
     def _hold(self) -> np.ndarray:
         return np.r_[np.zeros(6), self._grip]
 
@@ -334,10 +343,8 @@ class Expert:
                 yield from self._swing(goal, j, target)
             else:   # opening a shut door needs a grip on its handle
                 raise ExpertFailure(f"{goal}: {j.kind} joint {j.name} (opening doors) is not supported")
-            for _ in range(5):
-                if sc.holds(goal):
-                    return
-                yield self._hold()
+            if (yield from self._settled(goal)):
+                return
             self.phase = f"{goal}: retry {attempt + 1}"
         raise ExpertFailure(f"{goal}: not reached after {self.max_retries + 1} attempts")
 
@@ -660,10 +667,8 @@ class Expert:
             else:
                 yield from self._push_behind(goal, s)
             yield from self.move(self.eef + np.r_[0, 0, 0.06], GRIP_CLOSE, None, tol=0.01, max_steps=30)
-            for _ in range(3):
-                if sc.holds(goal):
-                    return
-                yield self._hold()
+            if (yield from self._settled(goal, 3)):
+                return
             self.phase = f"{goal}: push again {attempt + 1}"
         raise ExpertFailure(f"{goal}: not reached after {self.max_retries + 1} pushes")
 
@@ -793,10 +798,8 @@ class Expert:
             # retreat straight up until the finger tips clear the container's rim
             up = max(self.eef[2] + 0.06, self._container_top(goal) + FINGER_BELOW_EEF + 0.03)
             yield from self.move(np.r_[self.eef[:2], up], GRIPPER_OPEN, None, tol=0.01, max_steps=40)
-            for _ in range(5):
-                if sc.holds(goal):
-                    return
-                yield self._hold()
+            if (yield from self._settled(goal)):
+                return
         if not sc.holds(goal):
             raise ExpertFailure(f"{goal}: not reached after {self.max_retries + 1} attempts")
 
@@ -877,11 +880,7 @@ class Expert:
         yield from self.open_gripper()
         yield from self.move(self.eef + np.r_[n * 0.06, 0.0], GRIPPER_OPEN, yaw, tol=0.01, max_steps=30)
         yield from self.move(self.eef + np.r_[0, 0, 0.08], GRIPPER_OPEN, None, tol=0.01, max_steps=30)
-        for _ in range(5):
-            if sc.holds(goal):
-                return
-            yield self._hold()
-        if not sc.holds(goal):
+        if not (yield from self._settled(goal)):
             raise ExpertFailure(f"{goal}: not inside after the sideways insertion (at {np.round(sc.pos(obj), 3)})")
 
     def _lower_and_release(self, obj: str, xy: np.ndarray, bottom_off: float, yaw: float):
