@@ -187,7 +187,7 @@ class Rollouts:
         self.steps = 0          # policy-chosen environment steps
 
     def start(self, pool: SimPool, w: int, ep: Episode, running: dict) -> None:
-        frames = [] if self.cfg.video and ep.index == 0 else None
+        frames = [] if self.cfg.video and ep.index == first_index(self.cfg) else None   # the run's first episode
         running[w] = Running(ep, EpisodeActor(self.policy.chunk, self.cfg.exec), time.perf_counter(), frames)
         pool.send(w, reset_episode, self.spec_of(ep.task), ep.view, ep.index, self.cfg.placement)
 

@@ -96,6 +96,17 @@ def test_rollout_loop_schema_resume_and_failures(tiny_ckpt):
     assert after[bad_key.replace("unseen_left", "original")]["steps"] == 4
 
 
+def test_video_records_the_runs_first_episode_whatever_its_index(tiny_ckpt):
+    """VIDEO=1 films the first episode of the run: FIRST=3 (and wide placements, from seed 100000) too."""
+    cfg = EvalConfig(suite="object", ckpt=str(tiny_ckpt), views="original", episodes=2, first=3, max_steps=2,
+                     workers=1, video=True, name="v")
+    out = evaluate(cfg, progress=False)
+    assert sorted(json.loads((out / "eval.json").read_text())["episodes"]) == [
+        f"pick_up_the_alphabet_soup_and_place_it_in_the_basket|original|{e}" for e in (3, 4)]
+    assert [p.name for p in (out / "videos").iterdir()] == ["pick_up_the_alphabet_soup_and_place_it_in_the_basket__original.mp4"]
+    assert (out / "videos" / "pick_up_the_alphabet_soup_and_place_it_in_the_basket__original.mp4").stat().st_size > 1000
+
+
 def test_bad_eval_requests_are_refused(tiny_ckpt):
     with pytest.raises(ValueError, match="was not trained on task"):
         evaluate(EvalConfig(suite="object", ckpt=str(tiny_ckpt), tasks="3"), progress=False)
