@@ -32,7 +32,7 @@ class CoverageConfig:
     tasks: str = field(default="all", metadata={"help": "task indices or names, comma-separated, or all"})
     episodes: int = field(default=N_FIXED_INIT_STATES, metadata={"help": f"init states 0..episodes-1 per task (max {N_FIXED_INIT_STATES})"})
     first: int = field(default=0, metadata={"help": "first init state or placement seed (first..first+episodes-1)"})
-    placement: str | None = field(default=None, metadata={"help": "fixed (LIBERO's init states, its default), sampled or wide (sims/placement.py); CALVIN: seeded (its default)"})
+    placement: str | None = field(default=None, metadata={"help": "fixed (LIBERO's init states, its default), sampled or wide (sims/placement.py); CALVIN: seeded (its default) or wide (the task's fixture anywhere in its travel; sims/calvin.py)"})
     workers: int = field(default=2, metadata={"help": "parallel simulator processes (1 = in this process)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
 

@@ -47,7 +47,7 @@ class DemosConfig:
     seed: int = field(default=0, metadata={"help": "seed of the action noise streams"})
     workers: int = field(default=2, metadata={"help": "parallel simulator processes (1 = in this process)"})
     noise: float = field(default=0.0, metadata={"help": "std of Gaussian noise on the executed xyz/rotation actions; the expert's own action is recorded (DART)"})
-    placement: str | None = field(default=None, metadata={"help": "initial scenes: fixed (try k starts from LIBERO's init state k mod 50; LIBERO's default), sampled or wide (try k from placement seed k; sims/placement.py); CALVIN: seeded (try k on the scene of seed k; its default)"})
+    placement: str | None = field(default=None, metadata={"help": "initial scenes: fixed (try k starts from LIBERO's init state k mod 50; LIBERO's default), sampled or wide (try k from placement seed k; sims/placement.py); CALVIN: seeded (try k on the scene of seed k; its default) or wide (the same scene, the task's fixture anywhere in its travel; sims/calvin.py)"})
     data: str | None = field(default=None, metadata={"help": "output folder (default $ARTIFACTS/demos/<suite>)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
     # Optional[...] rather than `int | None`: pipeline.config casts only typing.Union optionals to int

@@ -57,7 +57,7 @@ class EvalConfig:
     video: bool = field(default=False, metadata={"help": "MP4 of the first episode per task and view"})
     sample: bool = field(default=False, metadata={"help": "VQ-BeT head: sample the codes (default: argmax)"})
     temperature: float = field(default=1.0, metadata={"help": "VQ-BeT head: softmax temperature when sampling"})
-    placement: str | None = field(default=None, metadata={"help": "initial scenes: fixed (LIBERO's init states; its default), sampled (LIBERO's sampler), wide (widened regions); sims/placement.py; CALVIN: seeded (its default)"})
+    placement: str | None = field(default=None, metadata={"help": "initial scenes: fixed (LIBERO's init states; its default), sampled (LIBERO's sampler), wide (widened regions); sims/placement.py; CALVIN: seeded (its default) or wide (the task's fixture anywhere in its travel; sims/calvin.py)"})
     first: Optional[int] = field(default=None, metadata={"help": f"first init state (fixed) or placement seed (default: 0 for fixed, {EVAL_SEED_START} for sampled/wide, disjoint from demo seeds)"})
     ablate: str = field(default="", metadata={"help": "zero:agentview, zero:wrist, shuffle:agentview or shuffle:wrist (a camera's tokens zeroed or taken from another episode)"})
     backbone: str | None = field(default=None, metadata={"help": "checkpoint path of the real backbone weights (default: vggt-1b from the hub cache)"})

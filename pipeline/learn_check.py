@@ -25,9 +25,11 @@ demo's). Protocol `fixed`: LIBERO's 50 fixed init states for demos and evaluatio
 protocol, where the scenes barely differ and a blind policy can pass).
 
 `SUITE=calvin`: the same check on two CALVIN env D tasks (open the drawer, move the slider left),
-CALVIN's seeded scenes (demo try k on seed k, evaluation from seed 100000), 196 px backbone input.
+noise-free demos, 196 px backbone input. Protocol `wide` (default): the task's door starts anywhere in
+its travel from which the task is possible (sims/calvin.py, WIDE_RANGES; demo try k on seed k,
+evaluation from seed 100000); `seeded`: near the end of its travel, where a blind policy passes.
 
-Everything lives under `$ARTIFACTS/learn-check/<protocol>/` (CALVIN: `learn-check/calvin_seeded/`); every stage resumes. Output: `report.md`
+Everything lives under `$ARTIFACTS/learn-check/<protocol>/` (CALVIN: `learn-check/calvin_<protocol>/`); every stage resumes. Output: `report.md`
 (tables with intervals, verdicts, command, seed, stage times), `curves.png`, `summary.json`.
 """
 from __future__ import annotations
@@ -56,9 +58,13 @@ POLICY_LABEL = {"geoaware": "GeoAware (vision, random-weight vggt-tiny)",
                 "state": "state control (privileged poses of the task's objects, DIAGNOSTIC)",
                 "blind": "blind control (no observation)"}
 PROTOCOLS = ("wide", "fixed")
-# Per suite: its protocols (the first is the default), default tasks and how the report names them.
-SUITE_DEFAULTS = {"object": {"protocols": PROTOCOLS, "tasks": "0,1", "title": "LIBERO-Object"},
-                  "calvin": {"protocols": ("seeded",), "tasks": "open_drawer,move_slider_left", "title": "CALVIN env D"}}
+# Per suite: its protocols (the first is the default), default tasks, demo noise and how the report names
+# them. CALVIN's demos are noise-free: with DART noise 0.1 its expert dithers to the 360-step limit
+# (80 steps without noise; README, CALVIN), and its `seeded` scenes leave the handles where a blind
+# policy finds them (docs/learn-check/calvin_small_noise0): `wide` spreads the task's fixture.
+SUITE_DEFAULTS = {"object": {"protocols": PROTOCOLS, "tasks": "0,1", "noise": 0.1, "title": "LIBERO-Object"},
+                  "calvin": {"protocols": ("wide", "seeded"), "tasks": "open_drawer,move_slider_left", "noise": 0.0,
+                             "title": "CALVIN env D"}}
 KEEP_RECORDED_BELOW_S = 10.0   # a stage that finds its outputs complete takes seconds: keep the time it ran
 
 
@@ -66,10 +72,10 @@ KEEP_RECORDED_BELOW_S = 10.0   # a stage that finds its outputs complete takes s
 class LearnCheckConfig:
     """Learning check: demos -> features -> train -> eval on two LIBERO-Object (or CALVIN) tasks, with controls."""
     suite: str = field(default="object", metadata={"help": "object (LIBERO-Object) or calvin (CALVIN env D)"})
-    protocol: Optional[str] = field(default=None, metadata={"help": "object: wide (held-out wide placements, default) or fixed (LIBERO's 50 init states); calvin: seeded"})
+    protocol: Optional[str] = field(default=None, metadata={"help": "object: wide (held-out wide placements, default) or fixed (LIBERO's 50 init states); calvin: wide (the task's door anywhere in its travel, default) or seeded"})
     tasks: Optional[str] = field(default=None, metadata={"help": "tasks (default: object 0,1; calvin open_drawer,move_slider_left)"})
     n: int = field(default=50, metadata={"help": "scripted demos per task (100 meets the state control's >= 80% target: README)"})
-    noise: float = field(default=0.1, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label)"})
+    noise: Optional[float] = field(default=None, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label; default: object 0.1, calvin 0)"})
     policies: str = field(default="state,blind,geoaware", metadata={"help": "state and blind (controls, quick: no tokens read) and geoaware"})
     steps: int = field(default=6000, metadata={"help": "training steps of the vision policy (~25 min on 2 CPU cores)"})
     baku_steps: int = field(default=3000, metadata={"help": "training steps of BAKU (policy baku)"})
@@ -159,6 +165,7 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     d = SUITE_DEFAULTS[cfg.suite]
     cfg.protocol = cfg.protocol or d["protocols"][0]
     cfg.tasks = cfg.tasks or d["tasks"]
+    cfg.noise = d["noise"] if cfg.noise is None else cfg.noise
     if cfg.protocol not in d["protocols"]:
         raise ValueError(f"unknown protocol {cfg.protocol!r} for suite {cfg.suite}; valid: {', '.join(d['protocols'])}")
     from policy.heads import MLP_LOSSES

@@ -47,6 +47,10 @@ logical state, and places the three blocks on calvin_env's surfaces (table, insi
 left/right) at least 10 cm apart with a random yaw. The robot starts at calvin_env's initial pose,
 gripper open. Every reset first restores a snapshot taken after loading (PyBullet's saveState:
 contacts and solver caches included), so an episode never depends on the one before it.
+Placement `wide` (WIDE_RANGES): the same scene with the task's own door or switch anywhere from which
+the oracle's move is still possible (the drawer 0-7 cm open for open_drawer, the slider 0-10 cm from its
+end for move_slider_left, ...), so a policy must see where the handle is; `seeded` keeps it within 2 cm
+of the end of its travel, where a blind policy can find it from memory.
 
 Views move only the static camera, about the pivot where its optical axis meets the table top:
 `original` (calvin_env's `static` camera, bit for bit), `CALVIN_UNSEEN` and parametric
@@ -104,6 +108,16 @@ PRECONDITIONS = {     # task -> the logical fixture state reset() forces (the re
     "turn_on_lightbulb": ("lightbulb", 0), "turn_off_lightbulb": ("lightbulb", 1),
     "turn_on_led": ("led", 0), "turn_off_led": ("led", 1),
     "move_slider_left": ("slider", "right"), "move_slider_right": ("slider", "left"),
+}
+# Placement `wide`: the task's own fixture starts anywhere from which the oracle's move is still possible
+# (task -> scene_obs index, low, high), so where the handle is must be seen. calvin_env's oracle wants a
+# door moved by 0.15 (slider, range 0..0.28) or 0.12 (drawer, 0..0.22); the ranges keep a 3 cm margin.
+# The switch's lightbulb flips at half its 0.088 travel. The button has no resting position to vary:
+# the led tasks' wide scenes are their seeded ones.
+WIDE_RANGES = {
+    "move_slider_left": (SLIDER, 0.0, 0.10), "move_slider_right": (SLIDER, 0.18, 0.28),
+    "open_drawer": (DRAWER, 0.0, 0.07), "close_drawer": (DRAWER, 0.15, 0.22),
+    "turn_on_lightbulb": (SWITCH, 0.0, 0.034), "turn_off_lightbulb": (SWITCH, 0.054, 0.088),
 }
 TABLE_TOP_Z = 0.44      # env D's table top: where the blocks rest (PyBullet's rays miss its concave mesh)
 BLOCK_MIN_DIST = 0.10   # metres between block centres when the seed places them (no initial contacts)
@@ -172,13 +186,16 @@ def suite_tasks(suite: str = SUITE) -> list[CalvinTask]:
 
 
 # ---- initial scenes (sims.suites' `scenes` hooks of the calvin simulator) ---------------------------
-PLACEMENTS = ("seeded",)   # the scene of seed k: fixtures' logical states and blocks drawn from k (initial_state)
+# seeded: the scene of seed k (fixtures' logical states and blocks drawn from k, the task's precondition
+# forced, its fixture near the end of its travel); wide: the same scene with the task's own fixture
+# anywhere in WIDE_RANGES (initial_state)
+PLACEMENTS = ("seeded", "wide")
 
 
 def check_placement(placement: str) -> str:
     if placement not in PLACEMENTS:
         raise ValueError(f"unknown placement {placement!r} for CALVIN; valid: {', '.join(PLACEMENTS)} (env D's scene "
-                         f"drawn from the seed; fixed / sampled / wide are LIBERO's)")
+                         f"drawn from the seed; fixed / sampled are LIBERO's)")
     return placement
 
 
@@ -187,7 +204,7 @@ def initial_state(env: "CalvinEnv", placement: str, seed: int) -> np.ndarray:
     check_placement(placement)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or int(seed) < 0:
         raise ValueError(f"{placement} placement: seed must be an integer >= 0, got {seed!r}")
-    state = env.initial_state(int(seed))
+    state = env.initial_state(int(seed), placement=placement)
     env._set_state(state)   # loaded, as LIBERO's initial_state leaves its scene: object_poses(env) reads it
     return state
 
@@ -551,15 +568,18 @@ class CalvinEnv:
             button.prev_is_pressed = button._is_pressed
 
     # ---- episode ----------------------------------------------------------------------------
-    def initial_state(self, seed: int, task: str | None = None) -> np.ndarray:
+    def initial_state(self, seed: int, task: str | None = None, placement: str = "seeded") -> np.ndarray:
         """CALVIN's 39-D robot_obs + scene_obs for `seed`: the task's (default: this env's) precondition
         holds; the other fixtures' logical states and the blocks (surface, position, yaw) are drawn
-        from the seed, the same for every task. The robot starts at calvin_env's initial pose."""
+        from the seed, the same for every task. The robot starts at calvin_env's initial pose.
+        placement `wide`: the same scene, then the task's own fixture redrawn over WIDE_RANGES."""
+        check_placement(placement)
+        name = self.task.name if task is None else _check_task(task)
         rng = np.random.default_rng(int(seed))
         scene = np.zeros(SCENE_OBS_DIM)
         logical = {"slider": rng.choice(["left", "right"]), "drawer": rng.choice(["open", "closed"]),
                    "lightbulb": int(rng.integers(2)), "led": int(rng.integers(2))}
-        key, value = PRECONDITIONS[self.task.name if task is None else _check_task(task)]
+        key, value = PRECONDITIONS[name]
         logical[key] = value
         scene[SLIDER] = rng.uniform(*FIXTURE_RANGES[f"slider_{logical['slider']}"])
         scene[DRAWER] = rng.uniform(*FIXTURE_RANGES[f"drawer_{logical['drawer']}"])
@@ -578,6 +598,9 @@ class CalvinEnv:
         for i, pos in enumerate(placed):
             scene[6 + 6 * i: 9 + 6 * i] = pos
             scene[11 + 6 * i] = rng.uniform(-np.pi, np.pi)
+        if placement == "wide" and name in WIDE_RANGES:
+            index, lo, hi = WIDE_RANGES[name]
+            scene[index] = rng.uniform(lo, hi)
         return np.concatenate([self._robot_obs0, scene])
 
     def reset(self, seed: int | np.ndarray = 0, settle_steps: int | None = None) -> dict:

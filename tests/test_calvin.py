@@ -116,6 +116,32 @@ def test_precondition_holds_after_reset(cenv, seed):
     assert cenv.reset(seed)["state"][15 + DRAWER] < 0.03       # this env's own task: open_drawer
 
 
+def test_wide_placement_spreads_the_tasks_own_fixture_and_keeps_the_rest(cenv, headless):
+    """`wide`: the seeded scene of the same seed with the task's door anywhere in WIDE_RANGES; the
+    precondition still holds, the expert still solves it, and an unknown placement is refused."""
+    from sims.calvin import WIDE_RANGES, initial_state
+    from sims.calvin_expert import run_episode
+    seeds = range(40)
+    for task, (index, lo, hi) in WIDE_RANGES.items():
+        wide = np.array([cenv.initial_state(s, task, placement="wide") for s in seeds])
+        seeded = np.array([cenv.initial_state(s, task) for s in seeds])
+        values = wide[:, 15 + index]
+        assert lo <= values.min() and values.max() <= hi, task
+        assert values.max() - values.min() > 0.8 * (hi - lo), task           # spread over the range
+        assert np.ptp(seeded[:, 15 + index]) <= 0.02 + 1e-9, task            # seeded: within 2 cm of one end
+        other = np.ones(wide.shape[1], bool)
+        other[15 + index] = False
+        assert np.array_equal(wide[:, other], seeded[:, other]), task        # nothing else moves
+    led = "turn_on_led"                                                       # no resting position to vary
+    assert np.array_equal(cenv.initial_state(3, led, placement="wide"), cenv.initial_state(3, led))
+    with pytest.raises(ValueError, match="unknown placement 'sampled' for CALVIN; valid: seeded, wide"):
+        cenv.initial_state(0, placement="sampled")
+    e = headless("open_drawer")           # the widest start: the drawer already 5+ cm open
+    seed = next(s for s in seeds if e.initial_state(s, placement="wide")[15 + DRAWER] > 0.05)
+    ok, _, _, reason = run_episode(e, seed=initial_state(e, "wide", seed))
+    assert ok, reason
+
+
 def test_stored_state_rerenders_pixel_identically(cenv):
     obs = cenv.reset(2)
     rng = np.random.default_rng(1)

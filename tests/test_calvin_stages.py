@@ -63,8 +63,8 @@ def test_coverage_stage_runs_the_calvin_expert(root):
     assert rows[0]["successes"] == 1 and rows[0]["init_states"] == [3]
     md = (root / "reports" / "expert_coverage_calvin.md").read_text()
     assert "| 4 | turn_on_led | 1/1 (100%)" in md
-    with pytest.raises(ValueError, match="unknown placement 'wide' for CALVIN; valid: seeded"):
-        coverage("calvin", TASK, episodes=1, workers=1, artifacts=str(root), placement="wide")
+    with pytest.raises(ValueError, match="unknown placement 'fixed' for CALVIN; valid: seeded, wide"):
+        coverage("calvin", TASK, episodes=1, workers=1, artifacts=str(root), placement="fixed")
 
 
 def test_demo_file_layout_and_states_rerender(demos):
@@ -219,18 +219,20 @@ def test_official_dataset_errors_name_the_file_and_key(tmp_path):
 
 
 def test_learn_check_runs_on_calvin(tmp_path):
-    """`make learn-check SUITE=calvin`: the same chain on CALVIN (seeded scenes), tiny settings."""
+    """`make learn-check SUITE=calvin`: the same chain on CALVIN (wide scenes, noise-free demos by
+    default), tiny settings."""
     from pipeline.learn_check import LearnCheckConfig, run_check
-    cfg = LearnCheckConfig(suite="calvin", tasks=TASK, n=1, noise=0.0, policies="blind,geoaware", steps=2,
+    cfg = LearnCheckConfig(suite="calvin", tasks=TASK, n=1, policies="blind,geoaware", steps=2,
                            state_steps=2, batch=2, views="original", episodes=1, max_steps=3, workers=1,
                            artifacts=str(tmp_path))
     text = run_check(cfg, [], progress=False).read_text()
-    root = tmp_path / "learn-check" / "calvin_seeded"
+    assert (cfg.protocol, cfg.noise) == ("wide", 0.0)                           # CALVIN's defaults
+    root = tmp_path / "learn-check" / "calvin_wide"
     summary = json.loads((root / "summary.json").read_text())
     assert set(summary["policies"]) == {"blind", "geoaware"} and "CALVIN env D tasks" in text
     eps = json.loads((root / summary["policies"]["geoaware"]["eval"] / "eval.json").read_text())
-    assert eps["meta"]["suite"] == "calvin" and eps["meta"]["placement"] == "seeded"
-    assert [e["episode"] for e in eps["episodes"].values()] == [100000]        # held-out seeded scene
+    assert eps["meta"]["suite"] == "calvin" and eps["meta"]["placement"] == "wide"
+    assert [e["episode"] for e in eps["episodes"].values()] == [100000]        # held-out scene
 
 
 def test_analyze_on_calvin_gives_cosine_one_at_the_training_view(ckpt, demos, tmp_path):
