@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 from tqdm import tqdm
 
+from cache.store import code_version, now_iso
 from sims.files import write_json, write_text
 from sims.pool import EnvSpec, SimPool
 from sims.pool import env as pool_env
@@ -96,20 +97,22 @@ def _short_reason(reason: str | None) -> str:
 def _span(states: list[int]) -> str:
     if not states:
         return "-"
-    if states == list(range(states[0], states[-1] + 1)):
+    if len(states) > 1 and states == list(range(states[0], states[-1] + 1)):
         return f"{states[0]}-{states[-1]}"
     return ",".join(map(str, states))
 
 
 def markdown(suite: str, rows: list[dict], threshold: float = 0.8) -> str:
     rows = sorted(rows, key=lambda r: r["index"])
-    lines = ["| # | task | success | mean steps | init states | main failure |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| # | task | success | mean steps | s / episode | init states | main failure | code, date |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         steps = f"{r['mean_steps']:.0f}" if r["mean_steps"] is not None else "-"
+        secs = f"{r['seconds'] / r['episodes']:.1f}" if r.get("seconds") and r["episodes"] else "-"
         fail = next(iter(r["failure_reasons"]), "") if r["failure_reasons"] else ""
+        made = f"{r['code_version']}, {r['measured'][:10]}" if r.get("code_version") else "-"
         lines.append(f"| {r['index']} | {r['task']} | {r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f}%) "
-                     f"| {steps} | {_span(r['init_states'])} | {fail} |")
+                     f"| {steps} | {secs} | {_span(r['init_states'])} | {fail} | {made} |")
     good = sum(r["success_rate"] >= threshold for r in rows)
     tot_s = sum(r["successes"] for r in rows)
     tot_e = sum(r["episodes"] for r in rows)
@@ -145,7 +148,8 @@ def coverage(suite: str, tasks: str = "all", episodes: int = N_FIXED_INIT_STATES
     for r in run_jobs(jobs, workers, f"coverage {suite}"):
         by_task[r["task"]].append(r)
     wall = time.perf_counter() - t0
-    rows = [summarize(t, by_task[t.index]) for t in task_list]
+    version, measured = code_version(), now_iso()   # each row says which expert measured it, and when
+    rows = [{**summarize(t, by_task[t.index]), "code_version": version, "measured": measured} for t in task_list]
 
     md_path, json_path = coverage_report_paths(suite if default else f"{suite}_{placement}", artifacts)
     all_rows = merge_rows(json_path, rows)

@@ -63,6 +63,10 @@ def test_coverage_stage_runs_the_calvin_expert(root):
     assert rows[0]["successes"] == 1 and rows[0]["init_states"] == [3]
     md = (root / "reports" / "expert_coverage_calvin.md").read_text()
     assert "| 4 | turn_on_led | 1/1 (100%)" in md
+    from cache.store import code_version
+    cells = [c.strip() for c in next(x for x in md.splitlines() if "turn_on_led" in x).strip("|").split("|")]
+    assert float(cells[4]) == pytest.approx(rows[0]["seconds"], abs=0.06) and cells[5] == "3"   # s / episode
+    assert cells[7].startswith(f"{code_version()}, 20") and rows[0]["code_version"] == code_version()
     with pytest.raises(ValueError, match="unknown placement 'fixed' for CALVIN; valid: seeded, wide"):
         coverage("calvin", TASK, episodes=1, workers=1, artifacts=str(root), placement="fixed")
 
