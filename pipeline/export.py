@@ -5,7 +5,8 @@ the suite's demo files (and views rendered by `make render`) as one LeRobot v3.0
 The first view is `observation.images.image` (`original`: the stored agentview), further views
 `observation.images.image_<view>`, the wrist camera `observation.images.image2`, in the orientation of
 LeRobot's LIBERO conversions; `observation.state` = the 8-D proprio, `action` = the 7-D action
-(float32). Video AV1 (libsvtav1) or H.264 (libx264) through PyAV, or PNG images in the table.
+(in the demo files' dtype: float64, so `make import` gives them back bit for bit). Video AV1
+(libsvtav1) or H.264 (libx264) through PyAV, or PNG images in the table.
 `make import SRC=<that folder>` reads it back. Work: sims/lerobot.py; facts: docs/datasets.md.
 """
 from __future__ import annotations

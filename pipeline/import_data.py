@@ -6,7 +6,9 @@ Images go back to LIBERO's raw orientation at 128 x 128 (policy.preprocess.resiz
 state to obs/ee_states (+ ee_pos, ee_ori) and obs/gripper_states, the action to actions. The files
 record `data.attrs["source"] = "lerobot:<SRC>"`; they hold no simulator states (NaN placeholders), so
 `make render` refuses them. A hub repo id downloads the metadata, then only the files the chosen
-episodes need, through huggingface_hub into its cache. Work: sims/lerobot.py; facts: docs/datasets.md.
+episodes need, through huggingface_hub into its cache (episodes without a `tasks` column, as in
+HuggingFaceVLA/libero: every data file first, since only its rows name the tasks). The files of one
+run appear together or not at all. Work: sims/lerobot.py; facts: docs/datasets.md.
 """
 from __future__ import annotations
 
@@ -40,8 +42,9 @@ class ImportConfig:
 
 
 def open_source(src: str, suite: str | None, tasks: str, opts: ImportOptions):
-    """(dataset, source name): a local folder, or a Hub dataset fetched in two steps (metadata first,
-    then the data and video files of the episodes to import)."""
+    """(dataset, source name): a local folder, or a Hub dataset fetched in steps: the metadata first;
+    when its episodes have no `tasks` column (HuggingFaceVLA/libero) the data files that name their
+    tasks (`task_index` per row) next; then the data and video files of the episodes to import."""
     if not src:
         raise ValueError("--src (SRC=) is required: a LeRobot v3.0 dataset folder or a Hub dataset repo id")
     if not is_hub_id(src):
@@ -50,12 +53,19 @@ def open_source(src: str, suite: str | None, tasks: str, opts: ImportOptions):
             raise FileNotFoundError(f"SRC {src!r}: no such folder, and not a Hub repo id (owner/name)")
         return LeRobotDataset(root), str(root.resolve())
     root = hub_snapshot(src, ["meta/*"], "the metadata")
-    ds = LeRobotDataset(root)
+    ds = LeRobotDataset(root, tasks_from_data=False)
+    need = ds.task_data_files()
+    if need:   # the tasks are only in the data files: fetch those, then read the tasks from them
+        root = hub_snapshot(src, ["meta/*", *need], f"{len(need)} data file(s) (the episodes' tasks)")
+        ds = LeRobotDataset(root)
     plan = plan_import(ds, src, lambda s: Path("/nonexistent"), suite, tasks, ImportOptions(**{**vars(opts), "overwrite": True}),
                        check_files=False)
-    files = {str(e.data_file.relative_to(root)) for e in plan.episodes}
-    files |= {str(e.videos[k][0].relative_to(root)) for e in plan.episodes for k in (opts.camera, opts.wrist) if k in e.videos}
-    root = hub_snapshot(src, ["meta/*", *sorted(files)], f"{len(files)} data/video file(s)")
+    files = {e.data_file.relative_to(root).as_posix() for e in plan.episodes}
+    files |= {e.videos[k][0].relative_to(root).as_posix() for e in plan.episodes for k in (opts.camera, opts.wrist) if k in e.videos}
+    if files <= set(need):   # everything is here already (images in the table: the data files were all of it)
+        return ds, src
+    # the task files again too: cached, free, and kept should the repo's revision have moved meanwhile
+    root = hub_snapshot(src, ["meta/*", *sorted(files | set(need))], f"{len(files)} data/video file(s)")
     return LeRobotDataset(root), src
 
 

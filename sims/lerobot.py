@@ -150,9 +150,14 @@ def _col_numpy(arr) -> np.ndarray:
 
 
 class LeRobotDataset:
-    """Read access to a LeRobot v3.0 dataset folder (meta, episodes, data tables, videos)."""
+    """Read access to a LeRobot v3.0 dataset folder (meta, episodes, data tables, videos).
 
-    def __init__(self, root: str | Path):
+    Episode metadata without a `tasks` column (HuggingFaceVLA/libero) names each episode's task only
+    through the `task_index` of its rows in the data files: `tasks_from_data` False leaves those tasks
+    None (`task_data_files` lists the data files that hold them) for a folder whose data files are not
+    there yet (a Hub dataset of which only `meta/` is fetched)."""
+
+    def __init__(self, root: str | Path, tasks_from_data: bool = True):
         self.root = Path(root).expanduser()
         if not self.root.is_dir():
             raise FileNotFoundError(f"LeRobot dataset folder {self.root} does not exist")
@@ -176,7 +181,7 @@ class LeRobotDataset:
         self.data_path = self.info.get("data_path") or DATA_PATH
         self.video_path = self.info.get("video_path") or VIDEO_PATH
         self.tasks = self._load_tasks()
-        self.episodes = self._load_episodes()
+        self.episodes = self._load_episodes(tasks_from_data)
 
     # -- metadata
     @property
@@ -200,7 +205,11 @@ class LeRobotDataset:
             raise ValueError(f"{path}: expected a 'task' (index) and a 'task_index' column, found {names}")
         return {int(i): str(s) for i, s in zip(t.column("task_index").to_pylist(), t.column(text).to_pylist())}
 
-    def _load_episodes(self) -> list[Episode]:
+    def task_data_files(self) -> list[str]:
+        """Data files (relative to the root) that the tasks of episodes still without one are read from."""
+        return sorted({e.data_file.relative_to(self.root).as_posix() for e in self.episodes if e.task is None})
+
+    def _load_episodes(self, tasks_from_data: bool = True) -> list[Episode]:
         _, pq = _pq()
         files = sorted((self.root / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
         if not files:
@@ -227,7 +236,7 @@ class LeRobotDataset:
                 raise ValueError(f"{self.root / EPISODES_DIR}: episode row without column {e.args[0]!r}") from None
             episodes.append(ep)
         episodes.sort(key=lambda e: e.index)
-        if any(e.task is None for e in episodes):
+        if tasks_from_data and any(e.task is None for e in episodes):
             self._tasks_from_data(episodes)
         return episodes
 
@@ -242,7 +251,10 @@ class LeRobotDataset:
             for e, ti in zip(t.column("episode_index").to_pylist(), t.column("task_index").to_pylist()):
                 first.setdefault(int(e), int(ti))
             for e in episodes:
-                if e.task is None and e.data_file == f and e.index in first:
+                if e.task is None and e.data_file == f:
+                    if e.index not in first:
+                        raise ValueError(f"{f}: no rows of episode {e.index} (its task_index names its task: the "
+                                         f"episodes in {EPISODES_DIR} have no 'tasks' column)")
                     e.task = self.tasks.get(first[e.index])
                     if e.task is None:
                         raise ValueError(f"{self.root}: task_index {first[e.index]} of episode {e.index} is not in {TASKS_PATH}")
@@ -551,6 +563,9 @@ def plan_import(ds: LeRobotDataset, source: str, out_dir: Callable[[str], Path],
     if tasks_spec not in (None, "", "all") and not suite:
         raise ValueError("TASKS= needs SUITE= (task indices and names are per suite)")
     wanted = None if tasks_spec in (None, "", "all") else {t.name for t in parse_tasks(suite, tasks_spec)}
+    if any(e.task is None for e in ds.episodes):
+        raise ValueError(f"{ds.root}: the tasks of {sum(e.task is None for e in ds.episodes)} episode(s) are not read "
+                         f"yet (no 'tasks' column in {EPISODES_DIR}; they are in {', '.join(ds.task_data_files()[:3])})")
     texts = sorted({e.task for e in ds.episodes})
     tasks = match_tasks(texts, suite)
     chosen, task_of, other = [], {}, 0
@@ -652,7 +667,8 @@ class _CameraReader(threading.Thread):
                     frames = cursor.read(p, int(round(t_from * fps)), ep.length)
                 else:
                     where = f"{ep.data_file}: episode {ep.index} {self.key}"
-                    frames = list(self.pool.map(lambda b: decode_image(b, where), self.tables.image_bytes(ep, self.key)))
+                    blobs = self.tables.image_bytes(ep, self.key)
+                    frames = list(self.pool.map(lambda i: decode_image(blobs[i], f"{where} frame {i}"), range(len(blobs))))
                 t1 = time.perf_counter()
                 self.decode_s += t1 - t0
                 imgs = self.resize(_to_upright(frames, self.opts.rotate), self.opts.image_size)
@@ -673,8 +689,10 @@ class _CameraReader(threading.Thread):
 
 def import_dataset(plan: ImportPlan, resize: Callable[[np.ndarray, int], np.ndarray],
                    opts: ImportOptions | None = None, progress: bool = True) -> ImportResult:
-    """Write the plan's demo files (one per LIBERO task, demos in episode order). Each file is written
-    under a temp name and renamed when its last episode is in; on any error every open file is removed.
+    """Write the plan's demo files (one per LIBERO task, demos in episode order), all or nothing: each
+    file is written under a temp name and closed there when its last episode is in; only when every
+    episode of the run is in are they all renamed into place. On any error every file of this run
+    (finished or not) is removed, so a failed import leaves no new file behind.
     `resize(images [N, H, W, 3], size)` is the shared resize (policy.preprocess.resize_frames)."""
     from tqdm import tqdm
     opts = opts or ImportOptions()
@@ -690,6 +708,7 @@ def import_dataset(plan: ImportPlan, resize: Callable[[np.ndarray, int], np.ndar
         remaining[name] = remaining.get(name, 0) + 1
     writers: dict[str, DemoWriter] = {}
     widths: dict[str, int] = {}
+    staged: list[tuple[Path, Path]] = []   # (complete file under its temp name, final path)
     done: list[Path] = []
     stop = threading.Event()
     pool = ThreadPoolExecutor(max(1, opts.workers))
@@ -711,8 +730,10 @@ def import_dataset(plan: ImportPlan, resize: Callable[[np.ndarray, int], np.ndar
             t0 = time.perf_counter()
             task = plan.task_of[ep.index]
             w = writers.get(task.name)
-            if w is None:
-                w = writers[task.name] = DemoWriter(plan.out_files[task.name], task, image_size=opts.image_size)
+            if w is None:   # writes <dir>/.<stage name>.<pid>.tmp.hdf5, "committed" to the stage name below
+                final = plan.out_files[task.name]
+                w = writers[task.name] = DemoWriter(_stage_name(final), task, image_size=opts.image_size)
+                w.final = final
                 w.f["data"].attrs[SOURCE_ATTR] = SOURCE_PREFIX + plan.source
                 w.f["data"].attrs["lerobot_fps"] = ds.fps
                 w.f["data"].attrs["lerobot_cameras"] = json.dumps({"agentview": opts.camera, "wrist": opts.wrist})
@@ -722,13 +743,21 @@ def import_dataset(plan: ImportPlan, resize: Callable[[np.ndarray, int], np.ndar
             w.add(_demo(ep, cols, frames, opts, plan.joint_key, widths[task.name]))
             remaining[task.name] -= 1
             if remaining[task.name] == 0:
-                done.append(writers.pop(task.name).commit())
+                w = writers.pop(task.name)
+                staged.append((w.commit(), w.final))
             write_s += time.perf_counter() - t0
             bar.update(ep.length)
-            bar.set_postfix_str(f"episodes {n + 1}/{len(plan.episodes)}, files {len(done)}")
+            bar.set_postfix_str(f"episodes {n + 1}/{len(plan.episodes)}, files {len(staged)}")
+        if writers:
+            raise RuntimeError(f"import: {', '.join(writers)} still open after the last episode")
+        for tmp, final in staged:   # every file is complete: now they appear, together
+            os.replace(tmp, final)
+            done.append(final)
     except BaseException:
         for w in writers.values():
             w.abort()
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
         raise
     finally:
         stop.set()
@@ -738,6 +767,11 @@ def import_dataset(plan: ImportPlan, resize: Callable[[np.ndarray, int], np.ndar
         bar.close()
     return ImportResult(done, len(plan.episodes), total, time.perf_counter() - t_start,
                         sum(r.decode_s for r in readers), sum(r.convert_s for r in readers), tables.read_s, write_s)
+
+
+def _stage_name(path: Path) -> Path:
+    """Where a finished demo file waits (hidden, same folder) until every file of the import is done."""
+    return path.with_name(f".{path.name}.{os.getpid()}.staged{path.suffix}")
 
 
 def _demo(ep: Episode, cols: dict, frames: dict, opts: ImportOptions, joint_key: str | None, width: int) -> Demo:
@@ -905,8 +939,9 @@ class LeRobotWriter:
         w.add_episode(instruction, {CAMERA_KEY: frames, WRIST_KEY: frames}, state [T, 8], action [T, 7])
         info = w.close()
 
-    Frames are uint8 `[T, H, W, 3]` exactly as they go into the dataset (already rotated). Cameras are
-    encoded on threads, one per camera."""
+    Frames are uint8 `[T, H, W, 3]` exactly as they go into the dataset (already rotated). State and
+    action keep float64 when given float64 (info.json dtype "float64"), else they are float32. Cameras
+    are encoded on threads, one per camera."""
 
     def __init__(self, root: str | Path, fps: int, cameras: dict[str, tuple[int, int]], encoding: str = "av1",
                  crf: int | None = None, robot_type: str = "panda", data_file_mb: float = DATA_FILE_MB,
@@ -926,6 +961,7 @@ class LeRobotWriter:
         self.data_i = 0
         self.frames = 0
         self.state_dim = self.action_dim = None
+        self.dtypes: dict[str, str] = {}   # STATE_KEY / ACTION_KEY -> "float64" or "float32", from the first episode
         self.stats: dict[str, _Stats] = {}
         self.encode_s = 0.0
         self.root.mkdir(parents=True, exist_ok=True)
@@ -940,18 +976,27 @@ class LeRobotWriter:
                         "info": {"video.height": h, "video.width": w, "video.codec": ENCODINGS[self.encoding][1],
                                  "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": self.fps,
                                  "video.channels": 3, "has_audio": False}}
-        f[STATE_KEY] = {"dtype": "float32", "shape": [self.state_dim or PROPRIO_DIM], "names": STATE_NAMES}
-        f[ACTION_KEY] = {"dtype": "float32", "shape": [self.action_dim or ACTION_DIM], "names": ACTION_NAMES}
+        f[STATE_KEY] = {"dtype": self.dtypes.get(STATE_KEY, "float32"), "shape": [self.state_dim or PROPRIO_DIM],
+                        "names": STATE_NAMES}
+        f[ACTION_KEY] = {"dtype": self.dtypes.get(ACTION_KEY, "float32"), "shape": [self.action_dim or ACTION_DIM],
+                         "names": ACTION_NAMES}
         f["timestamp"] = {"dtype": "float32", "shape": [1], "names": None}
         for k in ("frame_index", "episode_index", "index", "task_index"):
             f[k] = {"dtype": "int64", "shape": [1], "names": None}
         return f
 
+    def _float(self, key: str, x: np.ndarray) -> np.ndarray:
+        """float64 input stays float64 (the project's actions, bit for bit), anything else becomes float32
+        (LeRobot's usual dtype); the first episode fixes a key's dtype, later ones are cast to it."""
+        x = np.asarray(x)
+        dtype = self.dtypes.setdefault(key, "float64" if x.dtype == np.float64 else "float32")
+        return x.astype(dtype, copy=False)
+
     def add_episode(self, task: str, images: dict[str, np.ndarray], state: np.ndarray, action: np.ndarray) -> int:
         pa, _ = _pq()
         import cv2
-        state = np.asarray(state, np.float32)
-        action = np.asarray(action, np.float32)
+        state = self._float(STATE_KEY, state)
+        action = self._float(ACTION_KEY, action)
         T = len(action)
         if T == 0:
             raise ValueError("an episode needs at least one frame")
@@ -1119,8 +1164,10 @@ def export_demos(files: list[tuple[Path, str]], out: str | Path, views: list[str
     """Write the demos of `files` ([(demo file, instruction)]) as one LeRobot v3.0 dataset at `out`: the
     first view (`original` = the stored agentview) as `observation.images.image`, further rendered views
     as `observation.images.image_<view>`, the wrist camera as `observation.images.image2`; images in the
-    orientation of LeRobot's LIBERO conversions (raw rotated 180 degrees); state = proprio (8), action (7),
-    float32. The folder is written under a temp name and renamed when complete."""
+    orientation of LeRobot's LIBERO conversions (raw rotated 180 degrees); state = the 8-D proprio
+    (ee_states ++ gripper_states), action (7), both in the demo files' dtype (float64 in the project's and
+    LIBERO's files, so `make import` gives them back bit for bit; float32 stays float32). The folder is
+    written under a temp name and renamed when complete."""
     from tqdm import tqdm
     out = Path(out)
     if out.exists() and not overwrite:
@@ -1164,7 +1211,8 @@ def export_demos(files: list[tuple[Path, str]], out: str | Path, views: list[str
                         read_s += time.perf_counter() - t0
                         if not np.isfinite(d.actions).all():
                             raise ValueError(f"{f}: {key}/actions contains NaN or inf")
-                        writer.add_episode(instruction, images, d.proprio, d.actions)
+                        state = np.concatenate([d.ee_states, d.gripper_states], axis=-1)   # proprio, file dtype
+                        writer.add_episode(instruction, images, state, d.actions)
                         bar.update(len(d))
             info = writer.close()
         except BaseException:

@@ -82,12 +82,16 @@ def one_line(e) -> str:
 # ---- round trips ---------------------------------------------------------------------------------
 @pytest.mark.parametrize("encoding", ["av1", "h264", "png"])
 def test_export_import_roundtrip(exported, demos_dir, tasks, tmp_path, encoding):
-    """Actions and state bit-equal (float32, LeRobot's dtype), images within codec error (PNG: exact),
-    every key features and LIBERO's reader use present, files marked as imported."""
+    """Actions and state bit-equal to the source's float64 values (exported as float64), images within
+    codec error (PNG: exact), every key features and LIBERO's reader use present, files marked as imported."""
     src = exported[encoding]
     info = json.loads((src / "meta/info.json").read_text())
     assert info["codebase_version"] == "v3.0" and info["total_episodes"] == 4 and info["total_frames"] == 2 * sum(LENGTHS)
+    assert info["features"]["action"]["dtype"] == info["features"]["observation.state"]["dtype"] == "float64"
+    import pyarrow as pa
     import pyarrow.parquet as pq
+    schema = pq.read_schema(src / "data/chunk-000/file-000.parquet")
+    assert schema.field("action").type.value_type == pa.float64()
     eps = pq.read_table(src / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     assert all(e["data/file_index"] == 0 for e in eps)          # many episodes in one data file
     if encoding != "png":
@@ -103,9 +107,11 @@ def test_export_import_roundtrip(exported, demos_dir, tasks, tmp_path, encoding)
             assert a.keys == b.keys and b.language == t.language
             for k in a.keys:
                 da, db = a.demo(k), b.demo(k)
-                assert db.actions.dtype == np.float64
-                assert np.array_equal(db.actions, da.actions.astype(np.float32).astype(np.float64))
-                assert np.array_equal(db.proprio, da.proprio)                       # both float32
+                assert da.actions.dtype == db.actions.dtype == np.float64
+                assert np.array_equal(db.actions, da.actions)                       # float64, bit for bit
+                assert not np.array_equal(da.actions, da.actions.astype(np.float32))   # not float32 values
+                assert np.array_equal(db.ee_states, da.ee_states) and np.array_equal(db.gripper_states, da.gripper_states)
+                assert np.array_equal(db.proprio, da.proprio)
                 for view in ("agentview", "wrist"):
                     err = np.abs(getattr(da, view).astype(np.int16) - getattr(db, view)).mean()
                     assert err <= tol, (view, err)
@@ -150,6 +156,28 @@ def test_several_files_and_subset(demos_dir, tasks, tmp_path):
         assert [df.length(k) for k in df.keys] == list(LENGTHS)
     plan, _ = run_import(src, tmp_path / "imp", tasks_spec="1")
     assert plan.episodes == [] and plan.skipped_complete == res.files
+
+
+def test_writer_keeps_float32_source(tmp_path, tasks):
+    """float32 state and action stay float32 (info.json, the table, import gives the values back);
+    float64 ones are written as float64."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from sims.lerobot import CAMERA_KEY, WRIST_KEY, LeRobotWriter
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8)
+    for dtype in (np.float32, np.float64):
+        name = np.dtype(dtype).name
+        w = LeRobotWriter(tmp_path / name, 20, {CAMERA_KEY: (16, 16), WRIST_KEY: (16, 16)}, encoding="png")
+        state, action = rng.normal(size=(3, 8)).astype(dtype), rng.uniform(-1, 1, (3, 7)).astype(dtype)
+        assert w.add_episode(tasks[0].language, {CAMERA_KEY: img, WRIST_KEY: img}, state, action) == 0
+        info = w.close()
+        assert info["features"]["action"]["dtype"] == info["features"]["observation.state"]["dtype"] == name
+        assert pq.read_schema(tmp_path / name / "data/chunk-000/file-000.parquet").field("action").type.value_type == pa.from_numpy_dtype(dtype)
+        _, res = run_import(tmp_path / name, tmp_path / f"imp_{name}", size=16)
+        with DemoFile(res.files[0]) as df:
+            d = df.demo(0)
+        assert np.array_equal(d.actions, action) and np.array_equal(d.ee_states, state[:, :6])
 
 
 def test_export_accepts_writer_limits(tmp_path):
@@ -281,6 +309,37 @@ def test_video_ends_early_while_decoding(exported, tmp_path):
     cur.close()
 
 
+def test_failed_import_leaves_nothing_new(exported, tmp_path, tasks, capsys):
+    """A corrupt PNG in the last episode's last frame: the first task's file, complete by then, is not
+    left behind either (all or nothing), the error is one line naming the file, episode, camera and
+    frame, and `make import` exits non-zero; the output folder keeps only what it held before."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from pipeline.__main__ import main
+    src = _copy(exported["png"], tmp_path / "ds")
+    data = src / "data/chunk-000/file-000.parquet"
+    t = pq.read_table(data)
+    rows = t.to_pylist()
+    last = max(range(len(rows)), key=lambda i: (rows[i]["episode_index"], rows[i]["frame_index"]))
+    assert (rows[last]["episode_index"], rows[last]["frame_index"]) == (3, LENGTHS[1] - 1)
+    rows[last]["observation.images.image"]["bytes"] = b"not a png"
+    pq.write_table(pa.Table.from_pylist(rows, schema=t.schema), data)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError) as e:
+        run_import(src, out)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    msg = one_line(e)
+    assert str(data) in msg and "episode 3" in msg and "observation.images.image" in msg
+    assert f"frame {LENGTHS[1] - 1}" in msg and "cannot be decoded" in msg
+    capsys.readouterr()
+    assert main(["import", "--src", str(src), "--suite", "object", "--data", str(out)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()   # the progress bar's lines, then the error
+    assert [x for x in err if "error" in x] == err[-1:] and err[-1].startswith("error: ") and "cannot be decoded" in err[-1]
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
 def test_missing_camera_key(exported, tmp_path):
     with pytest.raises(ValueError) as e:
         run_import(exported["av1"], tmp_path / "out", camera="observation.images.front")
@@ -398,6 +457,64 @@ def test_hub_source_offline(tmp_path, monkeypatch):
     assert "nobody-here/no-such-dataset" in msg and "hf download" in msg and "SRC=DIR" in msg
 
 
+def fake_hub(monkeypatch, src: Path, cache: Path) -> list[list[str]]:
+    """huggingface_hub.snapshot_download stood in by a copy of the files of the local dataset `src`
+    that match `allow_patterns` (fnmatch, as the Hub filters) into one snapshot folder, which keeps
+    what earlier calls fetched, like the Hub's cache; returns the list of each call's patterns."""
+    import fnmatch
+    import huggingface_hub
+    calls: list[list[str]] = []
+
+    def snapshot_download(repo_id, repo_type=None, allow_patterns=None, **kw):
+        assert repo_type == "dataset"
+        calls.append(list(allow_patterns))
+        for f in sorted(src.rglob("*")):
+            rel = f.relative_to(src).as_posix()
+            if f.is_file() and any(fnmatch.fnmatch(rel, p) for p in allow_patterns):
+                (cache / rel).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy(f, cache / rel)
+        return str(cache)
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", snapshot_download)
+    return calls
+
+
+@pytest.mark.parametrize("layout", ["tasks_column", "no_tasks_column"])
+def test_hub_import_fetches_what_it_needs(layout, demos_dir, exported, tasks, tmp_path, monkeypatch):
+    """SRC=<hub id> through a stand-in for snapshot_download. lerobot/libero's layout (video, a `tasks`
+    column): meta/ first, then only the data and video files of the chosen task's episodes.
+    HuggingFaceVLA/libero's (PNG in the table, no `tasks` column): meta/, then the data files, whose
+    task_index names each episode's task, and nothing more (they hold the images too)."""
+    import pyarrow.parquet as pq
+    from pipeline.import_data import ImportConfig, run
+    from sims.lerobot import LeRobotDataset
+    if layout == "tasks_column":
+        src = export(demos_dir, tasks, tmp_path / "src", "h264", data_file_mb=1e-6, video_file_mb=1e-6).path
+        ds = LeRobotDataset(src)
+        mine = [e for e in ds.episodes if e.task == tasks[1].language]
+        want = {e.data_file for e in mine} | {v[0] for e in mine for v in e.videos.values()}
+        want = sorted(p.relative_to(src).as_posix() for p in want)
+        assert len({e.data_file for e in ds.episodes}) == 4 and len(want) >= 4
+        expected = [["meta/*"], ["meta/*", *want]]
+        tasks_spec, names = "1", [tasks[1].name]
+    else:
+        src = _copy(exported["png"], tmp_path / "src")
+        p = src / "meta/episodes/chunk-000/file-000.parquet"
+        pq.write_table(pq.read_table(p).drop_columns(["tasks"]), p)
+        expected = [["meta/*"], ["meta/*", "data/chunk-000/file-000.parquet"]]
+        tasks_spec, names = "all", [t.name for t in tasks]
+    calls = fake_hub(monkeypatch, src, tmp_path / "hub-cache")
+    res = run(ImportConfig(src="someone/libero-like", suite="object", tasks=tasks_spec, data=str(tmp_path / "out"),
+                           image_size=S), progress=False)
+    assert calls == expected
+    assert sorted(p.name for p in res.files) == sorted(f"{n}_demo.hdf5" for n in names)
+    for f in res.files:
+        with DemoFile(f) as df, DemoFile(demo_path(demos_dir, f.name[:-len("_demo.hdf5")])) as a:
+            assert len(df) == len(LENGTHS) and np.array_equal(df.demo(1).actions, a.demo(1).actions)
+        with h5py.File(f) as h:
+            assert h["data"].attrs["source"] == "lerobot:someone/libero-like"
+
+
 def test_download_offline_names_files(tmp_path, monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     from pipeline.download import DownloadConfig, run
@@ -408,24 +525,38 @@ def test_download_offline_names_files(tmp_path, monkeypatch):
     assert str(tmp_path / "downloads" / "libero" / "libero_10") in msg
 
 
-def test_download_links_files_where_features_look(tmp_path, monkeypatch, demos_dir, tasks):
-    """A stand-in for the Hub writes the suite's files; they are linked into $ARTIFACTS/demos/<suite>;
+def test_download_links_files_where_features_look(tmp_path, monkeypatch, tasks):
+    """A stand-in for the Hub writes suite long's ten files (one tiny demo each, states as wide as the
+    task's MuJoCo state); they are linked into $ARTIFACTS/demos/long, where `make features SUITE=long`
+    (image-only store, no backbone; one task, to build one environment only) finds and reads them;
     a rerun with every file present never calls the Hub."""
     import huggingface_hub
+    from cache.store import FeatureStore
     from pipeline.download import DownloadConfig, run
+    from pipeline.features import FeaturesConfig, run as features
     from sims.lerobot import LIBERO_HF_REPO
-    calls = []
+    calls, long_tasks = [], list_tasks("long")
 
     def fake_snapshot(repo_id, repo_type, local_dir, allow_patterns, **kw):
         calls.append((repo_id, allow_patterns))
-        folder = Path(local_dir) / "libero_object"
-        folder.mkdir(parents=True, exist_ok=True)
-        for t in list_tasks("object"):
-            shutil.copy(demo_path(demos_dir, tasks[0].name), folder / f"{t.name}_demo.hdf5")
+        folder = Path(local_dir) / "libero_10"
+        for i, t in enumerate(long_tasks):
+            d = synth_demo(3, 16, i)
+            d.states = np.repeat(np.asarray(t.init_states())[:1], 3, axis=0)
+            with DemoWriter(demo_path(folder, t.name), t, image_size=16) as w:
+                w.add(d)
         return local_dir
 
     monkeypatch.setattr(huggingface_hub, "snapshot_download", fake_snapshot)
-    linked = run(DownloadConfig(suite="object", artifacts=str(tmp_path)))
-    assert calls == [(LIBERO_HF_REPO, ["libero_object/*"])] and len(linked) == 10
-    assert all(p.parent == tmp_path / "demos" / "object" and p.is_file() for p in linked)
-    assert run(DownloadConfig(suite="object", artifacts=str(tmp_path))) == linked and len(calls) == 1
+    linked = run(DownloadConfig(suite="long", artifacts=str(tmp_path)))
+    assert calls == [(LIBERO_HF_REPO, ["libero_10/*"])] and len(linked) == 10
+    assert all(p.parent == tmp_path / "demos" / "long" and p.is_file() for p in linked)
+    assert run(DownloadConfig(suite="long", artifacts=str(tmp_path))) == linked and len(calls) == 1
+    res = features(FeaturesConfig(suite="long", tasks="0", backbone="none", images=True, policy_image_size=16,
+                                  artifacts=str(tmp_path)), progress=False)
+    assert res.path.parent == tmp_path / "features" / "long"
+    store = FeatureStore(res.path)
+    assert store.done_flags().all() and [r.file for r in store.demos] == [f"{long_tasks[0].name}_demo.hdf5"]
+    with DemoFile(tmp_path / "downloads" / "libero" / "libero_10" / store.demos[0].file) as df:
+        d = df.demo(0)
+    assert np.array_equal(store.root["actions"][0, :3], d.actions.astype(np.float32))
