@@ -32,6 +32,8 @@ import numpy as np
 from cache.dataset import TimestepBatches
 from cache.reader import ChunkReader, TokenReader
 from cache.store import DemoRef, FeatureStore
+from policy.language import LANG_DIM
+from sims.conventions import ACTION_DIM, PROPRIO_DIM
 
 SHAPE = (2, 4, 86, 2048)  # views, layers, tokens, channels (VGGT-1B, even4, 126 px)
 FRAMES = (2, 128, 128, 3)  # views, rows, columns, rgb: the stored frames at BAKU's 128 px
@@ -55,11 +57,11 @@ def synthetic_store(root: Path, demos: int, steps: int, flat: Path | None = None
     fp = {"suite": "object", "backbone": {"weights": "synthetic"}, "layers": [4, 11, 17, 23], "image_size": 126,
           "views": ["agentview", "wrist"], "dtype": "fp16", "sources": {}, "preprocess": "synthetic"}
     store = FeatureStore.create_or_open(root / "bench.zarr", fp, refs, [{"name": "t", "instruction": "x"}],
-                                        np.zeros((1, 384), np.float32), SHAPE)
+                                        np.zeros((1, LANG_DIM), np.float32), SHAPE)
     f = open(flat, "wb") if flat else None
     for i in range(demos):
         x = rng.standard_normal((steps, *SHAPE), dtype=np.float32).astype(np.float16)
-        store.write_demo(i, x, rng.uniform(-1, 1, (steps, 7)), rng.standard_normal((steps, 8)))
+        store.write_demo(i, x, rng.uniform(-1, 1, (steps, ACTION_DIM)), rng.standard_normal((steps, PROPRIO_DIM)))
         if f:
             f.write(x.tobytes())
     if f:
@@ -75,11 +77,11 @@ def synthetic_image_store(root: Path, demos: int, steps: int, flat: Path) -> Fea
           "dtype": None, "sources": {}, "preprocess": None,
           "images": {"size": FRAMES[1], "views": ["agentview", "wrist"], "preprocess": "synthetic"}}
     store = FeatureStore.create_or_open(root / "images.zarr", fp, refs, [{"name": "t", "instruction": "x"}],
-                                        np.zeros((1, 384), np.float32), None)
+                                        np.zeros((1, LANG_DIM), np.float32), None)
     with open(flat, "wb") as f:
         for i in range(demos):
             x = rng.integers(0, 256, (steps, *FRAMES), dtype=np.uint8)
-            store.write_demo(i, None, rng.uniform(-1, 1, (steps, 7)), rng.standard_normal((steps, 8)), images=x)
+            store.write_demo(i, None, rng.uniform(-1, 1, (steps, ACTION_DIM)), rng.standard_normal((steps, PROPRIO_DIM)), images=x)
             f.write(x.tobytes())
     return store
 
@@ -211,7 +213,7 @@ def bench_extraction(root: Path, frames: int, backbone: str) -> dict:
     T = frames
     # A demo with real-looking structure is not needed for timing: random images, correct layout.
     from sims.demos import Demo
-    demo = Demo(actions=rng.uniform(-1, 1, (T, 7)), states=np.zeros((T, 110)),
+    demo = Demo(actions=rng.uniform(-1, 1, (T, ACTION_DIM)), states=np.zeros((T, 110)),
                 agentview=rng.integers(0, 255, (T, 128, 128, 3), dtype=np.uint8),
                 wrist=rng.integers(0, 255, (T, 128, 128, 3), dtype=np.uint8),
                 ee_states=np.zeros((T, 6)), gripper_states=np.zeros((T, 2)))

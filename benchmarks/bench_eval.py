@@ -4,10 +4,11 @@
 Builds a tiny pipeline on the spot (a recorded rollout -> vggt-tiny features -> a few training
 steps: random weights, a smoke policy) so that the numbers measure the loop, not the policy.
 
-With `--policies geoaware,baku,blind` (default: geoaware only), also the per-step breakdown of each
-policy with one worker (BAKU: frames resized and its ResNet encoder; blind: nothing rendered).
+With `--policies geoaware,baku,evo0,blind` (default: geoaware only), also the per-step breakdown of each
+policy with one worker (BAKU: frames resized and its ResNet encoder; Evo-0: both, plus the backbone's
+final layer; blind: nothing rendered).
 
-    python -m benchmarks.bench_eval [--workers 2] [--episodes 4] [--max-steps 40] [--policies geoaware,baku,blind]
+    python -m benchmarks.bench_eval [--workers 2] [--episodes 4] [--max-steps 40] [--policies geoaware,baku,evo0,blind]
 """
 from __future__ import annotations
 
@@ -49,7 +50,9 @@ def _tiny_checkpoint(root: Path) -> Path:
 
 
 def _policy_checkpoint(root: Path, policy: str) -> Path:
-    """A 2-step run of `policy` on the demos _tiny_checkpoint wrote (BAKU: a 128 px frames store)."""
+    """A 2-step run of `policy` on the demos _tiny_checkpoint wrote. Its store: tiny.zarr (vggt-tiny tokens)
+    for GeoAware and the blind control; BAKU a 128 px frames store (no backbone); Evo-0, as in the paper
+    plan (pipeline/experiment.py), vggt-tiny's final layer (`last1`) plus the frames."""
     from pipeline.features import FeaturesConfig, run
     from policy.training import TrainConfig, train
     if policy == "geoaware":
@@ -58,6 +61,9 @@ def _policy_checkpoint(root: Path, policy: str) -> Path:
     if policy == "baku":
         store = run(FeaturesConfig(suite="object", data=str(root / "demos"), backbone="none", images=True,
                                    out=str(root / "frames.zarr")), progress=False).path
+    elif policy == "evo0":
+        store = run(FeaturesConfig(suite="object", data=str(root / "demos"), backbone="vggt-tiny", layers="last1",
+                                   images=True, out=str(root / "evo0.zarr")), progress=False).path
     return train(TrainConfig(steps=2, batch=4, policy=policy), store, root / "runs" / f"bench_{policy}", progress=False)
 
 

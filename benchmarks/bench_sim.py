@@ -11,13 +11,13 @@ without a renderer), i.e. robosuite's step. Target: the wrapper adds at most 10%
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
 
 import numpy as np
 
 from sims.env import LiberoEnv
+from sims.files import write_json
 from sims.gl import configure_gl
 from sims.suites import get_task
 
@@ -77,8 +77,7 @@ def main(argv=None) -> None:
         print(f"| {case} | {1e3 * r['bare_step']:.1f} | {1e3 * r['ours_step']:.1f} | {100 * over:+.1f}% "
               f"| {r['bare_reset']:.2f} | {r['ours_reset']:.2f} |")
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump(res, f, indent=2)
+        write_json(a.json, res, indent=2)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,8 @@ import torch
 
 from benchmarks.bench_cache import synthetic_store
 from cache.dataset import Prefetcher, TimestepBatches, to_torch
+from policy.language import LANG_DIM
+from sims.conventions import ACTION_DIM, PROPRIO_DIM
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -90,11 +92,11 @@ def synthetic_policy_store(root: Path, demos: int, steps: int, layers: list[int]
         fp["images"] = {"size": FRAMES[1], "views": ["agentview", "wrist"], "preprocess": "synthetic"}
     name = ("tokens" if layers else "") + ("images" if images else "")
     store = FeatureStore.create_or_open(root / f"{name}.zarr", fp, refs, [{"name": "t", "instruction": "x"}],
-                                        np.zeros((1, 384), np.float32), shape)
+                                        np.zeros((1, LANG_DIM), np.float32), shape)
     for i in range(demos):
         x = rng.standard_normal((steps, *shape), dtype=np.float32).astype(np.float16) if layers else None
         im = rng.integers(0, 256, (steps, *FRAMES), dtype=np.uint8) if images else None
-        store.write_demo(i, x, rng.uniform(-1, 1, (steps, 7)), rng.standard_normal((steps, 8)), images=im)
+        store.write_demo(i, x, rng.uniform(-1, 1, (steps, ACTION_DIM)), rng.standard_normal((steps, PROPRIO_DIM)), images=im)
     return store.path
 
 

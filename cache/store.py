@@ -32,8 +32,6 @@ Rules that keep it correct (docs/cache.md has the measurements behind them):
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 import time
 from dataclasses import dataclass
@@ -44,7 +42,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from sims.conventions import ACTION_DIM, PROPRIO_DIM
-from sims.files import temp_name
+from sims.files import atomic_path
 
 SCHEMA = 1
 DTYPES = ("fp16", "bf16", "int8")
@@ -148,17 +146,12 @@ class FeatureStore:
         fingerprint = {"schema": SCHEMA, "images": None, **fingerprint}
         _check_layout_request(fingerprint, shape)
         if not (path / "zarr.json").is_file():
-            tmp = temp_name(path)
-            shutil.rmtree(tmp, ignore_errors=True)
-            try:
-                cls._create(tmp, fingerprint, demos, tasks, lang_emb, shape, state_dim)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                os.rename(tmp, path)  # atomic; fails if another process got there first
+            try:   # the rename fails if another process got there first (a non-empty folder): use theirs
+                with atomic_path(path) as tmp:
+                    cls._create(tmp, fingerprint, demos, tasks, lang_emb, shape, state_dim)
             except OSError:
                 if not (path / "zarr.json").is_file():
                     raise
-            finally:
-                shutil.rmtree(tmp, ignore_errors=True)
         store = cls(path, mode="r+")
         store.check_matches(fingerprint, demos)
         return store

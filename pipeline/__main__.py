@@ -5,10 +5,9 @@ import importlib
 import os
 import sys
 
-# OpenMP threads that busy-wait at every barrier stall for whole time slices when another process
-# (a simulator worker, a renderer) holds a core: a tiny-model training step measured 3x slower here.
-# Sleeping waiters cost little when the machine is idle. Must be set before torch is imported.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+from sims.threads import passive_openmp
+
+passive_openmp()   # before torch is imported (sims/threads.py says why)
 
 STAGES = {
     "render": ("pipeline.render", "re-render stored demos at other camera views (from their states)"),

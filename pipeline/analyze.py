@@ -262,7 +262,8 @@ def analyze(cfg: AnalyzeConfig, progress: bool = True) -> Path:
         random_weights |= uses_random_backbone(ckpt)
         info[name] = {"kind": "policy", "ckpt": relative(path, cfg.artifacts), "policy": ckpt["policy_config"]["name"],
                       "head": ckpt["policy_config"]["head"], "step": ckpt["step"], "inputs": ckpt["inputs"],
-                      "random_weights": uses_random_backbone(ckpt)}
+                      "random_weights": uses_random_backbone(ckpt),
+                      "backbone": ckpt["backbone"]["weights"] if "tokens" in ckpt["inputs"] else None}
     embedder = reference_embedder(cfg, runs, device)
     if embedder is not None:
         t0 = time.perf_counter()

@@ -33,7 +33,7 @@ from sims.suites import (N_FIXED_INIT_STATES, Task, check_placement as check_sui
                          get_suite, load, parse_tasks, scenes, simulator)
 
 from .config import parse
-from .paths import demos_dir
+from .paths import demo_parts_dir, demos_dir
 
 GIVE_UP_AFTER = 10   # tries without a single success: the expert cannot do this task
 
@@ -98,7 +98,7 @@ class TaskRun:
         self.task, self.out, self.cfg = task, out, cfg
         self.n = cfg.n
         self.max_tries = cfg.max_tries if cfg.max_tries is not None else 3 * cfg.n
-        self.parts = out.parent / ".parts" / task.name
+        self.parts = demo_parts_dir(out.parent, task.name)
         self.ledger = self.parts / "ledger.jsonl"
         self.done: dict[int, dict] = {}      # try -> result
         self.in_file: dict[int, str] = {}    # try -> demo key in the existing task file

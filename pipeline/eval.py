@@ -11,7 +11,8 @@ Parallel: WORKERS simulator processes (sims/pool.py) step their episodes; the mo
 step in this process on the batch of all workers' observations (one forward for N environments, on
 the GPU when there is one). Results go to `<run>/eval/<name>/`: eval.json (atomic, after every
 episode; a rerun skips finished episodes), results.md, bars.png, sweep.png (for sweeps),
-videos/*.mp4 (VIDEO=1).
+videos/*.mp4 (VIDEO=1). A rerun of a finished evaluation (the same request on the same checkpoint
+file, every episode done) says so and stops before torch is imported.
 """
 from __future__ import annotations
 
@@ -23,17 +24,15 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from policy.checkpoint import load_checkpoint, uses_random_backbone
-from policy.device import select_device
-from policy.rollout import EpisodeActor, RolloutPolicy
 from sims.conventions import EVAL_SEED_START
-from sims.files import atomic_path, write_json
+from sims.files import atomic_path, file_stats, write_json
 from sims.pool import EnvSpec, SimPool, reset_episode, step_episode
 from sims.suites import (N_FIXED_INIT_STATES, Task, check_placement as check_suite_placement, default_placement,
                          get_suite, parse_tasks, simulator)
+from sims.threads import torch_threads
 from sims.views import View, resolve_views
 
 from .config import parse
@@ -41,6 +40,8 @@ from .paths import eval_dir, find_ckpt
 from .results import write_reports
 
 TIMING_PARTS = ("sim", "render", "reset", "backbone", "policy")   # reset: env build + reset + settle
+# Options that do not change an evaluation's episodes: a finished one is complete whatever they are.
+RERUN_FREE = ("ckpt", "workers", "device", "artifacts")
 
 
 @dataclass
@@ -101,9 +102,14 @@ def resolved(cfg: EvalConfig) -> EvalConfig:
                                episodes=sim.eval_episodes if cfg.episodes is None else cfg.episodes)
 
 
-def check_config(cfg: EvalConfig) -> None:
+def check_exec(cfg: EvalConfig) -> None:
+    from policy.rollout import EpisodeActor
     if cfg.exec not in EpisodeActor.MODES:
         raise ValueError(f"exec must be one of {', '.join(EpisodeActor.MODES)}, got {cfg.exec!r}")
+
+
+def check_config(cfg: EvalConfig) -> None:
+    """The request's own checks (the exec mode: check_exec, which imports the rollout policy)."""
     check_suite_placement(cfg.suite, cfg.placement)
     if cfg.placement == "fixed" and not (0 <= first_index(cfg) and first_index(cfg) + cfg.episodes <= N_FIXED_INIT_STATES):
         raise ValueError(f"episodes must be in 1..{N_FIXED_INIT_STATES} (LIBERO's fixed init states) starting at "
@@ -116,6 +122,25 @@ def check_config(cfg: EvalConfig) -> None:
 
 def first_index(cfg: EvalConfig) -> int:
     return cfg.first if cfg.first is not None else (0 if cfg.placement == "fixed" else EVAL_SEED_START)
+
+
+def episode_indices(cfg: EvalConfig) -> range:
+    return range(first_index(cfg), first_index(cfg) + cfg.episodes)
+
+
+def finished(cfg: EvalConfig, ckpt_path: Path, out: Path) -> dict | None:
+    """eval.json's content when an earlier call with this request (up to RERUN_FREE) on this very
+    checkpoint file (path, size, mtime) ran every episode and wrote its reports; else None. No torch."""
+    try:
+        data = json.loads((out / "eval.json").read_text())
+        meta, episodes = data["meta"], data["episodes"]
+        request = lambda config: {k: v for k, v in config.items() if k not in RERUN_FREE}  # noqa: E731
+        same = (meta.get("complete") is True and meta["ckpt"] == str(ckpt_path)
+                and meta["ckpt_stats"] == file_stats(ckpt_path) and request(meta["config"]) == request(asdict(cfg)))
+        planned = [episode_key(t, v, e) for t in meta["tasks"] for v in meta["views"] for e in episode_indices(cfg)]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+    return data if same and all(k in episodes for k in planned) and (out / "results.md").is_file() else None
 
 
 def check_held_out(cfg: EvalConfig, ckpt: dict, tasks: list[Task]) -> str:
@@ -159,7 +184,20 @@ def trained_tasks(cfg: EvalConfig, suite: str, ckpt: dict, ckpt_path: Path) -> l
     return tasks
 
 
-def make_policy(cfg: EvalConfig, ckpt: dict, ckpt_path: Path, device: torch.device) -> RolloutPolicy:
+def eval_views(cfg: EvalConfig, ckpt: dict, tasks: list[Task]) -> tuple[list[View], bool]:
+    """(the views to run, whether the policy is view-independent and evaluated on the first only)."""
+    views = resolve_views(cfg.views, tasks[0].family)
+    blind_to_views = not set(ckpt["inputs"]) & {"tokens", "images"}
+    if blind_to_views and not cfg.video:   # it renders nothing: every view would repeat the same episodes
+        print(f"eval: the policy observes {ckpt['inputs'] or 'no image'}: view-independent, evaluated once (views "
+              f"{', '.join(v.name for v in views)} would repeat the same episodes)")
+        return views[:1], True
+    return views, False
+
+
+def make_policy(cfg: EvalConfig, ckpt: dict, ckpt_path: Path, device):
+    """The RolloutPolicy (policy/rollout.py) of the checkpoint on `device`, with the sampling options."""
+    from policy.rollout import RolloutPolicy
     policy = RolloutPolicy(ckpt, device, cfg.backbone, cfg.ablate or None)
     if cfg.sample or cfg.temperature != 1.0:
         if not hasattr(policy.model.head.cfg, "sample"):
@@ -181,12 +219,13 @@ def default_name(cfg: EvalConfig) -> str:
 class Rollouts:
     """Drives a SimPool: resets, batched policy queries, per-episode action selection, recording."""
 
-    def __init__(self, cfg: EvalConfig, policy: RolloutPolicy, spec_of, record, progress: bool):
+    def __init__(self, cfg: EvalConfig, policy, spec_of, record, progress: bool):
         self.cfg, self.policy, self.spec_of, self.record = cfg, policy, spec_of, record
         self.progress = progress
         self.steps = 0          # policy-chosen environment steps
 
     def start(self, pool: SimPool, w: int, ep: Episode, running: dict) -> None:
+        from policy.rollout import EpisodeActor
         frames = [] if self.cfg.video and ep.index == first_index(self.cfg) else None   # the run's first episode
         running[w] = Running(ep, EpisodeActor(self.policy.chunk, self.cfg.exec), time.perf_counter(), frames)
         pool.send(w, reset_episode, self.spec_of(ep.task), ep.view, ep.index, self.cfg.placement)
@@ -250,36 +289,58 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
     cfg = resolved(cfg)
     check_config(cfg)
     ckpt_path = Path(cfg.ckpt) if cfg.ckpt else find_ckpt(suite.name, cfg.artifacts)
+    out = eval_dir(ckpt_path.parent, cfg.name or default_name(cfg))
+    results_path = out / "eval.json"
+    if finished(cfg, ckpt_path, out) is not None:
+        print(f"eval: {results_path} is complete for this request and checkpoint; nothing to do")
+        print((out / "results.md").read_text())
+        return out
+    check_exec(cfg)
     ckpt = load_checkpoint(ckpt_path)
     tasks = trained_tasks(cfg, suite.name, ckpt, ckpt_path)
     starts = check_held_out(cfg, ckpt, tasks)
-    views = resolve_views(cfg.views, tasks[0].family)
-    blind_to_views = not set(ckpt["inputs"]) & {"tokens", "images"}
-    if blind_to_views and not cfg.video:   # it renders nothing: every view would repeat the same episodes
-        print(f"eval: the policy observes {ckpt['inputs'] or 'no image'}: view-independent, evaluated once (views "
-              f"{', '.join(v.name for v in views)} would repeat the same episodes)")
-        views = views[:1]
+    views, view_independent = eval_views(cfg, ckpt, tasks)
+    from policy.device import select_device
+    from policy.geoaware import PolicyConfig
     device = select_device(cfg.device)
     max_steps = cfg.max_steps or suite.max_steps
-    out = eval_dir(ckpt_path.parent, cfg.name or default_name(cfg))
     out.mkdir(parents=True, exist_ok=True)
-    results_path = out / "eval.json"
     results = json.loads(results_path.read_text())["episodes"] if results_path.exists() else {}
-    indices = range(first_index(cfg), first_index(cfg) + cfg.episodes)
-    todo = [Episode(t, v, e) for t in tasks for v in views for e in indices
+    todo = [Episode(t, v, e) for t in tasks for v in views for e in episode_indices(cfg)
             if episode_key(t.name, v.name, e) not in results]
     print(f"eval: {ckpt_path} -> {out}\n  {len(tasks)} tasks x {len(views)} views x {cfg.episodes} episodes, "
           f"{len(results)} already done, {len(todo)} to run, {cfg.workers} worker(s), model on {device}")
-    policy = make_policy(cfg, ckpt, ckpt_path, device)
+    pcfg = PolicyConfig.from_dict(ckpt["policy_config"])
     meta = {"suite": suite.name, "run": ckpt_path.parent.name, "ckpt": str(ckpt_path), "step": ckpt["step"],
             "exec": cfg.exec, "episodes": cfg.episodes, "max_steps": max_steps, "views": [v.name for v in views],
-            "random_weights": uses_random_backbone(ckpt), "policy": policy.model.cfg.name,
-            "head": policy.model.cfg.head, "inputs": ckpt["inputs"], "placement": cfg.placement,
-            "first": first_index(cfg), "starts": starts, "view_independent": blind_to_views and not cfg.video,
+            "random_weights": uses_random_backbone(ckpt), "policy": pcfg.name,
+            "head": pcfg.head, "inputs": ckpt["inputs"], "placement": cfg.placement,
+            "first": first_index(cfg), "starts": starts, "view_independent": view_independent,
             "ablate": cfg.ablate or None, "config": asdict(cfg),
             "layers": list(ckpt["layers"]) if "tokens" in ckpt["inputs"] else None,
-            "backbone": ckpt["backbone"]["weights"] if "tokens" in ckpt["inputs"] else None}
+            "backbone": ckpt["backbone"]["weights"] if "tokens" in ckpt["inputs"] else None,
+            "tasks": [t.name for t in tasks], "ckpt_stats": file_stats(ckpt_path)}
+    if todo:   # the policy (and its backbone) is built only when there are episodes to run
+        policy = make_policy(cfg, ckpt, ckpt_path, device)
+        # the camera resolution the training demos were recorded at (the live frames go through the same resize)
+        size = ckpt.get("store_fingerprint", {}).get("source_image_size") or simulator(suite).render_size
+        render = policy.needs_images or cfg.video   # the state control needs no images (10x faster steps)
+        spec_of = lambda task: EnvSpec(suite.name, task.index, image_size=size, render=render,  # noqa: E731
+                                       max_steps=max_steps, factory=env_factory)
+        meta["timing"] = run_episodes(cfg, policy, todo, spec_of, out, results, meta, progress, device)
+    meta["complete"] = True   # written after the reports: a rerun trusts a complete eval.json
+    write_reports(out, results, [t.name for t in tasks], meta["views"], meta)
+    write_json(results_path, {"meta": meta, "episodes": results})
+    print((out / "results.md").read_text())
+    return out
+
+
+def run_episodes(cfg: EvalConfig, policy, todo: list[Episode], spec_of, out: Path, results: dict, meta: dict,
+                 progress: bool, device) -> dict:
+    """Run `todo` on a SimPool, recording each finished episode into `results` and eval.json at once;
+    returns the per-step time breakdown."""
     timing = dict.fromkeys(TIMING_PARTS, 0.0)
+    results_path = out / "eval.json"
 
     def record(r: Running, success: bool, reason: str | None) -> None:
         ep = r.episode
@@ -292,31 +353,20 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
         if r.frames:
             write_video(out / "videos" / f"{ep.task.name}__{ep.view.name}.mp4", r.frames)
 
-    render = policy.needs_images or cfg.video   # the state control needs no images (10x faster steps)
-    # the camera resolution the training demos were recorded at (the live frames go through the same resize)
-    size = ckpt.get("store_fingerprint", {}).get("source_image_size") or simulator(suite).render_size
-    spec_of = lambda task: EnvSpec(suite.name, task.index, image_size=size, render=render,  # noqa: E731
-                                   max_steps=max_steps, factory=env_factory)
-    if todo:
-        threads = torch.get_num_threads()
-        if device.type == "cpu":  # leave the workers their cores: oversubscribed OpenMP threads spin and stall
-            torch.set_num_threads(max(1, (os.cpu_count() or 1) - min(cfg.workers, len(todo))))
-        loop = Rollouts(cfg, policy, spec_of, record, progress)
-        t0 = time.perf_counter()
+    workers = min(cfg.workers, len(todo))
+    # on the CPU, leave the workers their cores: oversubscribed OpenMP threads spin and stall
+    threads = max(1, (os.cpu_count() or 1) - workers) if device.type == "cpu" else None
+    loop = Rollouts(cfg, policy, spec_of, record, progress)
+    t0 = time.perf_counter()
+    with torch_threads(threads):
         try:
             loop.run(todo, cfg.workers)
         except KeyboardInterrupt:
             print(f"\ninterrupted: {len(results)} finished episodes kept in {results_path}")
             raise
-        finally:
-            torch.set_num_threads(threads)   # the caller's setting (a library call leaves no global change)
-        meta["timing"] = step_breakdown(timing, policy.timings, loop.steps, time.perf_counter() - t0,
-                                        min(cfg.workers, len(todo)))
-        print("per-step time: " + ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in meta["timing"].items()))
-    write_json(results_path, {"meta": meta, "episodes": results})
-    write_reports(out, results, [t.name for t in tasks], meta["views"], meta)
-    print((out / "results.md").read_text())
-    return out
+    per_step = step_breakdown(timing, policy.timings, loop.steps, time.perf_counter() - t0, workers)
+    print("per-step time: " + ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in per_step.items()))
+    return per_step
 
 
 def step_breakdown(env_timing: dict, policy_timing: dict, steps: int, wall: float, workers: int) -> dict:

@@ -31,7 +31,7 @@ from typing import Optional
 from sims.files import write_json
 
 from .config import parse
-from .paths import demos_dir, features_dir, run_dir
+from .paths import demos_dir, features_dir, run_dir, store_path
 
 PLANS = ("paper", "layers")
 
@@ -156,7 +156,8 @@ def free_bytes(path: Path) -> int:
 def check_disk(cfg: ExperimentConfig, stores: list[StoreSpec], timesteps: int) -> dict[str, int]:
     """{store name: bytes} of the stores still to build; refuses when they do not fit the disk."""
     fdir = features_dir(cfg.suite, cfg.artifacts)
-    todo = [s for s in stores if not (fdir / f"{s.name}.zarr" / "zarr.json").is_file() or not store_complete(fdir / f"{s.name}.zarr")]
+    paths = {s.name: store_path(cfg.suite, s.name, cfg.artifacts) for s in stores}
+    todo = [s for s in stores if not (paths[s.name] / "zarr.json").is_file() or not store_complete(paths[s.name])]
     need = {s.name: store_bytes(s, cfg.backbone, cfg.dtype, timesteps, cfg.suite) for s in todo}
     free = free_bytes(fdir)
     total = sum(need.values())
@@ -180,6 +181,25 @@ def store_complete(path: Path) -> bool:
 
 def random_backbone(backbone: str) -> bool:
     return backbone == "vggt-tiny" or backbone.startswith("random:")
+
+
+def check_backbone(backbone: str) -> None:
+    """Refuse, before any store is built, a plan whose pretrained weights cannot be found (vggt-1b:
+    the Hugging Face cache, downloaded there unless HF_HUB_OFFLINE is set; else a weights file)."""
+    if random_backbone(backbone):
+        return
+    if backbone == "vggt-1b":
+        from policy.backbones import resolve_vggt_1b
+        try:
+            resolve_vggt_1b()
+        except FileNotFoundError as e:
+            raise FileNotFoundError(f"experiment: BACKBONE=vggt-1b: {e}. Nothing was run: pass "
+                                    f"BACKBONE=/path/to/model.pt, or BACKBONE=vggt-tiny to run the machinery "
+                                    f"with random weights (not results about VGGT)") from None
+    elif not Path(backbone).expanduser().is_file():
+        raise FileNotFoundError(f"experiment: BACKBONE={backbone}: no such weights file. Nothing was run: pass "
+                                f"a .pt / .safetensors path, vggt-1b (the Hugging Face cache) or vggt-tiny "
+                                f"(random weights: the machinery only)")
 
 
 def execute(cfg: ExperimentConfig, run: RunSpec, store: Path, data: Path, progress: bool) -> Path:
@@ -231,9 +251,10 @@ def experiment(cfg: ExperimentConfig, progress: bool = True) -> Path | None:
               + (f" (to build: {need[r.store.name] / 1e9:.2f} GB)" if r.store.name in need else " (built)"))
     if cfg.dry:
         return None
-    fdir = features_dir(cfg.suite, cfg.artifacts)
+    if any(r.store.layers for r in mine):        # this shard builds or reads backbone tokens
+        check_backbone(cfg.backbone)
     for r in mine:
-        execute(cfg, r, fdir / f"{r.store.name}.zarr", data, progress)
+        execute(cfg, r, store_path(cfg.suite, r.store.name, cfg.artifacts), data, progress)
     done = [run_dir(r.name(cfg.plan, cfg.suite), cfg.artifacts) for r in runs]
     present = [str(d) for d in done if d.is_dir()]
     out = report(ReportConfig(runs=" ".join(present), out=f"{cfg.plan}_{cfg.suite}" + (f"_shard{i}of{n}" if n > 1 else ""),

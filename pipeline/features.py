@@ -39,7 +39,7 @@ from policy.preprocess import BACKBONE_IMAGE_SIZE, IMAGE_PREPROCESS_ID, POLICY_I
 from sims.conventions import ACTION_DIM, HDF5_IMAGE_KEY, VIEW_ORDER
 
 from .config import parse
-from .paths import demos_dir, features_dir, suite_stores
+from .paths import demos_dir, store_path, suite_stores
 
 NO_BACKBONE = "none"     # --backbone none: an image-only store (needs --images 1)
 # Request-record fields newer than some stores: what such a store was built with.
@@ -301,7 +301,7 @@ def open_store(cfg: FeaturesConfig, suite: str, data: Path, src: SourceDemos, mo
     }
     frames = cfg.policy_image_size if cfg.images else None
     name = store_name(tok["backbone"], tok["layers"], tok["image_size"], tok["dtype"], frames)
-    out = Path(cfg.out) if cfg.out else features_dir(suite, cfg.artifacts) / name
+    out = Path(cfg.out) if cfg.out else store_path(suite, name, cfg.artifacts)
     lang = embed_instructions([t["instruction"] for t in src.tasks])
     for t in src.tasks:  # privileged object-state layout, for the POLICY=state control (sims/privileged.py)
         index, size, pos = task_layout(suite, t["suite_index"])

@@ -11,6 +11,7 @@
     <root>/reports/expert_coverage_<suite>.md|json        expert coverage (make coverage)
     <root>/reports/<name>/report.md, report.html, *.png   tables of many runs (make report)
     <root>/analysis/<suite>/<name>/analysis.json, *.png   view invariance of embeddings (make analyze)
+    <root>/downloads/<source>/...                         downloaded official files (make download)
     <root>/learn-check/...                                the learning check (its own data root)
     <root>/smoke/...                                      make demo, the smoke run (its own data root)
 """
@@ -32,8 +33,18 @@ def demos_dir(suite: str, root: Root = None) -> Path:
     return artifacts_root(root) / "demos" / suite
 
 
+def demo_parts_dir(demos: Path, task: str) -> Path:
+    """Work folder of make demos for one task (ledger, part files), inside the folder of the demo files."""
+    return Path(demos) / ".parts" / task
+
+
 def features_dir(suite: str, root: Root = None) -> Path:
     return artifacts_root(root) / "features" / suite
+
+
+def store_path(suite: str, name: str, root: Root = None) -> Path:
+    """A feature store of the suite by name (`<name>.zarr`; a name that ends in .zarr is kept as it is)."""
+    return features_dir(suite, root) / (name if name.endswith(".zarr") else f"{name}.zarr")
 
 
 def runs_dir(root: Root = None) -> Path:
@@ -58,8 +69,17 @@ def coverage_report_paths(suite: str, root: Root = None) -> tuple[Path, Path]:
     return d / f"expert_coverage_{suite}.md", d / f"expert_coverage_{suite}.json"
 
 
+def analysis_root(root: Root = None) -> Path:
+    return artifacts_root(root) / "analysis"
+
+
 def analysis_dir(suite: str, name: str, root: Root = None) -> Path:
-    return artifacts_root(root) / "analysis" / suite / name
+    return analysis_root(root) / suite / name
+
+
+def downloads_dir(source: str, root: Root = None) -> Path:
+    """Where make download keeps the official files of `source` (e.g. libero)."""
+    return artifacts_root(root) / "downloads" / source
 
 
 def report_dir(name: str, root: Root = None) -> Path:
@@ -100,11 +120,11 @@ def find_store(suite: str, root: Root = None) -> Path:
 
 
 def find_ckpt(suite: str, root: Root = None) -> Path:
-    """The newest run checkpoint trained on `suite`."""
-    from policy.checkpoint import load_checkpoint
+    """The newest run checkpoint trained on `suite` (read without torch)."""
+    from policy.checkpoint import peek_checkpoint
     runs = runs_dir(root)
     cands = sorted(runs.glob("*/last.pt"), key=lambda p: p.stat().st_mtime, reverse=True) if runs.is_dir() else []
     for p in cands:
-        if load_checkpoint(p).get("suite") == suite:
+        if peek_checkpoint(p).get("suite") == suite:
             return p
     raise FileNotFoundError(f"no checkpoint of suite {suite!r} under {runs}; run `make train SUITE={suite}` or pass CKPT=")

@@ -3,7 +3,8 @@
 Trains projector + trunk + head by behaviour cloning from the feature store alone (no backbone, no
 images): the loop is policy/training.py; this stage finds the store and names the run,
 `$ARTIFACTS/runs/<run>/` (default name `<suite>_<policy>_<head>_s<seed>`). Under
-`torchrun --nproc_per_node=N -m pipeline train ...` it trains with DDP.
+`torchrun --nproc_per_node=N -m pipeline train ...` it trains with DDP. A rerun on a complete run
+(RESUME=1, or the same settings) says so and stops before torch is imported.
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from policy.training import TrainConfig, train
+from policy.train_config import TrainConfig, finished_run
 
 from .config import parse
 from .paths import find_store, run_dir
@@ -36,7 +37,12 @@ def run(cfg: TrainStageConfig, progress: bool = True) -> Path:
         raise ValueError(f"feature store {store} is for suite {recorded!r}, not {suite!r}")
     name = cfg.run_name or f"{suite}_{cfg.policy}_{cfg.head}_s{cfg.seed}"
     settings = TrainConfig(**{k: getattr(cfg, k) for k in TrainConfig.__dataclass_fields__})
-    return train(settings, store, run_dir(name, cfg.artifacts), progress=progress)
+    out = run_dir(name, cfg.artifacts)
+    done = finished_run(settings, store, out)   # a finished run: said before torch is imported
+    if done is not None:
+        return done
+    from policy.training import train
+    return train(settings, store, out, progress=progress)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -7,10 +7,12 @@ from torch import nn
 
 from sims.conventions import PROPRIO_DIM
 
+from .language import LANG_DIM
+
 
 @dataclass
 class EncoderConfig:
-    lang_dim: int = 384      # all-MiniLM-L6-v2
+    lang_dim: int = LANG_DIM         # all-MiniLM-L6-v2 (policy/language.py)
     proprio_dim: int = PROPRIO_DIM   # eef pos (3) + axis-angle (3) + gripper qpos (2)
     d_repr: int = 512
     hidden: int = 512

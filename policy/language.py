@@ -23,11 +23,7 @@ def embed_instructions(texts: list[str]) -> np.ndarray:
 
     Computed with one torch thread: MiniLM's output changes in the last bits with the thread count
     (measured: 1 vs 2 threads differ by ~1e-7), and a store must not depend on the machine's cores."""
-    import torch
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    from sims.threads import torch_threads
+    with torch_threads(1):
         emb = _model().encode(list(texts), convert_to_numpy=True, show_progress_bar=False)
-    finally:
-        torch.set_num_threads(threads)
     return np.asarray(emb, dtype=np.float32)

@@ -6,7 +6,8 @@ Writes into `run_dir`: `last.pt` (policy/checkpoint.py; every `ckpt_every` steps
 `metrics.jsonl` (step, train loss, val loss, lr, steps/s), `loss.png`, `config.json`, and for the
 VQ-BeT head `vqvae.jsonl` (stage 1). `resume=True` continues from `last.pt` and reproduces the
 uninterrupted run's losses exactly on the CPU: batches are a pure function of (seed, rank, step) and
-the RNG states are checkpointed.
+the RNG states are checkpointed. A call on a run that is already complete returns at once
+(policy/train_config.py: `finished_run`, read without building the data or the model).
 
 Under torchrun (WORLD_SIZE > 1) it trains with DDP, each rank sampling its own stream of batches;
 rank 0 writes checkpoints and metrics. At the end the ranks compare a checksum of their weights and
@@ -19,7 +20,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -36,52 +37,7 @@ from .device import select_device
 from .factory import POLICIES, build_policy
 from .geoaware import PolicyConfig
 from .heads import HEADS
-
-
-@dataclass
-class TrainConfig:
-    """Training settings (the stage adds where the store and the run live)."""
-    policy: str = field(default="geoaware", metadata={"help": "geoaware; controls: state (privileged object poses instead of vision tokens, DIAGNOSTIC), blind (no observation token)"})
-    head: str = field(default="mlp", metadata={"help": "action head: " + ", ".join(HEADS)})
-    steps: int = field(default=150_000, metadata={"help": "optimiser steps"})
-    batch: int = field(default=64, metadata={"help": "batch size (per rank)"})
-    lr: float = field(default=1e-4, metadata={"help": "AdamW learning rate"})
-    weight_decay: float = field(default=1e-4, metadata={"help": "AdamW weight decay (2-D+ weights only)"})
-    warmup: int = field(default=0, metadata={"help": "linear warm-up steps"})
-    cosine: bool = field(default=False, metadata={"help": "cosine decay to 0 after warm-up"})
-    clip: float = field(default=0.0, metadata={"help": "gradient-norm clipping (0 = off)"})
-    head_options: str = field(default="", metadata={"help": "head settings, key=value,... (e.g. VQ-BeT's primary_weight=5,offset_weight=100)"})
-    vq_steps: int = field(default=5000, metadata={"help": "VQ-BeT stage 1: VQ-VAE steps on the training action chunks"})
-    vq_lr: float = field(default=1e-3, metadata={"help": "VQ-BeT stage 1: Adam learning rate (reference: 1e-3)"})
-    vq_batch: int = field(default=512, metadata={"help": "VQ-BeT stage 1: chunks per step"})
-    chunk: int = field(default=10, metadata={"help": "action chunk length K"})
-    state_fine_scale: float = field(default=0.01, metadata={"help": "POLICY=state: also tanh(object offset to the hand / this, m); 0 = off"})
-    d_conv: int = field(default=256, metadata={"help": "projector conv channels"})
-    conv_layers: int = field(default=1, metadata={"help": "projector conv layers per backbone layer"})
-    shared_projector: bool = field(default=True, metadata={"help": "one projector for both views"})
-    dropout: float = field(default=0.1, metadata={"help": "trunk dropout"})
-    aug: str = field(default="none", metadata={"help": "image augmentation of policies that see frames (baku, evo0): none or shift (random shift, DrQ)"})
-    val_frac: float = field(default=0.1, metadata={"help": "fraction of each task's demos held out for validation"})
-    val_every: int = field(default=1000, metadata={"help": "validation every N steps"})
-    val_batches: int = field(default=4, metadata={"help": "batches per validation"})
-    ckpt_every: int = field(default=5000, metadata={"help": "checkpoint every N steps"})
-    log_every: int = field(default=100, metadata={"help": "metrics line every N steps"})
-    seed: int = field(default=0, metadata={"help": "seed (weights, dropout, batches)"})
-    resume: bool = field(default=False, metadata={"help": "continue from the run's last checkpoint"})
-    device: str = field(default="auto", metadata={"help": "auto, cpu or cuda"})
-    tensorboard: bool = field(default=False, metadata={"help": "also log to TensorBoard (needs tensorboard installed)"})
-    threads: int = field(default=16, metadata={"help": "reader threads"})
-
-    def validate(self) -> None:
-        if self.policy not in POLICIES:
-            raise ValueError(f"unknown policy {self.policy!r}; valid: {', '.join(POLICIES)}")
-        if self.head not in HEADS:
-            raise ValueError(f"unknown head {self.head!r}; valid: {', '.join(HEADS)}")
-        for name in ("steps", "batch", "chunk", "val_every", "ckpt_every", "log_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+from .train_config import TrainConfig, finished_run
 
 
 # ---- pieces ---------------------------------------------------------------------------------------
@@ -504,5 +460,10 @@ class Trainer:
 
 
 def train(cfg: TrainConfig, store_path: str | Path, run_dir: str | Path, progress: bool = True) -> Path:
-    """Train (or resume) the run in `run_dir` from the feature store at `store_path`; returns last.pt."""
+    """Train (or resume) the run in `run_dir` from the feature store at `store_path`; returns last.pt.
+    A run that is already complete (policy/train_config.py: finished_run) is left as it is, before
+    the store's batches or the model are built."""
+    done = finished_run(cfg, store_path, run_dir)
+    if done is not None:
+        return done
     return Trainer(cfg, Path(store_path), Path(run_dir), progress).run()

@@ -24,7 +24,6 @@ import mujoco  # noqa: E402
 # Sub-goal order for the scripted expert: open things first (a closed drawer blocks `In`), then move
 # objects, then close, and switch appliances last.
 PREDICATE_ORDER = {"open": 0, "in": 1, "on": 1, "close": 2, "turnon": 3, "turnoff": 3}
-SUPPORTED = tuple(PREDICATE_ORDER)
 
 
 @dataclass(frozen=True)
@@ -89,13 +88,6 @@ class Shape:
         ext_long = float(np.ptp(xy @ long_ax))
         ext_short = float(np.ptp(xy @ short_ax))
         return long_ax, ext_long, ext_short
-
-    def width_along(self, u: np.ndarray, z_lo: float = -np.inf, z_hi: float = np.inf) -> float:
-        """Extent of the points with z in [z_lo, z_hi] along the horizontal unit vector u."""
-        p = self.points[(self.points[:, 2] >= z_lo) & (self.points[:, 2] <= z_hi)]
-        if not len(p):
-            return 0.0
-        return float(np.ptp(p[:, :2] @ u))
 
 
 @dataclass
@@ -222,10 +214,6 @@ class Scene:
         """Body orientation, MuJoCo (w, x, y, z)."""
         return np.array(self.d.xquat[self.body_id(name)])
 
-    def up_axis(self, name: str) -> np.ndarray:
-        """World direction of the body's local z axis (tilt detection)."""
-        return np.array(self.d.xmat[self.body_id(name)]).reshape(3, 3)[:, 2]
-
     def region(self, name: str) -> Region:
         site = self.problem.object_sites_dict[name]
         sid = self.env.sim.model.site_name2id(name)
@@ -233,17 +221,6 @@ class Scene:
                       rot=np.array(self.d.site_xmat[sid]).reshape(3, 3),
                       size=np.array(self.m.site_size[sid], dtype=np.float64),
                       parent=getattr(site, "parent_name", None))
-
-    def joint_qpos(self, name: str) -> list[float]:
-        """qpos of an articulated entity's joints (a region's joints if it names some)."""
-        ent = self.entity(name)
-        joints = ent.joints if getattr(ent, "joints", None) else []
-        out = []
-        for j in joints:
-            addr = self.env.sim.model.get_joint_qpos_addr(j)
-            if isinstance(addr, (int, np.integer)):  # hinge / slide (free joints give a range)
-                out.append(float(self.env.sim.data.qpos[addr]))
-        return out
 
     def joints(self, name: str) -> list[Joint]:
         """The hinge / slide joints that a goal on `name` (an articulated object, or one of its

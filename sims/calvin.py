@@ -73,6 +73,7 @@ from pathlib import Path
 import numpy as np
 
 from .calvin_install import CalvinNotInstalled, CalvinPaths, require
+from .conventions import ACTION_DIM
 from .views import CALVIN_UNSEEN, CameraInfo, View, mat_to_quat, resolve_views
 
 TASKS = ("open_drawer", "close_drawer", "turn_on_lightbulb", "turn_off_lightbulb",
@@ -634,8 +635,8 @@ class CalvinEnv:
         if self.start_info is None:
             raise RuntimeError("call reset() before step()")
         action = np.asarray(action, dtype=np.float64)
-        if action.shape != (7,):
-            raise ValueError(f"action must have shape (7,), got {action.shape}")
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
         a = np.clip(action, -1.0, 1.0)
         a[6] = GRIPPER_OPEN if action[6] >= 0 else GRIPPER_CLOSE
         t0 = time.perf_counter()

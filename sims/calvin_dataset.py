@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .conventions import ACTION_DIM
+
 ANNOTATIONS = Path("lang_annotations") / "auto_lang_ann.npy"
 EPISODES = "ep_start_end_ids.npy"
 FRAME_KEYS = ("rgb_static", "rgb_gripper", "robot_obs", "scene_obs", "rel_actions")
@@ -117,7 +119,7 @@ def window_demo(split: Path, start: int, end: int, image_size: int):
     from .record import calvin_demo
     frames = [_frame(split, j) for j in range(start, end + 1)]
     where = f"{split}: frames {start}..{end}"
-    for k, shape in (("robot_obs", (15,)), ("scene_obs", (24,)), ("rel_actions", (7,))):
+    for k, shape in (("robot_obs", (15,)), ("scene_obs", (24,)), ("rel_actions", (ACTION_DIM,))):
         bad = next((f[k].shape for f in frames if f[k].shape != shape), None)
         if bad is not None:
             raise ValueError(f"{where}: {k} has shape {bad}, expected {shape}")

@@ -36,7 +36,6 @@ Measured coverage (seeds 0..49, no noise): 50/50 on each of the 8 tasks; mean st
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -44,6 +43,7 @@ import time
 import numpy as np
 
 from .calvin import GRIPPER_CLOSE, GRIPPER_OPEN, TASKS, CalvinEnv
+from .files import write_json
 
 # ---- env D fixture geometry (table frame = world; joint at 0) ---------------------------------------
 # Collision shapes of calvin_table_D (global scaling 0.8), probed with PyBullet ray tests; they differ
@@ -451,8 +451,7 @@ def main(argv: list[str] | None = None) -> int:
         ms = f"{r['mean_steps']:.1f}" if r["mean_steps"] is not None else "-"
         print(f"| {r['task']} | {r['success']}/{r['episodes']} | {ms} | {r['seconds_per_episode']:.2f} |")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        write_json(args.json, rows, indent=1)
     return 0
 
 

@@ -31,9 +31,10 @@ import os
 import shutil
 import sys
 import sysconfig
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+
+from .files import atomic_path, write_text
 
 ROOT = Path(__file__).resolve().parent.parent
 UPSTREAM_COMMIT = "797142c"          # mees/calvin_env commit of shared/third_party/calvin_env
@@ -194,28 +195,25 @@ def install(src: Path, dest: Path, force: bool = False, calvin_src: Path | None 
         except json.JSONDecodeError:
             pass
 
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".calvin_env-", dir=dest.parent))
+    old = dest.with_name(f".{dest.name}.{os.getpid()}.old")   # the install being replaced, removed after
+    shutil.rmtree(old, ignore_errors=True)
     try:
-        staged = tmp / "calvin_env"
-        shutil.copytree(src, staged, ignore=IGNORE, symlinks=False)
-        (staged / "calvin").mkdir()
-        for name, path in extra.items():
-            shutil.copyfile(path, staged / "calvin" / name)
-        _make_writable(staged)
-        (staged / STAMP).write_text(json.dumps({
-            "source": str(src), "calvin_source": str(calvin_src), "upstream_commit": UPSTREAM_COMMIT,
-            "hash": digest, "data_path": str(dest / "data"),
-        }, indent=1) + "\n")
-        old = None
-        if dest.exists():
-            old = tmp / "old"
-            dest.rename(old)
-        staged.rename(dest)
+        with atomic_path(dest) as staged:   # the whole tree appears at once (its stamp last written)
+            shutil.copytree(src, staged, ignore=IGNORE, symlinks=False)
+            (staged / "calvin").mkdir()
+            for name, path in extra.items():
+                shutil.copyfile(path, staged / "calvin" / name)
+            _make_writable(staged)
+            (staged / STAMP).write_text(json.dumps({
+                "source": str(src), "calvin_source": str(calvin_src), "upstream_commit": UPSTREAM_COMMIT,
+                "hash": digest, "data_path": str(dest / "data"),
+            }, indent=1) + "\n")
+            if dest.exists():   # a folder is not renamed onto a non-empty one: move the old install aside
+                dest.rename(old)
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
     if write_pth:
-        pth.write_text(str(dest) + "\n")
+        write_text(pth, str(dest) + "\n")
     print(f"calvin_install: calvin_env {UPSTREAM_COMMIT} installed at {dest}"
           + (f" (on sys.path through {pth})" if write_pth else ""))
     return dest

@@ -51,9 +51,6 @@ def upright(images: np.ndarray, convention: str = IMAGE_CONVENTION) -> np.ndarra
 
 # LeRobot's LIBERO conversions (lerobot/libero, HuggingFaceVLA/libero) hold LIBERO's raw ("opengl") renders
 # rotated 180 degrees; `rot180` converts between the two (its own inverse); make export writes the same.
-LEROBOT_LIBERO_ROTATION = 180
-
-
 def rot180(images: np.ndarray) -> np.ndarray:
     """Rotate image(s) `[..., H, W, 3]` by 180 degrees (both axes flipped); a contiguous copy."""
     return np.ascontiguousarray(images[..., ::-1, ::-1, :])

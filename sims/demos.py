@@ -21,7 +21,6 @@ Re-rendered views live next to the demo files, one file per (view, task):
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,7 +28,7 @@ import h5py
 import numpy as np
 
 from .conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, upright
-from .files import temp_name
+from .files import atomic_path
 
 DEMO_SUFFIX = "_demo.hdf5"
 
@@ -194,26 +193,36 @@ def _str(v) -> str:
     return v.decode("utf-8") if isinstance(v, bytes) else str(v)
 
 
+class _Aborted(Exception):
+    """Handed to the atomic_path block of an aborted AtomicH5: remove the temp file, rename nothing."""
+
+
 class AtomicH5:
-    """An HDF5 file written under a temp name (sims.files.temp_name) and renamed into place only by `commit()`."""
+    """An HDF5 file written through `sims.files.atomic_path` (under its temp name), renamed into place
+    only by `commit()`; `abort()` removes it."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = temp_name(self.path)
-        self.f = h5py.File(self.tmp, "w")
+        self._target = atomic_path(self.path)
+        self.tmp = self._target.__enter__()
+        try:
+            self.f = h5py.File(self.tmp, "w")
+        except BaseException as e:
+            self._target.__exit__(type(e), e, e.__traceback__)
+            raise
 
     def commit(self) -> Path:
         self.f.flush()
         self.f.close()
-        os.replace(self.tmp, self.path)
+        self._target.__exit__(None, None, None)   # the rename
         return self.path
 
     def abort(self) -> None:
         try:
             self.f.close()
         finally:
-            self.tmp.unlink(missing_ok=True)
+            err = _Aborted()
+            self._target.__exit__(_Aborted, err, None)
 
     def __enter__(self) -> "AtomicH5":
         return self

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .conventions import CAMERA_NAMES, MOVABLE_CAMERA, SETTLE_ACTION, VIEW_ORDER, proprio_from_parts, upright
+from .conventions import ACTION_DIM, CAMERA_NAMES, MOVABLE_CAMERA, SETTLE_ACTION, VIEW_ORDER, proprio_from_parts, upright
 from .gl import configure_gl
 from .suites import Task, get_suite, get_task
 from .views import CameraInfo, View, mat_to_quat, optical_axis_pivot, resolve_views
@@ -156,8 +156,8 @@ class LiberoEnv:
     def step(self, action: np.ndarray) -> tuple[dict, bool, bool]:
         """Apply one 7-D action. Returns (obs, success, done); done = success or step limit reached."""
         action = np.asarray(action, dtype=np.float64)
-        if action.shape != (7,):
-            raise ValueError(f"action must have shape (7,), got {action.shape}")
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
         t0 = time.perf_counter()
         self._env.step(action)
         self.steps += 1

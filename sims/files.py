@@ -80,7 +80,7 @@ def sha256_file(path: str | os.PathLike, use_cache: bool = True) -> str:
     hexdigest = digest.hexdigest()
     if use_cache:
         try:
-            sidecar.write_text(json.dumps({"sha256": hexdigest, **key}))
+            write_json(sidecar, {"sha256": hexdigest, **key}, indent=None)
         except OSError:
             pass
     return hexdigest

@@ -32,6 +32,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 from . import suites as _suites
+from .threads import simulator_process, torch_thread_count
 
 # name -> environment class ("module:callable" taking (suite, task, **build options))
 SIMULATORS = {name: sim.env for name, sim in _suites.SIMULATORS.items()}
@@ -92,21 +93,10 @@ def drop_env() -> None:
 
 
 def configure_worker() -> None:
-    """Thread and logging settings of a simulator process (the one place they are set)."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    """Thread (sims/threads.py) and logging settings of a simulator process."""
+    simulator_process()   # simulators render and step; they never compute with torch
     warnings.filterwarnings("ignore")
     logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
-    try:
-        import torch
-        torch.set_num_threads(1)   # simulators render and step; they never compute with torch
-    except ImportError:
-        pass
-
-
-def _torch_threads() -> int | None:
-    import sys
-    return sys.modules["torch"].get_num_threads() if "torch" in sys.modules else None
 
 
 def _call(fn: Callable, args: tuple):
@@ -149,7 +139,7 @@ class SimPool:
         self._procs, self._queues = [], []
         self._saved_threads = None
         if self.inline:   # this process becomes the simulator: its settings, restored by close()
-            self._saved_threads = _torch_threads()
+            self._saved_threads = torch_thread_count()
             configure_worker()
             return
         ctx = mp.get_context("spawn")

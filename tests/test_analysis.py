@@ -4,6 +4,7 @@ import json
 import numpy as np
 import pytest
 
+from conftest import train_run
 from pipeline.analyze import AnalyzeConfig, analyze, select_frames
 from pipeline.stats import invariance, mean_ci
 from policy.checkpoint import load_checkpoint
@@ -77,3 +78,41 @@ def test_analyze_refuses_what_it_cannot_embed(tiny_ckpt, cache_demo_dir, tmp_pat
     with pytest.raises(ValueError, match="frames must be >= 2"):
         analyze(AnalyzeConfig(suite="object", ckpt=str(tiny_ckpt), data=str(cache_demo_dir), frames=1,
                               artifacts=str(tmp_path)), progress=False)
+
+
+@pytest.fixture(scope="module")
+def baseline_ckpts(cache_demo_dir, tmp_path_factory):
+    """2-step BAKU and Evo-0 runs on one store of vggt-tiny tokens plus 64 px frames of the six demos."""
+    from pipeline.features import FeaturesConfig, run
+    root = tmp_path_factory.mktemp("baselines")
+    store = run(FeaturesConfig(suite="object", data=str(cache_demo_dir), backbone="vggt-tiny", out=str(root / "s.zarr"),
+                               batch=5, images=True, policy_image_size=64), progress=False).path
+    return {p: train_run(store, root / p, policy=p, steps=2, batch=4, val_every=100, ckpt_every=100, threads=2)
+            for p in ("baku", "evo0")}
+
+
+def test_analyze_embeds_baku_and_evo0_with_cosine_one_at_the_training_view(baseline_ckpts, cache_demo_dir, tmp_path):
+    """BAKU's and Evo-0's encoder outputs (the per-view vector the trunk receives): cosine 1 against
+    themselves at the training view, < 1 at a moved view; the report shows analysis.json's cells."""
+    from pipeline.report import ReportConfig, report
+    from pipeline.results import invariance_cell
+    ckpt = ",".join(str(baseline_ckpts[p]) for p in ("baku", "evo0"))
+    out = analyze(AnalyzeConfig(suite="object", ckpt=ckpt, data=str(cache_demo_dir), frames=6, views="original,level5b",
+                                reference="none", tsne=False, batch=4, artifacts=str(tmp_path)), progress=False)
+    result = json.loads((out / "analysis.json").read_text())
+    runs = result["runs"]
+    assert set(runs) == {"baku", "evo0"}
+    assert runs["baku"]["policy"] == "baku" and runs["baku"]["inputs"] == ["images"] and runs["baku"]["backbone"] is None
+    assert runs["evo0"]["policy"] == "evo0" and runs["evo0"]["inputs"] == ["images", "tokens"]
+    assert runs["evo0"]["backbone"] == "random:vggt-tiny:0"
+    for run, r in runs.items():
+        assert r["views"]["original"]["cosine"] == pytest.approx(1.0, abs=1e-6), run
+        assert r["views"]["original"]["l2"] == pytest.approx(0.0, abs=1e-3), run
+        moved = r["views"]["level5b"]
+        assert moved["cosine"] < 1 - 1e-4 and moved["l2"] > 1e-3, run
+        assert moved["cosine_ci"][0] <= moved["cosine"] <= moved["cosine_ci"][1], run
+    md = (report(ReportConfig(runs=str(out), out=str(tmp_path / "rep"), artifacts=str(tmp_path))) / "report.md").read_text()
+    for run, backbone in (("baku", "none (raw frames)"), ("evo0", "vggt-tiny (random weights, seed 0)")):
+        stats = runs[run]["views"]["level5b"]
+        cells = f"| {run} | {backbone} | {invariance_cell(stats, 'cosine')} / {invariance_cell(stats, 'ratio')} |"
+        assert cells in md, (cells, md)

@@ -70,3 +70,15 @@ def test_dataclass_flags_get_their_annotated_types():
     assert parse(C, []).b is None
     with pytest.raises(SystemExit):
         parse(C, ["--b", "seven"])
+
+
+def test_artifact_paths_keep_the_layout(tmp_path):
+    """pipeline/paths.py: the folders the stages used to build by hand, unchanged."""
+    from pipeline import paths
+    root = tmp_path.resolve()
+    assert paths.store_path("object", "x", root) == root / "features" / "object" / "x.zarr"
+    assert paths.store_path("object", "x.zarr", root) == root / "features" / "object" / "x.zarr"
+    assert paths.demo_parts_dir(root / "demos" / "object", "t") == root / "demos" / "object" / ".parts" / "t"
+    assert paths.analysis_root(root) == root / "analysis"
+    assert paths.analysis_dir("object", "n", root) == root / "analysis" / "object" / "n"
+    assert paths.downloads_dir("libero", root) == root / "downloads" / "libero"

@@ -116,3 +116,49 @@ def test_bad_eval_requests_are_refused(tiny_ckpt):
         evaluate(EvalConfig(suite="goal", ckpt=str(tiny_ckpt)), progress=False)
     with pytest.raises(ValueError, match="unknown view 'sideways'"):
         evaluate(EvalConfig(suite="object", ckpt=str(tiny_ckpt), views="sideways"), progress=False)
+
+
+def test_rerun_of_a_finished_evaluation_builds_nothing(tiny_ckpt, monkeypatch):
+    """Every episode done for this request and checkpoint: evaluate() returns the folder without loading
+    the checkpoint or building the rollout policy (its backbone), and without importing torch."""
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    import pipeline.eval as E
+    import policy.rollout as R
+    cfg = EvalConfig(suite="object", ckpt=str(tiny_ckpt), views="original", episodes=1, max_steps=2, workers=1,
+                     name="rerun")
+    out = evaluate(cfg, progress=False)
+    data = json.loads((out / "eval.json").read_text())
+    assert data["meta"]["complete"] is True and data["meta"]["tasks"] == [
+        "pick_up_the_alphabet_soup_and_place_it_in_the_basket"]
+    stamp = lambda: {p.name: p.stat().st_mtime_ns for p in out.iterdir()}  # noqa: E731
+    before = stamp()
+
+    def no(*a, **k):
+        raise AssertionError("built on a finished evaluation")
+    monkeypatch.setattr(R.RolloutPolicy, "__init__", no)
+    monkeypatch.setattr(E, "load_checkpoint", no)
+    assert evaluate(EvalConfig(**{**cfg.__dict__, "workers": 3}), progress=False) == out   # workers: same episodes
+    assert stamp() == before
+    # not marked complete (an older eval.json, or interrupted before the reports): no episode left, so the
+    # reports are rewritten from the checkpoint's facts, still without building the policy
+    monkeypatch.setattr(E, "load_checkpoint", load_checkpoint)
+    (out / "eval.json").write_text(json.dumps({"meta": {k: v for k, v in data["meta"].items() if k != "complete"},
+                                               "episodes": data["episodes"]}))
+    assert evaluate(cfg, progress=False) == out
+    again = json.loads((out / "eval.json").read_text())
+    assert again["episodes"] == data["episodes"] and again["meta"]["complete"] is True
+    code = ("import sys; from pipeline.eval import EvalConfig, evaluate; "
+            f"evaluate(EvalConfig(suite='object', ckpt={str(tiny_ckpt)!r}, views='original', episodes=1, max_steps=2, "
+            "workers=1, name='rerun'), progress=False); "
+            "heavy = [m for m in ('torch', 'mujoco', 'robosuite') if m in sys.modules]; assert not heavy, heavy; "
+            "print('early exit ok')")
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parent.parent, capture_output=True,
+                       text=True, timeout=120)
+    took = time.perf_counter() - t0
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "is complete for this request and checkpoint; nothing to do" in r.stdout and "early exit ok" in r.stdout
+    print(f"eval rerun on a finished evaluation: {took:.2f} s wall (fresh interpreter)")

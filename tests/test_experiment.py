@@ -41,6 +41,16 @@ def test_a_plan_that_does_not_fit_the_disk_is_refused_before_anything_runs(cache
     assert not (tmp_path / "features").exists() and not (tmp_path / "runs").exists()
 
 
+def test_a_plan_whose_weights_are_missing_is_refused_before_anything_runs(cache_demo_dir, tmp_path):
+    cfg = ExperimentConfig(plan="layers", layers="even4", tasks="0", backbone=str(tmp_path / "nope.pt"),
+                           data=str(cache_demo_dir), artifacts=str(tmp_path))
+    with pytest.raises(FileNotFoundError, match=r"nope\.pt: no such weights file\. Nothing was run: .*vggt-tiny"):
+        experiment(cfg, progress=False)
+    assert not (tmp_path / "features").exists() and not (tmp_path / "runs").exists()
+    cfg.dry = True                                           # the plan itself can still be printed
+    assert experiment(cfg, progress=False) is None
+
+
 def test_one_ablation_run_end_to_end_then_resumes_as_done(cache_demo_dir, tmp_path):
     cfg = ExperimentConfig(plan="layers", layers="even4", tasks="0", backbone="vggt-tiny", steps=2, batch=2,
                            views="original", episodes=1, max_steps=3, workers=1, data=str(cache_demo_dir),

@@ -144,36 +144,51 @@ def test_demos_stage_is_resumable(two_demos):
     assert not list((path.parent / ".parts" / TASK).glob("try_0000[0-2].hdf5"))   # used parts removed
 
 
-def test_unsolvable_task_names_task_and_failed_tries(tmp_path, monkeypatch):
-    import pipeline.demos as demos
-    calls = []
+def _failed(job: dict, reason: str) -> dict:
+    """What `pipeline.demos.attempt` returns for a try the expert did not solve."""
+    return {"try": job["try"], "init_state": job["init_state"], "success": False, "steps": 9, "reason": reason,
+            "seconds": 0.0, "episode_seconds": 0.0, "placement": job["placement"]}
 
-    def never(job):
-        calls.append(job["try"])
-        return {"try": job["try"], "init_state": job["init_state"], "success": False, "steps": 280,
-                "reason": "timeout after 280 steps in phase (in alphabet_soup_1 basket_1_contain_region)",
-                "seconds": 0.0, "episode_seconds": 0.0}
 
-    monkeypatch.setattr(demos, "attempt", never)
-    with pytest.raises(ValueError) as e:
-        _demos(tmp_path, 2, workers=1, max_tries=4)
-    msg = str(e.value)
-    assert "\n" not in msg and TASK in msg and "failed all 4 tries" in msg
-    assert calls == [0, 1, 2, 3]
+def _hopeless_run(tmp_path, n: int, max_tries=None):
+    """The demos stage's bookkeeping (TaskRun, finish_try) fed failed tries, one at a time as one worker
+    would: returns (the task run, the tries it asked for)."""
+    from pipeline.demos import DemosConfig, TaskRun, finish_try, resolved
+    from sims.demos import demo_path
+    from sims.suites import get_task
+    cfg = resolved(DemosConfig(suite="object", tasks="0", n=n, max_tries=max_tries, workers=1))
+    run = TaskRun(get_task("object", 0), demo_path(tmp_path / "demos", TASK), cfg)
+    tries = []
+    while run.needs_more():
+        job = run.next_job()
+        tries.append(job["try"])
+        finish_try(run, _failed(job, "timeout after 280 steps in phase (in alphabet_soup_1 basket_1_contain_region)"), n)
+    return run, tries
+
+
+def test_unsolvable_task_names_task_and_failed_tries(tmp_path):
+    run, tries = _hopeless_run(tmp_path, 2, max_tries=4)
+    assert tries == [0, 1, 2, 3] and not run.complete
+    msg = run.error
+    assert "\n" not in msg and TASK in msg and "failed all 4 tries" in msg and "last failure: timeout" in msg
     assert not (tmp_path / "demos" / f"{TASK}_demo.hdf5").exists()
+    ledger = tmp_path / "demos" / ".parts" / TASK / "ledger.jsonl"
+    assert [json.loads(x)["try"] for x in ledger.read_text().splitlines()] == [0, 1, 2, 3]
 
 
-def test_unsolvable_task_gives_up_after_ten_tries_and_cli_exits_2(tmp_path, monkeypatch, capsys):
+def test_unsolvable_task_gives_up_after_ten_tries_and_cli_exits_2(tmp_path, capsys):
     import pipeline.__main__ as cli
     import pipeline.demos as demos
-    monkeypatch.setattr(demos, "attempt", lambda job: {"try": job["try"], "init_state": job["init_state"],
-                                                        "success": False, "steps": 9, "reason": "grasp failed",
-                                                        "seconds": 0.0, "episode_seconds": 0.0})
     assert demos.GIVE_UP_AFTER == 10
+    run, tries = _hopeless_run(tmp_path, 5)                      # max tries 3 * 5 = 15: gives up after 10
+    assert tries == list(range(10)) and "failed all 10 tries" in run.error
+    # the stage on the same folder: the ledger's ten failures are kept, no try is rerun, exit 2
     rc = cli.main(["demos", "--suite", "object", "--tasks", "0", "--n", "5", "--workers", "1",
-                   "--data", str(tmp_path)])
+                   "--data", str(tmp_path / "demos")])
     err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert rc == 2 and err.startswith("error: task") and "failed all 10 tries" in err
+    assert rc == 2 and err.startswith(f"error: task '{TASK}'") and "after 10 tries" in err, err
+    ledger = tmp_path / "demos" / ".parts" / TASK / "ledger.jsonl"
+    assert len(ledger.read_text().splitlines()) == 10
 
 
 # ---- expert geometry without a simulator (stub env / scene) ------------------------------------

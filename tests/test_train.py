@@ -179,5 +179,73 @@ def test_torchrun_two_ranks_train_with_ddp(tiny_store, tmp_path):
     sums = ck["ddp"]["weight_checksums"]
     assert ck["ddp"]["world"] == 2 and len(sums) == 2 and sums[0] == sums[1]
     from policy.checkpoint import build_from_checkpoint
+    from policy.factory import build_policy
+    from policy.geoaware import PolicyConfig
     from policy.training import weights_checksum
     assert weights_checksum(build_from_checkpoint(ck)) == pytest.approx(sums[0], rel=1e-12)
+    torch.manual_seed(0)                                              # the weights every rank started from
+    start = dict(build_policy(PolicyConfig.from_dict(ck["policy_config"])).named_parameters())
+    moved = [k for k, w in start.items() if not torch.equal(w.detach(), ck["model"][k])]
+    assert len(moved) > len(start) // 2, f"only {len(moved)} of {len(start)} parameter tensors changed"
+    assert weights_checksum(build_policy(PolicyConfig.from_dict(ck["policy_config"]))) != sums[0]
+
+
+def _run_cli_fresh(code: str, timeout: int = 120):
+    """`code` in a fresh interpreter at the repository root; (completed process, wall seconds)."""
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parent.parent,
+                       capture_output=True, text=True, timeout=timeout)
+    return r, time.perf_counter() - t0
+
+
+def test_peek_reads_a_checkpoint_without_torch_as_load_does(tiny_ckpt, tmp_path):
+    from policy.checkpoint import TensorPlaceholder, peek_checkpoint
+    full, peek = load_checkpoint(tiny_ckpt), peek_checkpoint(tiny_ckpt)
+    assert set(peek) == set(full)
+    for k in ("format", "stage", "step", "suite", "train_config", "policy_config", "inputs", "tasks", "layers", "store"):
+        assert peek[k] == full[k], k
+    assert np.array_equal(peek["lang_emb"], full["lang_emb"])
+    assert all(isinstance(v, TensorPlaceholder) for v in peek["model"].values())
+    code = ("import sys; from policy.checkpoint import peek_checkpoint; "
+            f"ck = peek_checkpoint({str(tiny_ckpt)!r}); assert 'torch' not in sys.modules; print(ck['step'])")
+    r, _ = _run_cli_fresh(code)
+    assert r.returncode == 0 and r.stdout.split() == ["4"], r.stderr[-2000:]
+    (tmp_path / "junk.pt").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        peek_checkpoint(tmp_path / "junk.pt")
+
+
+def test_rerun_on_a_finished_run_stops_before_building_anything(tiny_store, tmp_path, monkeypatch):
+    """A complete run: train() returns its last.pt without opening the store's batches or building the
+    model (RESUME=1, or the very same settings); the stage says so without importing torch."""
+    import policy.training as T
+    ckpt = train_run(tiny_store, tmp_path / "runs" / "r", steps=4, val_every=2, ckpt_every=2)
+    before = {p.name: p.stat().st_mtime_ns for p in ckpt.parent.iterdir()}
+
+    def no(*a, **k):
+        raise AssertionError("built on a finished run")
+    monkeypatch.setattr(T.Trainer, "__init__", no)
+    assert train_run(tiny_store, ckpt.parent, steps=4, val_every=2, ckpt_every=2) == ckpt           # same settings
+    assert train_run(tiny_store, ckpt.parent, steps=3, lr=5e-4, resume=True) == ckpt                # resume, fewer steps
+    with pytest.raises(AssertionError, match="built on a finished run"):                          # more steps: train
+        train_run(tiny_store, ckpt.parent, steps=6, resume=True)
+    with pytest.raises(AssertionError, match="built on a finished run"):                          # other settings, no
+        train_run(tiny_store, ckpt.parent, steps=4, val_every=2, ckpt_every=2, lr=5e-4)            # resume: the loop refuses
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match="already has a checkpoint; pass --resume 1"):
+        train_run(tiny_store, ckpt.parent, steps=4, val_every=2, ckpt_every=2, lr=5e-4)
+    args = ["train", "--suite", "object", "--store", str(tiny_store), "--steps", "4", "--batch", "8", "--log-every", "1",
+            "--val-every", "2", "--ckpt-every", "2", "--val-batches", "1", "--run-name", "r", "--artifacts", str(tmp_path)]
+    code = ("import sys; from pipeline.__main__ import main; "
+            f"rc = main({args!r}); assert rc == 0, rc; "
+            "heavy = [m for m in ('torch', 'mujoco', 'robosuite') if m in sys.modules]; assert not heavy, heavy; "
+            "print('early exit ok')")
+    r, took = _run_cli_fresh(code)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"{ckpt} is complete (4 steps, 4 asked); nothing to do" in r.stdout and "early exit ok" in r.stdout
+    assert {p.name: p.stat().st_mtime_ns for p in ckpt.parent.iterdir()} == before                  # nothing rewritten
+    print(f"train rerun on a finished run: {took:.2f} s wall (fresh interpreter)")

@@ -14,7 +14,6 @@ Memory: the module is built on the meta device and the checkpoint tensors are as
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import pickle
@@ -26,6 +25,7 @@ import torch
 
 from sims.files import sha256_file
 
+from ..device import select_device
 from .vggt import CONFIGS, VGGT_1B, VGGTBackbone, VGGTConfig
 
 log = logging.getLogger("policy.backbones")
@@ -266,7 +266,7 @@ def load_backbone(source: str | os.PathLike = "vggt-1b", layers: str | int | Seq
     model.fingerprint((H, W)) adds config, layers, image size and precision.
     """
     if device is None:
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+        device = select_device("auto")
     if isinstance(config, str):
         if config not in CONFIGS:
             raise ValueError(f"unknown config {config!r}; known: {', '.join(CONFIGS)}")
