@@ -55,7 +55,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: finished files are kept, partial ones were removed", file=sys.stderr)
+        kept = ("nothing of this import was kept (it is all or nothing)" if stage == "import"
+                else "finished files are kept, partial ones were removed")
+        print(f"interrupted: {kept}", file=sys.stderr)
         return 130
     return 0
 

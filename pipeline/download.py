@@ -22,7 +22,7 @@ from sims.lerobot import fetch_libero_files, libero_hf_repo
 from sims.suites import get_suite, list_tasks
 
 from .config import parse
-from .paths import artifacts_root, demos_dir
+from .paths import demos_dir, downloads_dir
 
 
 @dataclass
@@ -59,7 +59,7 @@ def link_into(files: list[Path], folder: Path) -> list[Path]:
 def run(cfg: DownloadConfig) -> list[Path]:
     suite = get_suite(cfg.suite)
     expected = [f"{t.name}_demo.hdf5" for t in list_tasks(suite.name)]
-    cache = Path(cfg.cache) if cfg.cache else artifacts_root(cfg.artifacts) / "downloads" / "libero"
+    cache = Path(cfg.cache) if cfg.cache else downloads_dir("libero", cfg.artifacts)
     files = fetch_libero_files(suite.libero_name, cache, expected, cfg.repo or libero_hf_repo())
     demos = 0
     for f in files:   # a truncated or foreign file stops here, with its name
