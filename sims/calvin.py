@@ -53,7 +53,8 @@ end for move_slider_left, ...), so a policy must see where the handle is; `seede
 of the end of its travel, where a blind policy can find it from memory.
 
 Views move only the static camera, about the pivot where its optical axis meets the table top:
-`original` (calvin_env's `static` camera, bit for bit), `CALVIN_UNSEEN` and parametric
+`original` (calvin_env's `static` camera, bit for bit), `CALVIN_UNSEEN`, the camera-shift levels
+(`level1a`..`level5b`: orbit, distance and an in-place pan / tilt) and parametric
 `yaw=..,elev=..,dist=..[,fovy=..]` (the `sims.views` orbit). Unlike LIBERO's agentview, CALVIN's
 static camera is rolled (32.5 deg); an orbit here turns the whole camera rigidly about the pivot, so the
 roll seen in the image stays the original's (views.View.pose would level it).
