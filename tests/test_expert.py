@@ -191,6 +191,53 @@ def test_unsolvable_task_gives_up_after_ten_tries_and_cli_exits_2(tmp_path, caps
     assert len(ledger.read_text().splitlines()) == 10
 
 
+def test_a_task_that_gives_up_after_some_successes_keeps_them_and_a_rerun_resumes(tmp_path, recorded_demo):
+    """Task 0 succeeds on tries 0 and 2 only and runs out of tries (n=3, 5 tries): a one-line error, its
+    ledger and successful parts kept, no task file; task 1, in the same folder, gets its file. A rerun
+    with more tries keeps tries 0-4, asks only for try 5, and writes the file from tries 0, 2 and 5."""
+    import copy
+
+    from pipeline.demos import DemosConfig, TaskRun, finish_try, resolved
+    from sims.demos import DemoFile, DemoWriter, demo_path
+    from sims.suites import get_task
+    out = tmp_path / "demos"
+
+    def success(run, job):   # what attempt() leaves behind for a solved try: a part file, a ledger row
+        demo = copy.copy(recorded_demo)
+        demo.extra_attrs = {"expert_try": job["try"], "expert_seed": 0, "expert_noise": 0.0,
+                            "expert_placement": "fixed", "expert_init_state": job["init_state"]}
+        with DemoWriter(job["part"], run.task, image_size=128) as w:
+            w.add(demo)
+        return {**_failed(job, ""), "success": True, "reason": None, "steps": len(demo)}
+
+    def drive(run, n, solved):
+        asked = []
+        while run.needs_more():
+            job = run.next_job()
+            asked.append(job["try"])
+            finish_try(run, success(run, job) if job["try"] in solved else _failed(job, "timeout after 280 steps"), n)
+        return asked
+
+    task0, task1 = get_task("object", 0), get_task("object", 1)
+    run0 = TaskRun(task0, demo_path(out, task0.name), resolved(DemosConfig(suite="object", n=3, max_tries=5)))
+    run1 = TaskRun(task1, demo_path(out, task1.name), resolved(DemosConfig(suite="object", n=1)))
+    assert drive(run0, 3, {0, 2}) == [0, 1, 2, 3, 4] and drive(run1, 1, {0}) == [0]
+    assert run0.error == (f"task '{TASK}': the expert failed 3 of 5 tries (2 demos, 3 needed; --max-tries 5); "
+                          f"last failure: timeout after 280 steps")
+    parts = out / ".parts" / TASK
+    assert sorted(p.name for p in parts.glob("try_*.hdf5")) == ["try_00000.hdf5", "try_00002.hdf5"]
+    assert len((parts / "ledger.jsonl").read_text().splitlines()) == 5
+    assert not demo_path(out, task0.name).exists() and run1.complete
+    with DemoFile(demo_path(out, task1.name)) as f:
+        assert len(f) == 1
+    rerun = TaskRun(task0, demo_path(out, task0.name), resolved(DemosConfig(suite="object", n=3, max_tries=8)))
+    assert (rerun.successes, rerun.failures) == (2, 3)
+    assert drive(rerun, 3, {5}) == [5] and rerun.complete and rerun.error is None
+    with DemoFile(demo_path(out, task0.name)) as f:
+        assert [f.attrs(k)["expert_try"] for k in f.keys] == [0, 2, 5]
+    assert not list(parts.glob("try_*.hdf5"))                    # the used parts are removed
+
+
 # ---- expert geometry without a simulator (stub env / scene) ------------------------------------
 class _StubEnv:
     steps = 0
