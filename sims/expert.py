@@ -541,7 +541,7 @@ class Expert:
                 self._note(f"{goal}: door push stalled at qpos {q:.3f}")
                 break
             yield self._servo(np.r_[p, z], _wrap_half_pi(np.arctan2(u[1], u[0]) - np.pi / 2), GRIP_CLOSE, speed=0.6)
-        yield from self.move(self.eef - t * 0.05, GRIP_CLOSE, None, tol=0.01, max_steps=20)
+        yield from self.move(self.eef - np.r_[t * 0.05, 0.0], GRIP_CLOSE, None, tol=0.01, max_steps=20)
         yield from self.move(self.eef + np.r_[0, 0, 0.08], GRIP_CLOSE, None, tol=0.01, max_steps=30)
 
     def _owner(self, goal: Goal) -> str:
@@ -768,14 +768,15 @@ class Expert:
             # -- carry over the target
             bottom_off = sc.shape(obj).lo[2] - self.eef[2]
             tgt_xy = self._target_xy(goal)
+            yaw = g.yaw if not self.place_turn else self.eef_yaw + self.place_turn   # turned to fit
             surf = self._surface_below(tgt_xy, obj)
             held = sc.shape(obj)
             radius = 0.5 * float(np.linalg.norm(held.hi[:2] - held.lo[:2])) + 0.01
             obstacle = max(self._obstacle_top(sc.pos(obj)[:2], tgt_xy, obj, radius), self._container_top(goal))
             carry_z = max(self.eef[2], surf + 0.06 - bottom_off, obstacle + 0.03 - bottom_off)
             self._note(f"carry: obstacle {obstacle:.3f} surface {surf:.3f} bottom_off {bottom_off:.3f} -> z {carry_z:.3f}")
-            yield from self.move(np.r_[self.eef[:2], carry_z], GRIP_CLOSE, g.yaw, tol=0.015)
-            held = yield from self.carry(obj, tgt_xy, carry_z, g.yaw, tol=0.008)
+            yield from self.move(np.r_[self.eef[:2], carry_z], GRIP_CLOSE, yaw, tol=0.015)
+            held = yield from self.carry(obj, tgt_xy, carry_z, yaw, tol=0.008)
             if not held and not self._in_hand(obj):
                 self.phase = f"{goal}: dropped, retry {attempt + 1}"
                 yield from self.open_gripper()
@@ -794,7 +795,7 @@ class Expert:
                 yield from self.move(self.eef + np.r_[0, 0, 0.06], GRIPPER_OPEN, None, tol=0.01, max_steps=30)
                 continue
             # -- lower and release
-            yield from self._lower_and_release(obj, tgt_xy, bottom_off, g.yaw)
+            yield from self._lower_and_release(obj, tgt_xy, bottom_off, yaw)
             # retreat straight up until the finger tips clear the container's rim
             up = max(self.eef[2] + 0.06, self._container_top(goal) + FINGER_BELOW_EEF + 0.03)
             yield from self.move(np.r_[self.eef[:2], up], GRIPPER_OPEN, None, tol=0.01, max_steps=40)
@@ -902,8 +903,10 @@ class Expert:
 
     def _target_xy(self, goal: Goal) -> np.ndarray:
         """Where the object's body should end up: the target object's centre, or the point of the
-        target region nearest its centre whose column above is open (a drawer under a closed one)."""
+        target region nearest its centre whose column above is open (a drawer under a closed one),
+        turned about the vertical by `self.place_turn` (rad) where it fits only so."""
         sc = self.scene
+        self.place_turn = 0.0
         if not sc.is_region(goal.target):
             return sc.pos(goal.target)[:2]
         reg = sc.region(goal.target)
@@ -918,11 +921,11 @@ class Expert:
         support = (rel @ dirs.T).max(0)
         cells, bad = self._region_map(goal, floor, float(support.max()) + 0.02)
 
-        def blocked(xy, margin) -> int:
+        def blocked(xy, margin, sup=support) -> int:
             """Map cells under the footprint (grown by margin) with something above them (a closed
             drawer over this one) or, going into a container, higher than its floor (a drawer's
             front wall, a basket's rim): the object would not go down there and sit flat."""
-            inside = ((cells - xy) @ dirs.T <= support + margin).all(1)
+            inside = ((cells - xy) @ dirs.T <= sup + margin).all(1)
             return int((inside & bad).sum())
 
         # several objects go onto one region (two moka pots on a stove): give each its own slot
@@ -939,17 +942,42 @@ class Expert:
                 for fx in np.linspace(-1, 1, 19) for fy in np.linspace(-1, 1, 19)]
         cands.sort(key=lambda c: float(np.linalg.norm(c - prefer)))
         fine.sort(key=lambda c: float(np.linalg.norm(c - prefer)))
+
+        def search(sup):
+            # room around the object, as much as the region allows; a tight fit (a bowl in a drawer)
+            # needs a finer search
+            for margin, grid in ((0.015, cands), (0.008, cands), (0.004, fine), (0.0, fine)):
+                for c in grid:
+                    if blocked(c, margin, sup) == 0:
+                        return c, margin
+            return None, None
+
         self.spot_free = True
-        # room around the object, as much as the region allows; a tight fit (a bowl in a drawer)
-        # needs a finer search
-        for margin, grid in ((0.015, cands), (0.008, cands), (0.004, fine), (0.0, fine)):
-            for c in grid:
-                if blocked(c, margin) == 0:
-                    if np.linalg.norm(c - reg.center[:2]) > 1e-6:
-                        self._note(f"{goal}: placing at {np.round(c, 3)} (region centre "
-                                   f"{np.round(reg.center[:2], 3)}, margin {1000 * margin:.0f} mm)")
-                    return c
+        c, margin = search(support)
+        if c is not None:
+            if np.linalg.norm(c - reg.center[:2]) > 1e-6:
+                self._note(f"{goal}: placing at {np.round(c, 3)} (region centre "
+                           f"{np.round(reg.center[:2], 3)}, margin {1000 * margin:.0f} mm)")
+            return c
         self.spot_free = False
+        # it does not fit as it is turned now (a book across a narrow caddy compartment): turn it in
+        # the hand about the vertical, first so that its long axis runs along the region's, then
+        # in 15-degree steps; place_turn is the yaw (rad) to add to the hand before the carry
+        obj_long, _, _ = s.axes()
+        reg_long = 0.0 if half[0] >= half[1] else np.pi / 2
+        align = _wrap_half_pi(reg_long - np.arctan2(obj_long[1], obj_long[0]))
+        turns = [align, _wrap_half_pi(align + np.pi / 2)]
+        turns = sorted(turns, key=abs) + sorted(np.radians(np.arange(-90, 91, 15)), key=abs)
+        for turn in turns:
+            if abs(turn) < 1e-3:
+                continue
+            R = _rot_z(turn)[:2, :2]
+            c, margin = search(((rel @ R.T) @ dirs.T).max(0))
+            if c is not None:
+                self.place_turn = float(turn)
+                self._note(f"{goal}: fits turned {np.degrees(turn):.0f} deg, at {np.round(c, 3)} (region "
+                           f"centre {np.round(reg.center[:2], 3)}, margin {1000 * margin:.0f} mm)")
+                return c
         if goal.predicate == "on":   # onto a fixture's region: where it was made to hold things (a
             # wine rack's cradle: its bars cover every spot, and the centre line holds the bottle upright
             # where the least covered spot, 1 cm off it, let it topple in 14 of 50 init states)
