@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from policy.checkpoint import load_checkpoint, uses_random_backbone
-from sims.conventions import EVAL_SEED_START
+from sims.conventions import EVAL_SEED_START, VIEW_ORDER
 from sims.files import atomic_path, file_stats, write_json
 from sims.pool import EnvSpec, SimPool, reset_episode, step_episode
 from sims.suites import (N_FIXED_INIT_STATES, Task, check_placement as check_suite_placement, default_placement,
@@ -37,7 +37,7 @@ from sims.views import View, resolve_views
 
 from .config import parse
 from .paths import eval_dir, find_ckpt
-from .results import write_reports
+from .results import success_summary, write_reports
 
 TIMING_PARTS = ("sim", "render", "reset", "backbone", "policy")   # reset: env build + reset + settle
 # Options that do not change an evaluation's episodes: a finished one is complete whatever they are.
@@ -118,6 +118,10 @@ def check_config(cfg: EvalConfig) -> None:
         raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
     if cfg.workers < 1:
         raise ValueError(f"workers must be >= 1, got {cfg.workers}")
+    if cfg.ablate:   # the name, before anything loads (whether the policy can be ablated: RolloutPolicy)
+        from policy.rollout import ablation_names
+        if cfg.ablate not in ablation_names(VIEW_ORDER):
+            raise ValueError(f"unknown ablation {cfg.ablate!r}; valid: {', '.join(ablation_names(VIEW_ORDER))} (or none)")
 
 
 def first_index(cfg: EvalConfig) -> int:
@@ -330,7 +334,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
         meta["timing"] = run_episodes(cfg, policy, todo, spec_of, out, results, meta, progress, device)
     meta["complete"] = True   # written after the reports: a rerun trusts a complete eval.json
     write_reports(out, results, [t.name for t in tasks], meta["views"], meta)
-    write_json(results_path, {"meta": meta, "episodes": results})
+    write_json(results_path, {"meta": meta, "summary": success_summary(results, meta["tasks"], meta["views"]),
+                              "episodes": results})
     print((out / "results.md").read_text())
     return out
 

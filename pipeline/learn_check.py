@@ -17,7 +17,9 @@ simulator, next to two controls:
   * `baku` (opt-in: `POLICY=state,blind,geoaware,baku`): the BAKU baseline, its ResNet-18 + FiLM encoder
     trained from scratch on the demos' frames (a second, image-only store at `--baku-image-size`), so
     it needs no pretrained weights at all: the one vision policy here whose images can carry
-    information without VGGT's weights.
+    information without VGGT's weights;
+  * `evo0` (opt-in): Evo-0 BAKU, BAKU's encoder with the random-weight backbone's final-layer tokens
+    fused in by cross-attention (a third store: those tokens and the frames); BAKU's steps and batch.
 
 Protocol `wide` (default): demos start from `wide` placements (sims/placement.py: objects and the
 basket spread over +-10 cm), evaluation from held-out `wide` placements (seeds from 100000, never a
@@ -51,10 +53,15 @@ from .stats import paired_difference, wilson
 BANNER = ("RANDOM WEIGHTS: the vision policy's backbone is vggt-tiny with random weights (no pretrained VGGT "
           "here); its numbers test the pipeline, not the method.")
 CONTROLS = ("state", "blind")
-TARGETS = {"state": 0.80, "geoaware": 0.50, "baku": 0.50}   # success on the original view (issues 9, 15)
-POLICIES = ("state", "blind", "geoaware", "baku")
+# Success targets on the original view (issues 14, 15). The random-weight vision policy has none: its
+# numbers are reported with their intervals, whatever they are.
+TARGETS = {"state": 0.80, "baku": 0.50}
+RANDOM_WEIGHT_POLICIES = ("geoaware", "evo0")   # their VGGT is vggt-tiny with random weights
+POLICIES = ("state", "blind", "geoaware", "baku", "evo0")
+FRAME_POLICIES = ("baku", "evo0")   # train their own image encoder: BAKU's steps, batch and frame size
 POLICY_LABEL = {"geoaware": "GeoAware (vision, random-weight vggt-tiny)",
                 "baku": "BAKU (ResNet-18 + FiLM trained from scratch on frames)",
+                "evo0": "Evo-0 BAKU (BAKU's encoder + random-weight vggt-tiny final-layer tokens, cross-attention)",
                 "state": "state control (privileged poses of the task's objects, DIAGNOSTIC)",
                 "blind": "blind control (no observation)"}
 PROTOCOLS = ("wide", "fixed")
@@ -74,13 +81,13 @@ class LearnCheckConfig:
     suite: str = field(default="object", metadata={"help": "object (LIBERO-Object) or calvin (CALVIN env D)"})
     protocol: Optional[str] = field(default=None, metadata={"help": "object: wide (held-out wide placements, default) or fixed (LIBERO's 50 init states); calvin: wide (the task's door anywhere in its travel, default) or seeded"})
     tasks: Optional[str] = field(default=None, metadata={"help": "tasks (default: object 0,1; calvin open_drawer,move_slider_left)"})
-    n: int = field(default=50, metadata={"help": "scripted demos per task (100 meets the state control's >= 80% target: README)"})
+    n: int = field(default=100, metadata={"help": "scripted demos per task (with 50 the state control stays below its 80% target on wide: README)"})
     noise: Optional[float] = field(default=None, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label; default: object 0.1, calvin 0)"})
     policies: str = field(default="state,blind,geoaware", metadata={"help": "state and blind (controls, quick: no tokens read) and geoaware"})
-    steps: int = field(default=6000, metadata={"help": "training steps of the vision policy (~25 min on 2 CPU cores)"})
-    baku_steps: int = field(default=3000, metadata={"help": "training steps of BAKU (policy baku)"})
-    baku_batch: int = field(default=32, metadata={"help": "training batch of BAKU (its encoder trains: the costly step)"})
-    baku_image_size: int = field(default=128, metadata={"help": "BAKU's frame size (the paper: 128)"})
+    steps: int = field(default=3000, metadata={"help": "training steps of the vision policy (3000: shrunk from 6000 so that the whole check with 100 demos stays near 2 h; README)"})
+    baku_steps: int = field(default=3000, metadata={"help": "training steps of BAKU and Evo-0 BAKU (policies baku, evo0)"})
+    baku_batch: int = field(default=32, metadata={"help": "training batch of BAKU and Evo-0 BAKU (their encoder trains: the costly step)"})
+    baku_image_size: int = field(default=128, metadata={"help": "frame size of BAKU and Evo-0 BAKU (the paper: 128)"})
     state_steps: int = field(default=4000, metadata={"help": "training steps of each control"})
     batch: int = field(default=64, metadata={"help": "training batch"})
     loss: str = field(default="l1", metadata={"help": "MLP head loss of every policy: l1 (ACT's; README, learning check) or mse (BAKU's, make train's default)"})
@@ -108,19 +115,28 @@ def _rows(path: Path) -> list[dict]:
 class Stages:
     """Runs named stages and keeps their wall times in `<root>/times.json` (the chain shared by the
     learn-check and the smoke run). A stage that finds its outputs complete keeps the time recorded
-    when it did the work."""
+    when it did the work; a stage interrupted (error, Ctrl-C) keeps the time it had run in
+    `times_partial.json`, added to its time when a later run completes it."""
 
     def __init__(self, tag: str, root: Path, placement: str = "fixed", suite: str = "object"):
         self.tag, self.root, self.placement, self.suite = tag, root, placement, suite
-        self.path = root / "times.json"
+        self.path, self.partial_path = root / "times.json", root / "times_partial.json"
         self.times = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        self.partial = json.loads(self.partial_path.read_text()) if self.partial_path.is_file() else {}
 
     def __call__(self, name: str, fn):
         t = time.perf_counter()
-        out = fn()
+        try:
+            out = fn()
+        except BaseException:
+            self.partial[name] = self.partial.get(name, 0.0) + time.perf_counter() - t
+            write_json(self.partial_path, self.partial)
+            raise
         took = time.perf_counter() - t
         if not (took < KEEP_RECORDED_BELOW_S and name in self.times):
+            took += self.partial.pop(name, 0.0)
             self.times[name] = took
+            write_json(self.partial_path, self.partial)
         write_json(self.path, self.times)
         print(f"{self.tag}: {name} took {took / 60:.1f} min")
         return out
@@ -141,6 +157,13 @@ class Stages:
         return self("frames", lambda: run(FeaturesConfig(suite=self.suite, tasks=tasks, backbone="none", images=True,
                                                          policy_image_size=size, artifacts=str(self.root)),
                                           progress=progress).path)
+
+    def fused(self, tasks: str, backbone: str, size: int, progress: bool) -> Path:
+        """Evo-0's store: the backbone's final-layer tokens and both views' frames at `size`."""
+        from .features import FeaturesConfig, run
+        return self("features evo0", lambda: run(FeaturesConfig(suite=self.suite, tasks=tasks, backbone=backbone,
+                                                                layers="last1", images=True, policy_image_size=size,
+                                                                artifacts=str(self.root)), progress=progress).path)
 
     def train(self, name: str, cfg, store: Path, run: Path, progress: bool) -> Path:
         """Train (resuming a run that has a checkpoint) into `run`; returns last.pt."""
@@ -188,15 +211,19 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     stages = Stages("learn-check", root, cfg.protocol, cfg.suite)
     stages.demos(cfg.tasks, cfg.n, cfg.noise, cfg.workers)
     store = stages.features(cfg.tasks, cfg.backbone, progress)
-    frames = stages.frames(cfg.tasks, cfg.baku_image_size, progress) if "baku" in policies else None
+    stores = {p: store for p in policies}
+    if "baku" in policies:
+        stores["baku"] = stages.frames(cfg.tasks, cfg.baku_image_size, progress)
+    if "evo0" in policies:
+        stores["evo0"] = stages.fused(cfg.tasks, cfg.backbone, cfg.baku_image_size, progress)
     runs, evals = {}, {}
     for policy in policies:
-        steps = cfg.state_steps if policy in CONTROLS else cfg.baku_steps if policy == "baku" else cfg.steps
-        batch = cfg.baku_batch if policy == "baku" else cfg.batch
+        steps = cfg.state_steps if policy in CONTROLS else cfg.baku_steps if policy in FRAME_POLICIES else cfg.steps
+        batch = cfg.baku_batch if policy in FRAME_POLICIES else cfg.batch
         tc = TrainConfig(policy=policy, head="mlp", head_options=f"loss={cfg.loss}", steps=steps, batch=batch,
                          lr=cfg.lr, seed=cfg.seed, val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
                          log_every=max(1, min(100, steps)))
-        ckpt = stages.train(f"train {policy}", tc, frames if policy == "baku" else store,
+        ckpt = stages.train(f"train {policy}", tc, stores[policy],
                             run_dir(f"learncheck_{policy}_{head_tag(cfg)}_s{cfg.seed}_{steps}", root), progress)
         runs[policy] = ckpt.parent
         ec = EvalConfig(suite=cfg.suite, ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=cfg.episodes,
@@ -260,6 +287,18 @@ def verdicts(res: dict, views: list[str]) -> list[str]:
     return lines
 
 
+def view_drops(res: dict, views: list[str]) -> list[str]:
+    """Per vision policy and unseen view: success on views[0] minus success there, on the same (task,
+    episode) pairs, with the paired interval. The controls render nothing: no drop to report."""
+    lines = []
+    for policy in (p for p in res if p not in CONTROLS):
+        for v in views[1:]:
+            d, lo, hi, n = paired(res[policy][views[0]], res[policy][v])
+            lines.append(f"* {POLICY_LABEL[policy]}: `{views[0]}` - `{v}` = {100 * d:+.1f} points over {n} paired "
+                         f"episodes (95% interval {100 * lo:+.1f} to {100 * hi:+.1f})")
+    return lines
+
+
 def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, evals: dict, times: dict,
                  argv: list[str] | None) -> Path:
     from sims.suites import parse_tasks
@@ -291,14 +330,20 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
         target = TARGETS.get(policy)
         lines.append(f"* {POLICY_LABEL[policy]}: {s['steps']} steps, MLP head ({cfg.loss.upper()} loss), train loss {s['train_loss_first']:.4f} -> "
                      f"{s['train_loss_last']:.4f}" + (f", validation {s['val_loss_last']:.4f}" if s["val_loss_last"] else "")
-                     + ("" if target is None else f"; target >= {100 * target:.0f}% on `{views[0]}`: "
-                        f"{'met' if s['success'][views[0]] >= target else 'NOT met'}") + f"; run `{s['run']}`")
+                     + (f"; target >= {100 * target:.0f}% on `{views[0]}`: {'met' if s['success'][views[0]] >= target else 'NOT met'}"
+                        if target is not None else "; no target (random weights)" if policy in RANDOM_WEIGHT_POLICIES else "")
+                     + f"; run `{s['run']}`")
+    drops = view_drops(res, views)
+    if drops:
+        lines += ["", f"Unseen-view drop (`{views[0]}` minus each other view, same tasks and episodes, paired 95% interval):", "",
+                  *drops]
     lines += ["", "Unseen-view numbers are reported as they come: random weights carry no geometric prior, so no "
               "view invariance is expected from them.", "",
               "Stage times (of the run that did the work; a stage found complete keeps them): "
               + ", ".join(f"{k} {v / 60:.1f} min" for k, v in times.items())
               + f" (total {sum(times.values()) / 60:.1f} min, {machine()}).", "", "Training curves: `curves.png`.", ""]
     summary["verdicts"] = verdicts(res, views)
+    summary["view_drops"] = view_drops(res, views)
     write_json(root / "summary.json", summary)
     return write_text(root / "report.md", "\n".join(lines))
 

@@ -38,13 +38,14 @@ from pathlib import Path
 
 import numpy as np
 
+from policy.weights_id import parse_weights_id
 from sims.files import pyplot, save_figure, write_text
 from sims.views import view_level
 
 from .config import parse
 from .paths import analysis_root, relative, report_dir, runs_dir
 from .results import invariance_cell, rate_cell
-from .stats import wilson
+from .stats import paired_difference, wilson
 
 POLICY_NAMES = {("geoaware", "mlp"): "GeoAware BAKU", ("geoaware", "vqbet"): "GeoAware VQ-BeT",
                 ("baku", "mlp"): "BAKU", ("baku", "vqbet"): "VQ-BeT BAKU", ("evo0", "mlp"): "Evo-0 BAKU",
@@ -150,13 +151,13 @@ def backbone_name(weights: str | None, inputs, random_weights: bool = False, sou
     'vggt-1b (sha256:<12 hex>)' (or the weights file's name when one was given), 'none (raw frames)',
     'none (no image)'."""
     if weights:
-        kind, _, rest = weights.partition(":")
+        try:
+            kind, value, seed = parse_weights_id(weights)
+        except ValueError:
+            return weights
         if kind == "random":
-            config, _, seed = rest.rpartition(":")
-            return f"{config or rest} (random weights, seed {seed})" if config else f"{rest} (random weights)"
-        if kind == "sha256":
-            return f"{Path(source).name if source else 'vggt-1b'} (sha256:{rest[:12]})"
-        return weights
+            return f"{value} (random weights, seed {seed})"
+        return f"{Path(source).name if source else 'vggt-1b'} (sha256:{value[:12]})"
     if inputs is not None:
         if "tokens" in inputs:
             return "random weights (which not recorded)" if random_weights else "not recorded"
@@ -373,14 +374,39 @@ def levels_table(evals: list[Evaluation]) -> list[str]:
     return lines
 
 
+def same_checkpoint(a: Evaluation, b: Evaluation) -> bool:
+    """The same trained policy (run folder, checkpoint step) evaluated on the same suite and placements."""
+    keys = ("run", "step", "suite", "placement")
+    return all(a.meta.get(k) == b.meta.get(k) for k in keys)
+
+
+def paired_cell(e: Evaluation, bases: list[Evaluation], views) -> str:
+    """'-50 (-74 to -19, 10 pairs)': e's success minus its unablated evaluations' on the same (task, view,
+    episode), in points, with the paired 95% interval (stats.paired_difference); '-' without pairs."""
+    wanted = views if callable(views) else (lambda v: v in views)
+    base = {k: r for b in bases for k, r in b.episodes.items()}
+    keys = sorted(k for k, r in e.episodes.items() if wanted(r["view"]) and k in base)
+    if not keys:
+        return "-"
+    d, lo, hi = paired_difference([bool(e.episodes[k]["success"]) for k in keys], [bool(base[k]["success"]) for k in keys])
+    return f"{100 * d:+.0f} ({100 * lo:+.0f} to {100 * hi:+.0f}, {len(keys)} pairs)"
+
+
 def ablation_table(evals: list[Evaluation]) -> list[str]:
+    """Each ablated evaluation as its own row, with its difference to the same checkpoint unablated on the
+    same episodes (paired)."""
     abl = [e for e in evals if e.meta.get("ablate")]
     if not abl:
         return []
     rows = []
     for e in abl:
-        rows.append([f"{e.label} [{e.meta['ablate']}]", e.backbone, e.suite, cell([e], {"original"}), cell([e], is_unseen)])
-    return ["### Evaluation-time ablations", ""] + md_table(["policy [ablation]", "backbone", "suite", "original", "unseen"], rows) + [""]
+        bases = [b for b in evals if not b.meta.get("ablate") and same_checkpoint(e, b)]
+        rows.append([f"{e.label} [{e.meta['ablate']}]", e.backbone, e.suite, cell([e], {"original"}), cell([e], is_unseen),
+                     paired_cell(e, bases, {"original"}), paired_cell(e, bases, is_unseen)])
+    return ["### Evaluation-time ablations", "",
+            "Change: the ablated evaluation minus the same checkpoint unablated, on the same episodes, in points "
+            "(paired 95% interval).", ""] \
+        + md_table(["policy [ablation]", "backbone", "suite", "original", "unseen", "change, original", "change, unseen"], rows) + [""]
 
 
 def analysis_backbone(run: dict) -> str:

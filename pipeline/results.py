@@ -26,6 +26,26 @@ def summarize(results: dict, tasks: list[str], views: list[str]) -> dict:
     return table
 
 
+def rate_entry(wins: int, n: int) -> dict:
+    """{"successes", "episodes", "rate", "ci95": [lo, hi]}: one success rate as eval.json stores it."""
+    lo, hi = wilson(wins, n) if n else (0.0, 1.0)
+    return {"successes": wins, "episodes": n, "rate": wins / n if n else None, "ci95": [round(lo, 4), round(hi, 4)]}
+
+
+def success_summary(results: dict, tasks: list[str], views: list[str]) -> dict:
+    """eval.json's `summary`: each view's success over all tasks and each (task, view), every rate with
+    its episode count and Wilson 95% interval; with unseen views, their pooled rate too."""
+    table = summarize(results, tasks, views)
+    out = {"views": {v: rate_entry(*pooled(results, [v])) for v in views},
+           "tasks": {t: {v: rate_entry(table[(t, v)][2], table[(t, v)][1]) for v in views if (t, v) in table}
+                     for t in tasks},
+           "interval": "Wilson 95%"}
+    unseen = [v for v in views if v != "original"]
+    if unseen:
+        out["unseen_pooled"] = rate_entry(*pooled(results, unseen))
+    return out
+
+
 def rate_cell(wins: int, n: int) -> str:
     """'70% (14/20, 48-85)': rate, successes / episodes, Wilson 95% interval in percent."""
     if n == 0:

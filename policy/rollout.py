@@ -29,6 +29,11 @@ LIVE_INPUTS = ("tokens", "images", "state")   # inputs this module can compute d
 ABLATIONS = ("zero", "shuffle")      # evaluation-time ablations of one camera's input (see Ablation)
 
 
+def ablation_names(views) -> list[str]:
+    """Every valid ABLATE value for these views: 'zero:agentview', ..., 'shuffle:wrist'."""
+    return [f"{m}:{v}" for m in ABLATIONS for v in views]
+
+
 class Ablation:
     """`zero:<view>`: the view's tokens (and frames) replaced by zeros; `shuffle:<view>`: by what the
     store holds for the same step of another episode of the same task (a training demo picked by the
@@ -36,7 +41,7 @@ class Ablation:
 
     def __init__(self, spec: str, views: tuple[str, ...], store_path: str | None):
         mode, _, view = spec.partition(":")
-        valid = [f"{m}:{v}" for m in ABLATIONS for v in views]
+        valid = ablation_names(views)
         if mode not in ABLATIONS or view not in views:
             raise ValueError(f"unknown ablation {spec!r}; valid: {', '.join(valid)} (or none)")
         self.spec, self.mode, self.view = spec, mode, views.index(view)

@@ -43,6 +43,13 @@ def test_render_writes_views_next_to_the_demos_and_is_resumable(demo_file):
     (["render", "--suite", "object", "--data", "/nonexistent/dir"], "error: demo folder /nonexistent/dir does not exist"),
     (["frobnicate"], "error: unknown stage 'frobnicate'"),
     (["demos", "--suite", "object", "--tasks", "0", "--n", "0"], "error: --n must be at least 1"),
+    (["demos", "--suite", "object", "--tasks", "0", "--placement", "wide", "--n", "40000"],
+     "error: --max-tries: demo placement seeds must stay below 100000 (evaluation seeds start there)"),
+    (["demos", "--suite", "object", "--placement", "scattered"], "error: unknown placement 'scattered'; valid: fixed, sampled, wide"),
+    (["coverage", "--suite", "object", "--placement", "scattered"], "error: unknown placement 'scattered'; valid: fixed, sampled, wide"),
+    (["eval", "--suite", "object", "--placement", "scattered"], "error: unknown placement 'scattered'; valid: fixed, sampled, wide"),
+    (["eval", "--suite", "object", "--ablate", "blur:agentview"],
+     "error: unknown ablation 'blur:agentview'; valid: zero:agentview, zero:wrist, shuffle:agentview, shuffle:wrist (or none)"),
 ])
 def test_bad_input_gives_one_line_error_and_nonzero_exit(args, needle, demo_file):
     args = [a.replace("{demos}", str(demo_file.parent)) for a in args]

@@ -82,6 +82,9 @@ def test_rollout_loop_schema_resume_and_failures(tiny_ckpt):
     md = (out / "results.md").read_text()
     assert "Random backbone weights: a smoke run" in md and "| pick_up_the_alphabet_soup" in md and "unseen (pooled)" in md
     assert "| 0% (0/1, 0-79) |" in md                                  # rate (successes/episodes, Wilson 95%)
+    summ = data["summary"]                                            # eval.json carries the rates too
+    assert summ["views"]["original"] == {"successes": 0, "episodes": 1, "rate": 0.0, "ci95": [0.0, 0.7935]}
+    assert summ["unseen_pooled"]["episodes"] == 1 and summ["interval"] == "Wilson 95%"
     assert (out / "bars.png").stat().st_size > 1000
     assert (out / "videos" / "pick_up_the_alphabet_soup_and_place_it_in_the_basket__original.mp4").stat().st_size > 1000
     before = json.loads((out / "eval.json").read_text())["episodes"]

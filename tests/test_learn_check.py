@@ -3,6 +3,7 @@ import json
 import shutil
 
 import numpy as np
+import pytest
 import torch
 
 from cache.store import FeatureStore
@@ -120,6 +121,8 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     assert text.count("| state control") == 1 and text.count("| blind control") == 1
     assert "does NOT beat the blind control" in text and "Protocol: state control - blind control = +0.0" in text
     assert "0% (0/1, 0-79)" in text
+    assert "no target (random weights)" in text and "target >= 50%" not in text   # the state control keeps its 80%
+    assert "`original` - `unseen_left` = +0.0 points over 1 paired episodes" in text and len(summary["view_drops"]) == 1
     # a rerun finds every stage complete and keeps the times of the run that did the work
     first = json.loads((root / "times.json").read_text())
     run_check(cfg, ["--tasks", "0"], progress=False)
@@ -127,32 +130,34 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
 
 
 def test_learn_check_refuses_an_unknown_loss_and_names_runs_by_it():
-    import pytest
-
     from pipeline.learn_check import LearnCheckConfig, check_config, head_tag
     with pytest.raises(ValueError, match="unknown loss 'huber'; valid: mse, l1"):
         check_config(LearnCheckConfig(loss="huber"))
     assert head_tag(LearnCheckConfig(loss="mse")) == "mlp" and head_tag(LearnCheckConfig(loss="l1")) == "mlp-l1"
 
 
-def test_learn_check_trains_baku_on_its_own_frames_store(cache_demo_dir, tmp_path):
+def test_learn_check_trains_baku_and_evo0_on_their_own_stores(cache_demo_dir, tmp_path):
     from pipeline.learn_check import LearnCheckConfig, run_check
     root = tmp_path / "learn-check" / "fixed"
     shutil.copytree(cache_demo_dir, root / "demos" / "object")
-    cfg = LearnCheckConfig(protocol="fixed", tasks="0", n=6, policies="blind,baku", state_steps=2, baku_steps=2,
+    cfg = LearnCheckConfig(protocol="fixed", tasks="0", n=6, policies="blind,baku,evo0", state_steps=2, baku_steps=2,
                            baku_batch=2, baku_image_size=32, views="original", episodes=1, max_steps=2, workers=1,
                            artifacts=str(tmp_path))
     text = run_check(cfg, [], progress=False).read_text()
     summary = json.loads((root / "summary.json").read_text())
-    assert set(summary["policies"]) == {"blind", "baku"} and summary["policies"]["baku"]["steps"] == 2
+    assert set(summary["policies"]) == {"blind", "baku", "evo0"} and summary["policies"]["baku"]["steps"] == 2
     ck = load_checkpoint(root / summary["policies"]["baku"]["run"] / "last.pt")
     assert ck["inputs"] == ["images"] and FeatureStore(ck["store"]).image_size == 32 and not FeatureStore(ck["store"]).has_tokens
     assert "| **BAKU" in text and "BAKU (ResNet-18 + FiLM trained from scratch on frames) on `original`" in text
+    evo = load_checkpoint(root / summary["policies"]["evo0"]["run"] / "last.pt")     # tokens of the last layer + frames
+    fused = FeatureStore(evo["store"])
+    assert sorted(evo["inputs"]) == ["images", "tokens"] and fused.has_tokens and fused.image_size == 32
+    assert list(evo["layers"]) == [3]                                                  # vggt-tiny's final layer (depth 4)
+    assert summary["policies"]["evo0"]["steps"] == 2 and "Evo-0 BAKU" in text and "no target (random weights)" in text
 
 
 def test_state_control_refuses_a_store_without_finite_object_states(tiny_store, tmp_path):
     """Demos without simulator states (imported from LeRobot: NaN placeholders) cannot train POLICY=state."""
-    import pytest
     import zarr
     copy = tmp_path / "nan.zarr"
     shutil.copytree(tiny_store, copy)
@@ -173,3 +178,22 @@ def test_make_demo_smoke_run_end_to_end_small(cache_demo_dir, tmp_path):
     assert "RANDOM WEIGHTS" in text and "2 steps, batch 4" in text
     data = json.loads(next((root / "runs").glob("smoke_tiny_2/eval/*/eval.json")).read_text())
     assert len(data["episodes"]) == 1 and all(e["steps"] == 2 for e in data["episodes"].values())
+
+
+def test_an_interrupted_stage_keeps_its_time_and_the_run_that_completes_it_adds_it(tmp_path, monkeypatch):
+    import pipeline.learn_check as lc
+    clock = iter([0.0, 300.0, 1000.0, 1600.0, 2000.0, 2001.0])    # perf_counter at each stage's start and end
+    monkeypatch.setattr(lc.time, "perf_counter", lambda: next(clock))
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        lc.Stages("t", tmp_path)("demos", interrupted)                 # ran 300 s, then Ctrl-C
+    assert json.loads((tmp_path / "times_partial.json").read_text()) == {"demos": 300.0}
+    assert not (tmp_path / "times.json").exists()
+    lc.Stages("t", tmp_path)("demos", lambda: None)                     # a new run finishes it in 600 s
+    assert json.loads((tmp_path / "times.json").read_text()) == {"demos": 900.0}
+    assert json.loads((tmp_path / "times_partial.json").read_text()) == {}
+    lc.Stages("t", tmp_path)("demos", lambda: None)                     # found complete (1 s): keeps 900
+    assert json.loads((tmp_path / "times.json").read_text()) == {"demos": 900.0}

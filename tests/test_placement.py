@@ -149,3 +149,27 @@ def test_record_for_a_demo(env, wide):
     assert set(poses) == set(env._env.env.objects_dict) | set(env._env.env.fixtures_dict)
     assert np.allclose(poses[TARGET], p.poses[TARGET], atol=1e-5)
     assert P.sample_placement(env, "fixed", 4).attrs()["placement_half_width"] == 0.0
+
+
+def test_a_wide_demo_records_its_placement_seed_and_poses_and_training_reads_them(env, wide, tmp_path):
+    """One real expert try from wide placement seed 2 (pipeline.demos.attempt, in this process): the demo
+    file names the seed and the poses it started from, the same as sample_placement draws for seed 2, and
+    the features stage collects the seed that evaluation then keeps clear of."""
+    from pipeline.demos import attempt
+    from pipeline.features import demo_placements
+    from sims.demos import DemoFile
+    part = tmp_path / f"{env.task.name}_demo.hdf5"
+    from sims.pool import drop_env
+    try:
+        r = attempt({"suite": "object", "task": 0, "image_size": 32, "seed": 0, "try": 2, "placement": "wide",
+                     "init_state": None, "noise": 0.0, "part": str(part)})
+    finally:
+        drop_env()
+    assert r["success"] and r["placement"] == "wide"
+    with DemoFile(part) as f:
+        a = f.attrs(f.keys[0])
+        assert (a["expert_placement"], int(a["expert_placement_seed"])) == ("wide", 2)
+        poses = json.loads(a["expert_poses"])
+        assert demo_placements(f) == {"placement": "wide", "placement_seeds": [2]}
+    assert np.allclose(poses[TARGET], wide[2].poses[TARGET], atol=1e-4)
+    assert np.allclose(poses[BASKET], wide[2].poses[BASKET], atol=1e-4)

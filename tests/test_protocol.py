@@ -20,6 +20,20 @@ def test_wilson_interval_matches_the_closed_form_and_stays_inside_0_1():
         wilson(11, 10)
 
 
+def test_eval_json_summary_counts_each_view_and_task_with_wilson_intervals():
+    from pipeline.results import success_summary
+    res = {}
+    for task, view, wins in (("a", "original", 14), ("a", "unseen_left", 5), ("b", "original", 20), ("b", "unseen_left", 0)):
+        for i in range(20):
+            res[f"{task}|{view}|{i}"] = {"task": task, "view": view, "episode": i, "success": i < wins}
+    s = success_summary(res, ["a", "b"], ["original", "unseen_left"])
+    assert s["tasks"]["a"]["original"] == {"successes": 14, "episodes": 20, "rate": 0.7, "ci95": [0.481, 0.8545]}
+    assert s["views"]["original"]["successes"] == 34 and s["views"]["original"]["episodes"] == 40
+    assert s["unseen_pooled"] == {"successes": 5, "episodes": 40, "rate": 0.125,
+                                  "ci95": [round(x, 4) for x in wilson(5, 40)]}
+    assert "unseen_pooled" not in success_summary(res, ["a"], ["original"])
+
+
 def test_paired_difference_is_antisymmetric_and_covers_the_truth():
     a = [True] * 12 + [True] * 9 + [False] * 2 + [False] * 21
     b = [True] * 12 + [False] * 9 + [True] * 2 + [False] * 21

@@ -5,6 +5,7 @@ import pytest
 
 from pipeline.report import ReportConfig, report
 from pipeline.results import rate_cell
+from pipeline.stats import paired_difference
 from sims.env import LiberoEnv
 
 
@@ -93,6 +94,9 @@ def test_report_tables_recompute_every_cell_and_leave_missing_cells_empty(runs, 
     # the ablated evaluation is its own row, not pooled into the policy's
     abl_row = row(md, "GeoAware BAKU, layers 4,11,17,23 [random weights] [zero:agentview]", "### Evaluation-time ablations")
     assert abl_row[2] == rate_cell(2, 10)
+    d, lo, hi = paired_difference(ok(2, 10), ok(7, 10))                 # against geo_a unablated, same 10 episodes
+    assert abl_row[4] == f"{100 * d:+.0f} ({100 * lo:+.0f} to {100 * hi:+.0f}, 10 pairs)" and abl_row[4].startswith("-50 (")
+    assert abl_row[5] == "-"                                           # no unseen episode was ablated
     assert "random-weight backbone" in md
     for f in ("report.html", "table1.png", "levels.png"):
         assert (out / f).stat().st_size > 0
@@ -257,3 +261,23 @@ def test_report_refuses_empty_or_unknown_input(tmp_path):
     (tmp_path / "r" / "eval.json").write_text('{"episodes": {}}')
     with pytest.raises(ValueError, match="not an eval.json"):
         report(ReportConfig(runs=str(tmp_path / "r"), artifacts=str(tmp_path)))
+
+
+def test_weights_ids_parse_without_torch_and_name_backbones():
+    """The report names backbones from their weights ids with the one torch-free parser."""
+    import subprocess
+    import sys
+    from pipeline.report import backbone_name
+    from policy.weights_id import parse_weights_id, weights_tag
+    assert parse_weights_id("random:vggt-tiny:7") == ("random", "vggt-tiny", 7)
+    assert parse_weights_id(REAL) == ("sha256", "ab" * 32, 0)
+    assert weights_tag("random:vggt-1b:3") == "random-s3" and weights_tag(REAL) == "ab" * 6
+    for bad in ("random:vggt-tiny", "random:vggt-tiny:x", "sha256:", "hub:vggt"):
+        with pytest.raises(ValueError, match="unknown backbone weights id"):
+            parse_weights_id(bad)
+    assert backbone_name("random:vggt-tiny:7", ["tokens"]) == "vggt-tiny (random weights, seed 7)"
+    assert backbone_name(REAL, ["tokens"], source="/w/model.pt") == "model.pt (sha256:abababababab)"
+    assert backbone_name("hub:vggt", ["tokens"]) == "hub:vggt"     # an id it cannot parse is shown as it is
+    out = subprocess.run([sys.executable, "-c", "import sys, pipeline.report, policy.weights_id; print('torch' in sys.modules)"],
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

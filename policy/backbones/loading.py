@@ -25,6 +25,8 @@ import torch
 
 from sims.files import sha256_file
 
+from ..weights_id import parse_weights_id, weights_tag  # noqa: F401 (re-exported by policy.backbones)
+
 from ..device import select_device
 from .vggt import CONFIGS, VGGT_1B, VGGTBackbone, VGGTConfig
 
@@ -305,23 +307,6 @@ def load_backbone(source: str | os.PathLike = "vggt-1b", layers: str | int | Seq
 # ---------------------------------------------------------------------------------------------
 # Rebuilding the backbone a feature store (or a policy trained on one) recorded
 # ---------------------------------------------------------------------------------------------
-def parse_weights_id(weights_id: str) -> tuple[str, str, int]:
-    """'random:<config>:<seed>' -> ('random', config, seed); 'sha256:<hex>' -> ('sha256', hex, 0)."""
-    kind, _, rest = weights_id.partition(":")
-    if kind == "random":
-        config, _, seed = rest.rpartition(":")
-        return kind, config, int(seed)
-    if kind == "sha256":
-        return kind, rest, 0
-    raise ValueError(f"unknown backbone weights id {weights_id!r}: expected 'random:<config>:<seed>' or 'sha256:<hex>'")
-
-
-def weights_tag(weights_id: str) -> str:
-    """Short readable tag for names: 'random-s<seed>' or the first 12 hex digits of the checkpoint hash."""
-    kind, value, seed = parse_weights_id(weights_id)
-    return f"random-s{seed}" if kind == "random" else value[:12]
-
-
 def backbone_from_fingerprint(fp: dict, layers: Sequence[int] | None = None, *, source: str | os.PathLike | None = None,
                               device: str | torch.device | None = None, precision: str = "auto") -> VGGTBackbone:
     """The backbone a store's fingerprint `fp` (VGGTBackbone.fingerprint) describes, checked against it.
