@@ -21,9 +21,9 @@ STAGES = {
     "experiment": ("pipeline.experiment", "a grid of runs (PLAN=paper|layers): features, training, evaluation, report; resumable, SHARD=i/n"),
     "ablation": ("pipeline.ablation", "the layer ablation (the experiment plan `layers`), disk checked first"),
     "report": ("pipeline.report", "the paper's tables and plots from many runs' eval.json and analysis.json"),
-    "coverage": ("pipeline.coverage", "scripted-expert success rate per task over the fixed init states"),
+    "coverage": ("pipeline.coverage", "scripted-expert success rate per task over its init states or placements (PLACEMENT=)"),
     "demo": ("pipeline.smoke", "the smoke run: the whole pipeline small (demos, vggt-tiny features, short training, eval)"),
-    "learn-check": ("pipeline.learn_check", "does the loop learn? two Object tasks, vision policy + state control"),
+    "learn-check": ("pipeline.learn_check", "does the loop learn, does the policy see? two Object (or CALVIN) tasks, vision policy, state and blind controls"),
     "import": ("pipeline.import_data", "a LeRobot v3.0 dataset (folder or hub repo id) -> demo files in LIBERO's HDF5 layout"),
     "export": ("pipeline.export", "demo files (any rendered view) -> a LeRobot v3.0 dataset (parquet + AV1/H.264 video)"),
     "download": ("pipeline.download", "the official LIBERO demo files of a suite from the Hub (resumable)"),
@@ -46,9 +46,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown stage {stage!r}; valid: {', '.join(STAGES)}", file=sys.stderr)
         return 2
     module = importlib.import_module(STAGES[stage][0])
+    from sims.pool import WorkerDied   # light: no torch, no simulator
     try:
         module.main(rest)
-    except (ValueError, FileNotFoundError, KeyError, OverflowError, FloatingPointError) as e:
+    except (ValueError, FileNotFoundError, KeyError, OverflowError, FloatingPointError, WorkerDied) as e:
         if os.environ.get("GEOAWARE_DEBUG"):
             raise
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e

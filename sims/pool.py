@@ -26,6 +26,7 @@ import importlib
 import logging
 import multiprocessing as mp
 import os
+import queue
 import traceback
 import warnings
 from collections.abc import Callable, Iterable, Iterator
@@ -33,6 +34,13 @@ from dataclasses import dataclass, field
 
 from . import suites as _suites
 from .threads import simulator_process, torch_thread_count
+
+LIVENESS_POLL_S = 1.0   # how often a waiting driver checks that its worker process is still alive
+
+
+class WorkerDied(RuntimeError):
+    """A simulator worker process ended while the driver waited for its reply."""
+
 
 # name -> environment class ("module:callable" taking (suite, task, **build options))
 SIMULATORS = {name: sim.env for name, sim in _suites.SIMULATORS.items()}
@@ -111,7 +119,6 @@ def _call(fn: Callable, args: tuple):
 def _worker_loop(inbox, outbox, parent: int) -> None:
     """Serve calls until told to stop, or until the driver process is gone (killed drivers leave no
     orphaned simulators behind: the parent is checked every few seconds while idle)."""
-    import queue
     configure_worker()
     while True:
         try:
@@ -158,11 +165,23 @@ class SimPool:
             self._queues[worker][0].put((fn, args))
 
     def recv(self, worker: int) -> tuple[str, object]:
-        """Wait for `worker`'s reply: ("ok", result) or ("error", message)."""
+        """Wait for `worker`'s reply: ("ok", result) or ("error", message). A worker process that died
+        (killed, out of memory, a crash in native code) raises WorkerDied instead of waiting forever."""
         if self.inline:
             call, self._pending[worker] = self._pending[worker], None
             return _call(*call)
-        return self._queues[worker][1].get()
+        outbox, proc = self._queues[worker][1], self._procs[worker]
+        while True:
+            try:
+                return outbox.get(timeout=LIVENESS_POLL_S)
+            except queue.Empty:
+                if proc.is_alive():
+                    continue
+            try:   # a reply sent just before the process ended may still be in the pipe
+                return outbox.get(timeout=LIVENESS_POLL_S)
+            except queue.Empty:
+                raise WorkerDied(f"simulator worker {worker} (pid {proc.pid}) died with exit code {proc.exitcode} "
+                                 f"before replying; its episode is lost (killed, out of memory, or a native crash)") from None
 
     def map_unordered(self, fn: Callable, jobs: Iterable) -> Iterator[tuple[object, str, object]]:
         """Yield (job, kind, result) as the jobs finish, keeping every worker busy; more jobs may be fed
@@ -192,6 +211,7 @@ class SimPool:
             return busy[0]
         from multiprocessing.connection import wait
         readers = {self._queues[w][1]._reader: w for w in busy}   # noqa: SLF001 - Queue exposes no wait()
+        readers.update({self._procs[w].sentinel: w for w in busy})   # a dead worker wakes us too: recv() raises
         return readers[wait(list(readers))[0]]
 
     def close(self) -> None:

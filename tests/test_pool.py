@@ -1,0 +1,66 @@
+"""The simulator pool survives what its workers do: a job that raises is reported, a worker process that
+dies is an error naming it (never a driver waiting forever)."""
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import pytest
+
+from sims.pool import SimPool, WorkerDied
+
+
+def echo(x):
+    return x
+
+
+def boom(x):
+    raise ValueError(f"bad job {x}")
+
+
+def die(code):
+    os._exit(code)   # as a kill or a native crash: no reply, no exception
+
+
+def test_a_dead_worker_is_an_error_naming_it_not_a_hang():
+    with SimPool(2) as pool:
+        pool.send(0, echo, 7)
+        assert pool.recv(0) == ("ok", 7)
+        pool.send(1, boom, 3)
+        assert pool.recv(1) == ("error", "ValueError: bad job 3")   # a failed job: reported, worker kept
+        pool.send(1, echo, 8)
+        assert pool.recv(1) == ("ok", 8)
+        pool.send(0, die, 3)
+        t = time.perf_counter()
+        with pytest.raises(WorkerDied, match=r"simulator worker 0 \(pid \d+\) died with exit code 3"):
+            pool.recv(0)
+        assert time.perf_counter() - t < 10
+        pool.send(1, echo, 9)            # the other worker still serves
+        assert pool.recv(1) == ("ok", 9)
+
+
+def test_wait_any_wakes_on_a_dead_worker():
+    with SimPool(2) as pool:
+        pool.send(0, time.sleep, 6)
+        pool.send(1, die, 5)
+        assert pool.wait_any([0, 1]) == 1   # without the death wake-up: worker 0, once its sleep ends
+        with pytest.raises(WorkerDied, match="exit code 5"):
+            pool.recv(1)
+
+
+def test_the_cli_reports_a_dead_worker_in_one_line(monkeypatch, capsys):
+    import pipeline.__main__ as cli
+
+    class Stage:
+        @staticmethod
+        def main(argv):
+            with SimPool(1) as pool:
+                pool.send(0, die, 9)
+                pool.recv(0)
+    monkeypatch.setitem(sys.modules, "fake_stage", Stage)
+    monkeypatch.setitem(cli.STAGES, "fake", ("fake_stage", "a stage whose worker dies"))
+    monkeypatch.delenv("GEOAWARE_DEBUG", raising=False)
+    assert cli.main(["fake"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: simulator worker 0") and "exit code 9" in err[0]
