@@ -343,7 +343,7 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
               + ", ".join(f"{k} {v / 60:.1f} min" for k, v in times.items())
               + f" (total {sum(times.values()) / 60:.1f} min, {machine()}).", "", "Training curves: `curves.png`.", ""]
     summary["verdicts"] = verdicts(res, views)
-    summary["view_drops"] = view_drops(res, views)
+    summary["view_drops"] = drops
     write_json(root / "summary.json", summary)
     return write_text(root / "report.md", "\n".join(lines))
 
