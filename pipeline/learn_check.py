@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Optional
 
 from sims.files import write_json, write_text
+from sims.threads import run_alone
 
 from .config import parse
 from .paths import learn_check_root, relative, run_dir
@@ -166,10 +167,11 @@ class Stages:
                                                                 artifacts=str(self.root)), progress=progress).path)
 
     def train(self, name: str, cfg, store: Path, run: Path, progress: bool) -> Path:
-        """Train (resuming a run that has a checkpoint) into `run`; returns last.pt."""
+        """Train (resuming a run that has a checkpoint) into `run`, in a process of its own whose OpenMP
+        threads spin: nothing else computes meanwhile (sims/threads.py, run_alone); returns last.pt."""
         from policy.training import train
         cfg.resume = (run / "last.pt").exists()
-        return self(name, lambda: train(cfg, store, run, progress=progress))
+        return self(name, lambda: run_alone(train, cfg, store, run, progress=progress))
 
     def eval(self, name: str, cfg, progress: bool) -> Path:
         from .eval import evaluate

@@ -3,11 +3,16 @@
     passive_openmp()              # a process's first line: idle OpenMP threads sleep instead of spinning
     simulator_process()           # a simulator worker: one OpenMP / torch thread, passive waiters
     with torch_threads(1): ...    # torch's thread count for a block, the caller's restored after
+    run_alone(fn, *args)          # fn in a fresh process whose OpenMP threads spin (training alone)
 
 OpenMP threads that busy-wait at every barrier stall for whole time slices when another process (a
-simulator worker, a renderer) holds a core: a tiny-model training step measured 3x slower here;
-sleeping waiters cost little when the machine is idle. The environment variables only take effect
-if set before torch (and its OpenMP runtime) is imported.
+simulator worker, a renderer) holds a core: a tiny-model training step measured 3x slower here, and
+a learn-check training step beside a busy process 366 ms spinning vs 224 ms passive. When nothing
+else runs, sleeping waiters cost their wake-ups: the same step alone took 155 ms passive vs 103 ms
+with libgomp's default (spin a while, then sleep; README, OpenMP wait policy). So every process is
+passive, except a call made through `run_alone` (the learn-check's trainings), which has the cores
+to itself. libgomp reads OMP_WAIT_POLICY once, when torch loads it: hence a fresh process.
+An OMP_WAIT_POLICY the user set is kept everywhere.
 """
 from __future__ import annotations
 
@@ -17,9 +22,52 @@ import sys
 from collections.abc import Iterator
 
 
+WAIT = "OMP_WAIT_POLICY"
+CHOSEN = "GEOAWARE_OMP_WAIT"   # set beside WAIT when this module chose it: "passive", or "spin" (run_alone)
+
+
 def passive_openmp() -> None:
-    """OMP_WAIT_POLICY=PASSIVE unless the environment says otherwise (before torch is imported)."""
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    """OMP_WAIT_POLICY=PASSIVE (before torch is imported), unless the user set OMP_WAIT_POLICY or this
+    process was started by `run_alone`."""
+    if os.environ.get(CHOSEN) == "spin" or (WAIT in os.environ and CHOSEN not in os.environ):
+        return
+    os.environ[WAIT], os.environ[CHOSEN] = "PASSIVE", "passive"
+
+
+def spinning_environ(environ: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment (default: this process's) for a process that computes alone: libgomp's default
+    wait policy (spin a while, then sleep) in place of the PASSIVE this module set; a user's
+    OMP_WAIT_POLICY is kept."""
+    env = dict(os.environ if environ is None else environ)
+    if env.get(CHOSEN) == "passive":
+        env.pop(WAIT)
+        env[CHOSEN] = "spin"
+    return env
+
+
+def run_alone(fn, *args, **kwargs):
+    """fn(*args, **kwargs) in a fresh (spawned) process with `spinning_environ()`; returns its result and
+    re-raises its exception. For work that has the cores to itself (a training between simulator stages):
+    its torch threads spin instead of sleeping at every barrier. fn and its arguments must pickle."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    from .pool import WorkerDied
+    saved = dict(os.environ)
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        try:
+            os.environ.clear()
+            os.environ.update(spinning_environ(saved))
+            future = pool.submit(fn, *args, **kwargs)   # the process starts here, with this environment
+        finally:
+            os.environ.clear()
+            os.environ.update(saved)
+        try:
+            return future.result()
+        except BrokenProcessPool as e:
+            raise WorkerDied(f"{getattr(fn, '__name__', fn)} ran in its own process, which ended before it returned "
+                             f"(killed, or out of memory?): {e}") from None
 
 
 def simulator_process() -> None:

@@ -12,7 +12,9 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as pipeline/__main__.py: see there
+from sims.threads import passive_openmp  # noqa: E402 - light (no torch); before torch is imported
+
+passive_openmp()  # as pipeline/__main__.py: see there
 torch_threads = os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 
