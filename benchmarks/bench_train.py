@@ -9,10 +9,14 @@ memory:   peak RSS of a short training run on a small and on a 4x larger store (
 policies: train step per policy (GeoAware, BAKU, Evo-0 BAKU, blind; MLP head) at `--policy-batch`
           (default 64, the paper's) on in-memory batches, as a ratio to the GeoAware step; and BAKU's
           step with bf16 autocast against fp32 (is bf16 faster on this CPU?).
+wait:     OpenMP wait policy (sims/threads.py): the blind and the GeoAware step at the learn-check's size
+          (vggt-tiny tokens, 2 x 4 x 86 x 128, batch 64) in a child process with OMP_WAIT_POLICY=PASSIVE
+          (every process here) and with run_alone's environment (libgomp's default: spin, then sleep),
+          each alone and beside one busy process; ratio spin / passive.
 Synthetic fp16 tokens at the real size (2 x 4 x 86 x 2048; Evo-0: the final layer, 2 x 1 x 86 x 2048),
 128 px uint8 frames, full-size policies.
 
-    python -m benchmarks.bench_train [--part all|loader|policies] [--batch 16] [--steps 6] [--policy-batch 64]
+    python -m benchmarks.bench_train [--part all|loader|policies|wait] [--batch 16] [--steps 6] [--policy-batch 64]
 """
 from __future__ import annotations
 
@@ -78,19 +82,19 @@ def _live_backbone_per_timestep(n: int = 2) -> float:
     return (time.perf_counter() - t) / n
 
 
-def synthetic_policy_store(root: Path, demos: int, steps: int, layers: list[int] | None, images: bool):
-    """A store of random tokens of `layers` (None: none) and / or random 128 px frames."""
+def synthetic_policy_store(root: Path, demos: int, steps: int, layers: list[int] | None, images: bool, dim: int = 2048):
+    """A store of random tokens of `layers` (None: none; width `dim`) and / or random 128 px frames."""
     from benchmarks.bench_cache import FRAMES
     from cache.store import DemoRef, FeatureStore
     rng = np.random.default_rng(0)
     refs = [DemoRef(0, "synthetic_demo.hdf5", f"demo_{i}", steps) for i in range(demos)]
-    shape = (2, len(layers), 86, 2048) if layers else None
+    shape = (2, len(layers), 86, dim) if layers else None
     fp = {"suite": "object", "backbone": {"weights": "synthetic"} if layers else None, "layers": layers,
           "image_size": 126 if layers else None, "views": ["agentview", "wrist"], "dtype": "fp16" if layers else None,
           "sources": {}, "preprocess": "synthetic" if layers else None}
     if images:
         fp["images"] = {"size": FRAMES[1], "views": ["agentview", "wrist"], "preprocess": "synthetic"}
-    name = ("tokens" if layers else "") + ("images" if images else "")
+    name = ("tokens" if layers else "") + ("images" if images else "") + (f"{dim}" if dim != 2048 else "")
     store = FeatureStore.create_or_open(root / f"{name}.zarr", fp, refs, [{"name": "t", "instruction": "x"}],
                                         np.zeros((1, LANG_DIM), np.float32), shape)
     for i in range(demos):
@@ -116,6 +120,46 @@ def bench_policies(root: Path, batch: int, steps: int) -> None:
     print(f"| baku, bf16 autocast | {bf16:.3f} | {bf16 / t['geoaware']:.2f} (bf16 / fp32 = {bf16 / t['baku']:.2f}) |")
 
 
+def _wait_child(spec: str) -> None:
+    """`policy,store,batch,steps`: one step time (s) on stdout, in this process's OpenMP wait policy."""
+    policy, store, batch, steps = spec.split(",")
+    print(_train_steps(Path(store), int(batch), int(steps), True, policy))
+
+
+def bench_wait(root: Path, batch: int, steps: int) -> None:
+    import os
+
+    from sims.threads import CHOSEN, WAIT, spinning_environ
+    store = synthetic_policy_store(root, 4, 32, [0, 1, 2, 3], False, dim=128)   # vggt-tiny's token width
+    passive = {**os.environ, WAIT: "PASSIVE", CHOSEN: "passive", "OMP_NUM_THREADS": str(torch.get_num_threads())}
+    envs = {"PASSIVE": passive, "spin (run_alone)": spinning_environ(passive)}
+
+    def step(policy: str, env: dict) -> float:
+        out = subprocess.run([sys.executable, "-m", "benchmarks.bench_train", "--wait-child",
+                              f"{policy},{store},{batch},{steps}"], cwd=ROOT, env=env, capture_output=True, text=True,
+                             check=True).stdout.split()
+        return float(out[-1])
+
+    t = {}
+    for beside in (False, True):
+        busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if beside else None
+        try:
+            for policy in ("blind", "geoaware"):
+                for label, env in envs.items():
+                    t[beside, policy, label] = step(policy, env)
+        finally:
+            if busy is not None:
+                busy.kill()
+                busy.wait()
+    print(f"OpenMP wait policy: train step at batch {batch}, vggt-tiny tokens, {passive['OMP_NUM_THREADS']} threads, "
+          f"{steps} steps, in-memory batches ({os.cpu_count()} CPU cores):")
+    print("| policy | case | PASSIVE s/step | spin s/step | spin / PASSIVE |\n|---|---|---|---|---|")
+    for beside in (False, True):
+        for policy in ("blind", "geoaware"):
+            a, b = t[beside, policy, "PASSIVE"], t[beside, policy, "spin (run_alone)"]
+            print(f"| {policy} | {'beside one busy process' if beside else 'alone'} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
+
+
 def _rss_child(store: str, batch: int) -> None:
     _train_steps(Path(store), batch, 3, in_memory=False)
     print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
@@ -125,20 +169,26 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--steps", type=int, default=6)
-    p.add_argument("--part", default="all", choices=("all", "loader", "policies"))
+    p.add_argument("--part", default="all", choices=("all", "loader", "policies", "wait"))
     p.add_argument("--policy-batch", type=int, default=64)
     p.add_argument("--policy-steps", type=int, default=3)
+    p.add_argument("--wait-steps", type=int, default=30)
     p.add_argument("--rss-child", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--wait-child", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.rss_child:
         return _rss_child(a.rss_child, a.batch)
+    if a.wait_child:
+        return _wait_child(a.wait_child)
     base = ROOT / "artifacts" / "bench"
     base.mkdir(parents=True, exist_ok=True)
     root = Path(tempfile.mkdtemp(dir=base))
     try:
+        if a.part in ("all", "wait"):
+            bench_wait(root, a.policy_batch, a.wait_steps)
         if a.part in ("all", "policies"):
             bench_policies(root, a.policy_batch, a.policy_steps)
-        if a.part == "policies":
+        if a.part in ("policies", "wait"):
             return
         small = synthetic_store(root / "small", demos=4, steps=32).path
         large = synthetic_store(root / "large", demos=16, steps=32).path

@@ -9,7 +9,7 @@ OpenMP threads that busy-wait at every barrier stall for whole time slices when 
 simulator worker, a renderer) holds a core: a tiny-model training step measured 3x slower here, and
 a learn-check training step beside a busy process 366 ms spinning vs 224 ms passive. When nothing
 else runs, sleeping waiters cost their wake-ups: the same step alone took 155 ms passive vs 103 ms
-with libgomp's default (spin a while, then sleep; README, OpenMP wait policy). So every process is
+with libgomp's default (spin a while, then sleep; README, "Learning check"). So every process is
 passive, except a call made through `run_alone` (the learn-check's trainings), which has the cores
 to itself. libgomp reads OMP_WAIT_POLICY once, when torch loads it: hence a fresh process.
 An OMP_WAIT_POLICY the user set is kept everywhere.
