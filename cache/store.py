@@ -31,6 +31,7 @@ Rules that keep it correct (docs/cache.md has the measurements behind them):
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import time
@@ -223,6 +224,17 @@ class FeatureStore:
     def has_images(self) -> bool:
         """True when the store holds the frames (`images [D, T, V, S, S, 3]` uint8)."""
         return self.images is not None
+
+    def inputs_digest(self) -> str:
+        """16 hex digits of sha256 over what every policy trains on besides tokens and frames (lengths,
+        task index, actions, proprio, object state): two stores with the same digest give the controls
+        the same data."""
+        h = hashlib.sha256()
+        for name in ("lengths", "task_index", "actions", "proprio", "object_state"):
+            if name in self.root:
+                h.update(name.encode())
+                h.update(np.ascontiguousarray(self.root[name][:]).tobytes())
+        return h.hexdigest()[:16]
 
     @property
     def image_size(self) -> int | None:

@@ -344,10 +344,24 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
               "Stage times (of the run that did the work; a stage found complete keeps them): "
               + ", ".join(f"{k} {v / 60:.1f} min" for k, v in times.items())
               + f" (total {sum(times.values()) / 60:.1f} min, {machine()}).", "", "Training curves: `curves.png`.", ""]
+    summary["digests"] = digests(cfg.suite, tasks, root, store)
+    lines += ["Digests (two runs with equal digests trained on equal data; tokens and frames not included): demos "
+              + ", ".join(f"{t[:40]} `{d}`" for t, d in summary["digests"]["demos"].items())
+              + f"; store inputs `{summary['digests']['store']}`.", ""]
     summary["verdicts"] = verdicts(res, views)
     summary["view_drops"] = drops
     write_json(root / "summary.json", summary)
     return write_text(root / "report.md", "\n".join(lines))
+
+
+def digests(suite: str, tasks: list[str], root: Path, store: Path) -> dict:
+    """What the trainings read, as digests: each task's demo file (actions, states) and the store's inputs."""
+    from cache.store import FeatureStore
+    from sims.demos import demo_path, trajectory_digest
+
+    from .paths import demos_dir
+    return {"demos": {t: trajectory_digest(demo_path(demos_dir(suite, root), t)) for t in tasks},
+            "store": FeatureStore(store).inputs_digest()}
 
 
 def policy_summary(policy: str, res: dict, views: list[str], run: Path, out: Path, root: Path) -> dict:

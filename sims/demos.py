@@ -20,6 +20,7 @@ Re-rendered views live next to the demo files, one file per (view, task):
 """
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +62,18 @@ class Demo:
 
 def demo_path(folder: str | Path, task_name: str) -> Path:
     return Path(folder) / f"{task_name}{DEMO_SUFFIX}"
+
+
+def trajectory_digest(path: str | Path) -> str:
+    """16 hex digits of sha256 over every demo's key, actions and simulator states, in key order: two demo
+    files with the same digest hold the same trajectories (frames are left out: they follow from the states)."""
+    h = hashlib.sha256()
+    with DemoFile(path) as f:
+        for key in f.keys:
+            d = f.demo(key, images=False)
+            for part in (key.encode(), np.ascontiguousarray(d.actions, np.float64), np.ascontiguousarray(d.states, np.float64)):
+                h.update(part if isinstance(part, bytes) else part.tobytes())
+    return h.hexdigest()[:16]
 
 
 def view_path(demo_file: str | Path, view_name: str) -> Path:

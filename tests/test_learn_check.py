@@ -2,6 +2,7 @@
 import json
 import shutil
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -127,6 +128,19 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     first = json.loads((root / "times.json").read_text())
     run_check(cfg, ["--tasks", "0"], progress=False)
     assert json.loads((root / "times.json").read_text()) == first
+    # digests of what the trainings read: equal on the rerun, changed by one action moved 1e-3
+    from sims.demos import demo_path, trajectory_digest
+    digests = json.loads((root / "summary.json").read_text())["digests"]
+    assert digests == summary["digests"] and "Digests (two runs with equal digests" in text
+    (task, digest), = digests["demos"].items()
+    f = demo_path(root / "demos" / "object", task)
+    assert trajectory_digest(f) == digest and len(digest) == len(digests["store"]) == 16
+    with h5py.File(f, "r+") as h:
+        h["data/demo_0/actions"][0, 0] += 1e-3
+    assert trajectory_digest(f) != digest
+    store = FeatureStore(root / summary["store"], mode="r+")
+    store.root["actions"][0, 0, 0] += 1e-3
+    assert FeatureStore(root / summary["store"]).inputs_digest() != digests["store"]
 
 
 def test_learn_check_refuses_an_unknown_loss_and_names_runs_by_it():
