@@ -146,12 +146,25 @@ class LiberoEnv:
             state = np.asarray(init_state, dtype=np.float64)
         self._make_current()
         self._env.reset()
+        self._forget_gripper_command()
         self._apply_view()
         self._env.set_init_state(state)
+        self.sim.data.qacc_warmstart[:] = 0.0   # the solver's warm start, also kept by a soft reset
         for _ in range(self.settle_steps if settle_steps is None else settle_steps):
             self._env.step(SETTLE_ACTION)
         self.steps = 0
         return self._observe()
+
+    def _forget_gripper_command(self) -> None:
+        """robosuite's grippers integrate their command (`current_action += speed * sign(action)`) and a
+        soft reset (`hard_reset=False`, the pool workers') keeps it: the next episode's settle steps
+        would start with the previous episode's grip (a closed gripper after a failed try measured
+        0.002-0.03 rad of joint difference at the start and another trajectory). Zeroed as in a fresh
+        model, an episode is a pure function of (state, reset seed, actions) whatever ran before."""
+        for robot in self._env.env.robots:
+            grippers = robot.gripper.values() if isinstance(robot.gripper, dict) else [robot.gripper]
+            for g in grippers:
+                g.current_action = np.zeros(g.dof)
 
     def step(self, action: np.ndarray) -> tuple[dict, bool, bool]:
         """Apply one 7-D action. Returns (obs, success, done); done = success or step limit reached."""

@@ -100,3 +100,25 @@ def test_two_envs_in_one_process_each_render_their_own_scene(env):
     assert np.array_equal(env.render_camera(state), before)
     other.close()  # freeing another GL context must not disturb this one
     assert np.array_equal(env.render_camera(state), before)
+
+
+def test_soft_reset_forgets_the_previous_episodes_grip(monkeypatch):
+    """robosuite's gripper integrates its command and a soft reset keeps it; the pool workers' envs
+    (hard_reset=False) would start every episode with the grip the previous one ended in."""
+    from sims.env import LiberoEnv
+    close = np.array([0, 0, 0, 0, 0, 0, 1.0])
+
+    def reset_after_a_closed_grip(env):
+        for _ in range(15):
+            env.step(close)
+        grip = np.array(env._env.env.robots[0].gripper.current_action)
+        return grip, env.reset(0)["state"]
+
+    with LiberoEnv("object", 0, render=False, hard_reset=False) as env:
+        fresh = env.reset(0)["state"]
+        grip, again = reset_after_a_closed_grip(env)
+        assert np.abs(grip).max() == 1.0                        # the command the episode ended with
+        assert np.array_equal(again, fresh)                     # forgotten: the same start, bit for bit
+        monkeypatch.setattr(LiberoEnv, "_forget_gripper_command", lambda self: None)
+        _, kept = reset_after_a_closed_grip(env)                # robosuite's own soft reset
+        assert np.abs(kept - fresh).max() > 1e-4
