@@ -11,8 +11,8 @@ policies: train step per policy (GeoAware, BAKU, Evo-0 BAKU, blind; MLP head) at
           step with bf16 autocast against fp32 (is bf16 faster on this CPU?).
 wait:     OpenMP wait policy (sims/threads.py): the blind and the GeoAware step at the learn-check's size
           (vggt-tiny tokens, 2 x 4 x 86 x 128, batch 64) in a child process with OMP_WAIT_POLICY=PASSIVE
-          (every process here) and with run_alone's environment (libgomp's default: spin, then sleep),
-          each alone and beside one busy process; ratio spin / passive.
+          (every process here), with libgomp's default (spin, then sleep), with a short spin
+          (GOMP_SPINCOUNT=10000) and with 1 thread, each alone and beside one busy process; ratios to PASSIVE.
 Synthetic fp16 tokens at the real size (2 x 4 x 86 x 2048; Evo-0: the final layer, 2 x 1 x 86 x 2048),
 128 px uint8 frames, full-size policies.
 
@@ -132,7 +132,9 @@ def bench_wait(root: Path, batch: int, steps: int) -> None:
     from sims.threads import CHOSEN, WAIT, spinning_environ
     store = synthetic_policy_store(root, 4, 32, [0, 1, 2, 3], False, dim=128)   # vggt-tiny's token width
     passive = {**os.environ, WAIT: "PASSIVE", CHOSEN: "passive", "OMP_NUM_THREADS": str(torch.get_num_threads())}
-    envs = {"PASSIVE": passive, "spin (run_alone)": spinning_environ(passive)}
+    spin = spinning_environ(passive)
+    envs = {"PASSIVE": passive, "spin (libgomp default)": spin, "GOMP_SPINCOUNT=10000": {**spin, "GOMP_SPINCOUNT": "10000"},
+            "1 thread": {**passive, "OMP_NUM_THREADS": "1"}}
 
     def step(policy: str, env: dict) -> float:
         out = subprocess.run([sys.executable, "-m", "benchmarks.bench_train", "--wait-child",
@@ -153,11 +155,12 @@ def bench_wait(root: Path, batch: int, steps: int) -> None:
                 busy.wait()
     print(f"OpenMP wait policy: train step at batch {batch}, vggt-tiny tokens, {passive['OMP_NUM_THREADS']} threads, "
           f"{steps} steps, in-memory batches ({os.cpu_count()} CPU cores):")
-    print("| policy | case | PASSIVE s/step | spin s/step | spin / PASSIVE |\n|---|---|---|---|---|")
+    print("| policy | case | " + " | ".join(f"{k} s/step (/ PASSIVE)" for k in envs) + " |\n|---|---|" + "---|" * len(envs))
     for beside in (False, True):
         for policy in ("blind", "geoaware"):
-            a, b = t[beside, policy, "PASSIVE"], t[beside, policy, "spin (run_alone)"]
-            print(f"| {policy} | {'beside one busy process' if beside else 'alone'} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
+            a = t[beside, policy, "PASSIVE"]
+            print(f"| {policy} | {'beside one busy process' if beside else 'alone'} | "
+                  + " | ".join(f"{t[beside, policy, k]:.3f} ({t[beside, policy, k] / a:.2f})" for k in envs) + " |")
 
 
 def _rss_child(store: str, batch: int) -> None:

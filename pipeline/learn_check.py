@@ -103,10 +103,12 @@ class LearnCheckConfig:
 
 
 def machine() -> str:
-    """'2 CPU cores, no GPU' or '16 CPU cores, GPU <name>': what the stages ran on."""
+    """'2 CPU cores (torch kernels: AVX2), no GPU' or '16 CPU cores (...: AVX512), GPU <name>': what the
+    stages ran on. The kernels' instruction set is named because it changes float rounding: runs on
+    machines of different sets train and roll out differently (README, learning check)."""
     import torch
     gpu = f"GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else "no GPU"
-    return f"{os.cpu_count()} CPU cores, {gpu}"
+    return f"{os.cpu_count()} CPU cores (torch kernels: {torch.backends.cpu.get_cpu_capability()}), {gpu}"
 
 
 def _rows(path: Path) -> list[dict]:
@@ -344,6 +346,7 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
               "Stage times (of the run that did the work; a stage found complete keeps them): "
               + ", ".join(f"{k} {v / 60:.1f} min" for k, v in times.items())
               + f" (total {sum(times.values()) / 60:.1f} min, {machine()}).", "", "Training curves: `curves.png`.", ""]
+    summary["machine"] = machine()
     summary["digests"] = digests(cfg.suite, tasks, root, store)
     lines += ["Digests (two runs with equal digests trained on equal data; tokens and frames not included): demos "
               + ", ".join(f"{t[:40]} `{d}`" for t, d in summary["digests"]["demos"].items())
