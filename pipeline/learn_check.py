@@ -341,12 +341,13 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     if drops:
         lines += ["", f"Unseen-view drop (`{views[0]}` minus each other view, same tasks and episodes, paired 95% interval):", "",
                   *drops]
+    host = machine()
     lines += ["", "Unseen-view numbers are reported as they come: random weights carry no geometric prior, so no "
               "view invariance is expected from them.", "",
               "Stage times (of the run that did the work; a stage found complete keeps them): "
               + ", ".join(f"{k} {v / 60:.1f} min" for k, v in times.items())
-              + f" (total {sum(times.values()) / 60:.1f} min, {machine()}).", "", "Training curves: `curves.png`.", ""]
-    summary["machine"] = machine()
+              + f" (total {sum(times.values()) / 60:.1f} min, {host}).", "", "Training curves: `curves.png`.", ""]
+    summary["machine"] = host
     summary["digests"] = digests(cfg.suite, tasks, root, store)
     lines += ["Digests (two runs with equal digests trained on equal data; tokens and frames not included): demos "
               + ", ".join(f"{t[:40]} `{d}`" for t, d in summary["digests"]["demos"].items())

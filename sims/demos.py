@@ -71,8 +71,9 @@ def trajectory_digest(path: str | Path) -> str:
     with DemoFile(path) as f:
         for key in f.keys:
             d = f.demo(key, images=False)
-            for part in (key.encode(), np.ascontiguousarray(d.actions, np.float64), np.ascontiguousarray(d.states, np.float64)):
-                h.update(part if isinstance(part, bytes) else part.tobytes())
+            h.update(key.encode())
+            h.update(np.ascontiguousarray(d.actions, np.float64).tobytes())
+            h.update(np.ascontiguousarray(d.states, np.float64).tobytes())
     return h.hexdigest()[:16]
 
 
