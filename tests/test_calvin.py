@@ -75,9 +75,9 @@ def test_reset_is_seeded_and_independent_of_history(cenv):
     rng = np.random.default_rng(0)
     actions = np.c_[rng.uniform(-1, 1, (8, 6)), np.ones(8)]
     first = [cenv.step(a)[0]["state"] for a in actions]
-    cenv.reset(4)                                   # another episode in between
-    for a in actions[:5]:
-        cenv.step(a)
+    cenv.reset(4)                                   # another episode in between, ending in a closed grip
+    for a in actions[:5]:                           # (LIBERO's soft reset once kept the grip: tests/test_env.py)
+        cenv.step(a * [1, 1, 1, 1, 1, 1, -1])
     o2 = cenv.reset(3)
     assert np.array_equal(o1["state"], o2["state"])
     assert np.array_equal(o1["agentview"], o2["agentview"]) and np.array_equal(o1["wrist"], o2["wrist"])
