@@ -89,7 +89,7 @@ class LearnCheckConfig:
     baku_steps: int = field(default=3000, metadata={"help": "training steps of BAKU and Evo-0 BAKU (policies baku, evo0)"})
     baku_batch: int = field(default=32, metadata={"help": "training batch of BAKU and Evo-0 BAKU (their encoder trains: the costly step)"})
     baku_image_size: int = field(default=128, metadata={"help": "frame size of BAKU and Evo-0 BAKU (the paper: 128)"})
-    state_steps: int = field(default=4000, metadata={"help": "training steps of each control"})
+    state_steps: int = field(default=8000, metadata={"help": "training steps of each control (8000: at 4000 the state control solved 70% of the held-out wide placements after the reset fix, at 8000 95%; README)"})
     batch: int = field(default=64, metadata={"help": "training batch"})
     loss: str = field(default="l1", metadata={"help": "MLP head loss of every policy: l1 (ACT's; README, learning check) or mse (BAKU's, make train's default)"})
     lr: float = field(default=1e-4, metadata={"help": "learning rate"})
