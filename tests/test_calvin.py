@@ -77,7 +77,8 @@ def test_reset_is_seeded_and_independent_of_history(cenv):
     first = [cenv.step(a)[0]["state"] for a in actions]
     cenv.reset(4)                                   # another episode in between, ending in a closed grip
     for a in actions[:5]:                           # (LIBERO's soft reset once kept the grip: tests/test_env.py)
-        cenv.step(a * [1, 1, 1, 1, 1, 1, -1])
+        between = cenv.step(a * [1, 1, 1, 1, 1, 1, -1])[0]["state"]
+    assert between[14] < 0 and between[14] != o1["state"][14]   # the grip command was closed before the reset
     o2 = cenv.reset(3)
     assert np.array_equal(o1["state"], o2["state"])
     assert np.array_equal(o1["agentview"], o2["agentview"]) and np.array_equal(o1["wrist"], o2["wrist"])
