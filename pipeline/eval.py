@@ -254,9 +254,10 @@ class Rollouts:
         bar.close()
 
     def round(self, pool: SimPool, running: dict[int, Running]) -> dict[int, tuple[bool, str | None]]:
-        """One reply from every running worker; returns the episodes that ended {worker: (success, reason)}."""
+        """The replies of the running workers that have one (at least one, waiting if none has: no worker
+        waits for the slowest one); returns the episodes that ended {worker: (success, reason)}."""
         finished, need, obs_list = {}, [], []
-        for w in list(running):
+        for w in pool.ready(running):
             kind, payload = pool.recv(w)
             r = running[w]
             if kind == "error":
@@ -274,14 +275,15 @@ class Rollouts:
                 continue
             need.append(w)
             obs_list.append(obs)
-        if need:
-            chunks = self.policy.act(obs_list, [running[w].episode.task.name for w in need],
-                                     [running[w].t for w in need], [running[w].episode.index for w in need])
-            for w, chunk in zip(need, chunks):
-                r = running[w]
-                pool.send(w, step_episode, r.actor.action(r.t, chunk))
-                r.t += 1
-                self.steps += 1
+        for w, obs in zip(need, obs_list):
+            # One query per episode, sent as soon as it is computed: an episode's actions never depend on
+            # which others happened to be ready with it (batch composition changes float rounding), so a
+            # rerun reproduces every episode whatever the timing, and its worker starts the step at once.
+            r = running[w]
+            chunk, = self.policy.act([obs], [r.episode.task.name], [r.t], [r.episode.index])
+            pool.send(w, step_episode, r.actor.action(r.t, chunk))
+            r.t += 1
+            self.steps += 1
         return finished
 
 

@@ -1,4 +1,4 @@
-"""`make learn-check [PROTOCOL=wide|fixed] [POLICY=state,blind,geoaware] [STEPS=..] [SEED=0] [EPISODES=20] [WORKERS=2]`
+"""`make learn-check [PROTOCOL=wide|fixed] [POLICY=state,blind,geoaware] [STEPS=..] [SEED=0] [EPISODES=20] [RW_EPISODES=..] [WORKERS=2]`
 
 Does the whole loop learn, and does the vision policy use its images? Unit tests prove the parts; a
 misaligned observation/action index, a flip or resize that differs between the cache and the live
@@ -82,10 +82,10 @@ class LearnCheckConfig:
     suite: str = field(default="object", metadata={"help": "object (LIBERO-Object) or calvin (CALVIN env D)"})
     protocol: Optional[str] = field(default=None, metadata={"help": "object: wide (held-out wide placements, default) or fixed (LIBERO's 50 init states); calvin: wide (the task's door anywhere in its travel, default) or seeded"})
     tasks: Optional[str] = field(default=None, metadata={"help": "tasks (default: object 0,1; calvin open_drawer,move_slider_left)"})
-    n: int = field(default=100, metadata={"help": "scripted demos per task (with 50 the state control stays below its 80% target on wide: README)"})
+    n: int = field(default=50, metadata={"help": "scripted demos per task (50: after the reset fix, with the 8,000-step controls, the state control solved 90% of the held-out wide placements with 50; README)"})
     noise: Optional[float] = field(default=None, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label; default: object 0.1, calvin 0)"})
     policies: str = field(default="state,blind,geoaware", metadata={"help": "state and blind (controls, quick: no tokens read) and geoaware"})
-    steps: int = field(default=3000, metadata={"help": "training steps of the vision policy (3000: shrunk from 6000 so that the whole check with 100 demos stays near 2 h; README)"})
+    steps: int = field(default=3000, metadata={"help": "training steps of the vision policy (3000: shrunk from 6000 to fit the 2 h budget; README)"})
     baku_steps: int = field(default=3000, metadata={"help": "training steps of BAKU and Evo-0 BAKU (policies baku, evo0)"})
     baku_batch: int = field(default=32, metadata={"help": "training batch of BAKU and Evo-0 BAKU (their encoder trains: the costly step)"})
     baku_image_size: int = field(default=128, metadata={"help": "frame size of BAKU and Evo-0 BAKU (the paper: 128)"})
@@ -95,6 +95,7 @@ class LearnCheckConfig:
     lr: float = field(default=1e-4, metadata={"help": "learning rate"})
     views: str = field(default="original,unseen_left", metadata={"help": "evaluation views"})
     episodes: int = field(default=20, metadata={"help": "evaluation episodes per task and view"})
+    random_weight_episodes: Optional[int] = field(default=None, metadata={"help": "evaluation episodes per task and view of the random-weight vision policies (geoaware, evo0), their first seeds, paired with the controls' same episodes (default: all `episodes`; fewer shortens their rendered evaluation, the check's largest stage, on a slower machine)"})
     max_steps: Optional[int] = field(default=None, metadata={"help": "evaluation step limit (default: the suite's, 280)"})
     workers: int = field(default=2, metadata={"help": "simulator processes (demos and evaluation)"})
     seed: int = field(default=0, metadata={"help": "training seed"})
@@ -185,6 +186,15 @@ def head_tag(cfg: LearnCheckConfig) -> str:
     return "mlp" if cfg.loss == "mse" else f"mlp-{cfg.loss}"
 
 
+def episodes_of(cfg: LearnCheckConfig, policy: str) -> int:
+    """Evaluation episodes per task and view: for the random-weight vision policies at most
+    `random_weight_episodes`, their first seeds (a seed is the same scene for every policy, so they pair
+    with the controls' same episodes)."""
+    if policy not in RANDOM_WEIGHT_POLICIES or cfg.random_weight_episodes is None:
+        return cfg.episodes
+    return min(cfg.random_weight_episodes, cfg.episodes)
+
+
 def check_config(cfg: LearnCheckConfig) -> list[str]:
     """Validates the config and fills the suite's defaults (protocol, tasks); returns the policies."""
     if cfg.suite not in SUITE_DEFAULTS:
@@ -198,6 +208,9 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     from policy.heads import MLP_LOSSES
     if cfg.loss not in MLP_LOSSES:
         raise ValueError(f"unknown loss {cfg.loss!r}; valid: {', '.join(MLP_LOSSES)}")
+    for name in ("episodes", "random_weight_episodes"):
+        if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
     policies = [p.strip() for p in cfg.policies.split(",") if p.strip()]
     if not policies or any(p not in POLICIES for p in policies):
         raise ValueError(f"policies {cfg.policies!r}: valid entries are {', '.join(POLICIES)}")
@@ -230,9 +243,10 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
         ckpt = stages.train(f"train {policy}", tc, stores[policy],
                             run_dir(f"learncheck_{policy}_{head_tag(cfg)}_s{cfg.seed}_{steps}", root), progress)
         runs[policy] = ckpt.parent
-        ec = EvalConfig(suite=cfg.suite, ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=cfg.episodes,
+        episodes = episodes_of(cfg, policy)
+        ec = EvalConfig(suite=cfg.suite, ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=episodes,
                         max_steps=cfg.max_steps, workers=cfg.workers, placement=cfg.protocol,
-                        name=f"learncheck_{cfg.protocol}_{cfg.episodes}ep")
+                        name=f"learncheck_{cfg.protocol}_{episodes}ep")
         evals[policy] = stages.eval(f"eval {policy}", ec, progress)
     plot_losses({p: d / "metrics.jsonl" for p, d in runs.items()}, root / "curves.png", "learn-check training curves")
     return write_report(cfg, root, store, runs, evals, stages.times, argv)
@@ -316,7 +330,7 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
              "sees nothing: controls, never baselines.", "",
              f"Command: `python -m pipeline learn-check {' '.join(argv or [])}`".rstrip() + "  (`make learn-check`)",
              f"Seed {cfg.seed}; {cfg.n} scripted demos per task ({cfg.protocol} placements) for {SUITE_DEFAULTS[cfg.suite]['title']} tasks "
-             f"{cfg.tasks}; evaluation: {cfg.episodes} episodes per task and view, {starts}; features "
+             f"{cfg.tasks}; evaluation: {episodes_line(cfg, list(evals))}, {starts}; features "
              f"`{relative(store, root)}`. Cells: success (successes/episodes, Wilson 95% interval).", ""]
     head = ["policy", "task", *views]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -356,6 +370,14 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     summary["view_drops"] = drops
     write_json(root / "summary.json", summary)
     return write_text(root / "report.md", "\n".join(lines))
+
+
+def episodes_line(cfg: LearnCheckConfig, policies: list[str]) -> str:
+    """'20 episodes per task and view (geoaware: the first 10 of each task, `--random-weight-episodes`)'."""
+    fewer = [p for p in policies if episodes_of(cfg, p) < cfg.episodes]
+    return f"{cfg.episodes} episodes per task and view" + (
+        f" ({', '.join(fewer)}: the first {cfg.random_weight_episodes} of each task, `--random-weight-episodes`)"
+        if fewer else "")
 
 
 def digests(suite: str, tasks: list[str], root: Path, store: Path) -> dict:

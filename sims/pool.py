@@ -206,13 +206,19 @@ class SimPool:
 
     def wait_any(self, busy: Iterable[int]) -> int:
         """Block until one of the `busy` workers has a reply ready; returns that worker."""
-        busy = list(busy)
-        if self.inline:
-            return busy[0]
+        return self.ready(busy)[0]
+
+    def ready(self, busy: Iterable[int]) -> list[int]:
+        """Block until at least one of the `busy` workers has a reply; returns every one that has one now
+        (in worker order). Evaluation acts on these at once instead of waiting for the slowest worker, so
+        the model runs for some episodes while the others' simulators render (inline: all of them)."""
+        busy = sorted(busy)
+        if self.inline or not busy:
+            return busy
         from multiprocessing.connection import wait
         readers = {self._queues[w][1]._reader: w for w in busy}   # noqa: SLF001 - Queue exposes no wait()
-        readers.update({self._procs[w].sentinel: w for w in busy})   # a dead worker wakes us too: recv() raises
-        return readers[wait(list(readers))[0]]
+        readers.update({self._procs[w].sentinel: w for w in busy})   # a dead worker is "ready": recv() raises
+        return sorted({readers[r] for r in wait(list(readers))})
 
     def close(self) -> None:
         if self.inline:

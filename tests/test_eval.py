@@ -66,6 +66,47 @@ class FlakyEnv(LiberoEnv):
         return super().step(action)
 
 
+def test_the_loop_acts_on_each_ready_worker_alone_and_never_waits_for_the_slowest():
+    """Worker 1 has not replied: worker 0 still gets its action, and every query holds one observation,
+    so an episode's actions do not depend on which others were ready with it (float rounding of a batch)."""
+    from types import SimpleNamespace
+
+    from pipeline.eval import Episode, Rollouts, Running
+    from sims.suites import get_task
+    from sims.views import resolve_views
+
+    class Pool:
+        def __init__(self):
+            self.replies, self.sent = {0: [("ok", ({"proprio": 0}, False, False, {}))]}, []
+
+        def ready(self, busy):
+            return sorted(w for w in busy if self.replies.get(w))
+
+        def recv(self, w):
+            return self.replies[w].pop(0)
+
+        def send(self, w, fn, action):
+            self.sent.append((w, fn.__name__, np.asarray(action).copy()))
+
+    class Policy:
+        chunk, calls = 3, []
+
+        def act(self, obs, tasks, steps, episodes):
+            self.calls.append(len(obs))
+            return np.full((len(obs), 3, 7), 0.01 * episodes[0])
+
+    task, view = get_task("object", 0), resolve_views("original")[0]
+    running = {w: Running(Episode(task, view, 10 + w), EpisodeActor(3), 0.0, None) for w in (0, 1)}
+    loop = Rollouts(SimpleNamespace(exec="aggregate"), Policy(), None, None, progress=False)
+    pool = Pool()
+    assert loop.round(pool, running) == {}
+    assert [(w, fn) for w, fn, _ in pool.sent] == [(0, "step_episode")] and np.allclose(pool.sent[0][2], 0.10)
+    assert running[0].t == 1 and running[1].t == 0 and Policy.calls == [1]
+    pool.replies = {0: [("ok", ({"proprio": 0}, False, False, {}))], 1: [("ok", ({"proprio": 0}, False, False, {}))]}
+    loop.round(pool, running)                                      # both ready: still one query each
+    assert Policy.calls == [1, 1, 1] and [w for w, _, _ in pool.sent] == [0, 0, 1] and np.allclose(pool.sent[2][2], 0.11)
+
+
 def test_rollout_loop_schema_resume_and_failures(tiny_ckpt):
     cfg = EvalConfig(suite="object", ckpt=str(tiny_ckpt), views="original,unseen_left", episodes=1, max_steps=4,
                      workers=1, video=True, name="t")

@@ -97,8 +97,8 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     from pipeline.learn_check import LearnCheckConfig, run_check
     root = tmp_path / "learn-check" / "fixed"
     shutil.copytree(cache_demo_dir, root / "demos" / "object")   # six short real demos of task 0: reused
-    cfg = LearnCheckConfig(protocol="fixed", tasks="0", n=6, steps=3, state_steps=3, batch=4, episodes=1, max_steps=3,
-                           workers=1, artifacts=str(tmp_path))
+    cfg = LearnCheckConfig(protocol="fixed", tasks="0", n=6, steps=3, state_steps=3, batch=4, episodes=2,
+                           random_weight_episodes=1, max_steps=3, workers=1, artifacts=str(tmp_path))
     report = run_check(cfg, ["--tasks", "0"], progress=False)
     text = report.read_text()
     assert "RANDOM WEIGHTS" in text and "DIAGNOSTIC" in text
@@ -113,7 +113,8 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
         data = json.loads((root / p["eval"] / "eval.json").read_text())               # paths relative to the root
         eps = data["episodes"]
         assert all(e["steps"] == 3 for e in eps.values())                             # step limit 3
-        assert len(eps) == (1 if name in ("state", "blind") else 2)                   # controls: view-independent
+        # controls: view-independent, 2 episodes; the random-weight policy: its first 1 episode at each of 2 views
+        assert len(eps) == 2 and ({e["episode"] for e in eps.values()} == ({0, 1} if name in ("state", "blind") else {0}))
         for view, rate in p["success"].items():                                       # the report's rates are the episodes'
             got = [e["success"] for e in eps.values() if data["meta"]["view_independent"] or e["view"] == view]
             assert rate == sum(got) / len(got) == 0.0                                 # 3 steps cannot succeed
@@ -121,7 +122,9 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     assert text.count("| GeoAware") == 1 and text.count("| **GeoAware") == 1         # one task row + the all row
     assert text.count("| state control") == 1 and text.count("| blind control") == 1
     assert "does NOT beat the blind control" in text and "Protocol: state control - blind control = +0.0" in text
-    assert "0% (0/1, 0-79)" in text
+    assert "0% (0/1, 0-79)" in text and "0% (0/2, 0-66)" in text                     # geoaware 1 episode, controls 2
+    assert "2 episodes per task and view (geoaware: the first 1 of each task, `--random-weight-episodes`)" in text
+    assert "vs blind over 1 paired episodes" in text and "+0.0 points (2 paired episodes" in text
     assert "no target (random weights)" in text and "target >= 50%" not in text   # the state control keeps its 80%
     assert "`original` - `unseen_left` = +0.0 points over 1 paired episodes" in text and len(summary["view_drops"]) == 1
     # a rerun finds every stage complete and keeps the times of the run that did the work
@@ -147,6 +150,8 @@ def test_learn_check_refuses_an_unknown_loss_and_names_runs_by_it():
     from pipeline.learn_check import LearnCheckConfig, check_config, head_tag
     with pytest.raises(ValueError, match="unknown loss 'huber'; valid: mse, l1"):
         check_config(LearnCheckConfig(loss="huber"))
+    with pytest.raises(ValueError, match="random_weight_episodes must be >= 1, got 0"):
+        check_config(LearnCheckConfig(random_weight_episodes=0))
     assert head_tag(LearnCheckConfig(loss="mse")) == "mlp" and head_tag(LearnCheckConfig(loss="l1")) == "mlp-l1"
 
 

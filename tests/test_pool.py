@@ -49,6 +49,24 @@ def test_wait_any_wakes_on_a_dead_worker():
             pool.recv(1)
 
 
+def test_ready_returns_the_workers_that_replied_without_waiting_for_the_slowest():
+    with SimPool(3) as pool:
+        for w in range(3):                  # started and warm: the timing below is the jobs', not the spawns'
+            pool.send(w, echo, w)
+            assert pool.recv(w) == ("ok", w)
+        pool.send(0, echo, 10)
+        pool.send(1, time.sleep, 4)
+        pool.send(2, echo, 12)
+        t, seen = time.perf_counter(), {}
+        while len(seen) < 2:
+            got = pool.ready([w for w in range(3) if w not in seen])
+            assert got and 1 not in got      # the sleeping worker is never "ready" before its reply
+            seen.update({w: pool.recv(w) for w in got})
+        assert time.perf_counter() - t < 3.0 and seen == {0: ("ok", 10), 2: ("ok", 12)}
+        assert pool.ready([1]) == [1] and pool.recv(1) == ("ok", None)   # blocks until the slow one replies
+        assert time.perf_counter() - t >= 3.9
+
+
 def test_the_cli_reports_a_dead_worker_in_one_line(monkeypatch, capsys):
     import pipeline.__main__ as cli
 
