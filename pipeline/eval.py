@@ -256,7 +256,7 @@ class Rollouts:
     def round(self, pool: SimPool, running: dict[int, Running]) -> dict[int, tuple[bool, str | None]]:
         """The replies of the running workers that have one (at least one, waiting if none has: no worker
         waits for the slowest one); returns the episodes that ended {worker: (success, reason)}."""
-        finished, need, obs_list = {}, [], []
+        finished = {}
         for w in pool.ready(running):
             kind, payload = pool.recv(w)
             r = running[w]
@@ -273,13 +273,9 @@ class Rollouts:
                 pool.send(w, step_episode, r.actor.planned())
                 r.t += 1
                 continue
-            need.append(w)
-            obs_list.append(obs)
-        for w, obs in zip(need, obs_list):
             # One query per episode, sent as soon as it is computed: an episode's actions never depend on
             # which others happened to be ready with it (batch composition changes float rounding), so a
             # rerun reproduces every episode whatever the timing, and its worker starts the step at once.
-            r = running[w]
             chunk, = self.policy.act([obs], [r.episode.task.name], [r.t], [r.episode.index])
             pool.send(w, step_episode, r.actor.action(r.t, chunk))
             r.t += 1
