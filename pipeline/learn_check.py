@@ -86,9 +86,10 @@ class LearnCheckConfig:
     noise: Optional[float] = field(default=None, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label; default: object 0.1, calvin 0)"})
     policies: str = field(default="state,blind,geoaware", metadata={"help": "state and blind (controls, quick: no tokens read) and geoaware"})
     steps: int = field(default=3000, metadata={"help": "training steps of the vision policy (3000: shrunk from 6000 to fit the 2 h budget; README)"})
-    baku_steps: int = field(default=3000, metadata={"help": "training steps of BAKU and Evo-0 BAKU (policies baku, evo0)"})
+    baku_steps: int = field(default=10000, metadata={"help": "training steps of BAKU and Evo-0 BAKU (policies baku, evo0; 10000 at 64 px: 69 min on 2 cores, BAKU 30% of the held-out wide placements; at 128 px 3000 steps fit, 0%; README)"})
     baku_batch: int = field(default=32, metadata={"help": "training batch of BAKU and Evo-0 BAKU (their encoder trains: the costly step)"})
-    baku_image_size: int = field(default=128, metadata={"help": "frame size of BAKU and Evo-0 BAKU (the paper: 128)"})
+    baku_aug: str = field(default="none", metadata={"help": "image augmentation of BAKU and Evo-0 BAKU in training: none (BAKU's loader has none) or shift (DrQ random shift, +-4 px)"})
+    baku_image_size: int = field(default=64, metadata={"help": "frame size of BAKU and Evo-0 BAKU (64: a step costs 0.42 s at batch 32 on 2 cores against 1.3 s at the paper's 128, so 3.3x the steps fit the budget; README)"})
     state_steps: int = field(default=8000, metadata={"help": "training steps of each control (8000: at 4000 the state control solved 70% of the held-out wide placements after the reset fix, at 8000 95%; README)"})
     batch: int = field(default=64, metadata={"help": "training batch"})
     loss: str = field(default="l1", metadata={"help": "MLP head loss of every policy: l1 (ACT's; README, learning check) or mse (BAKU's, make train's default)"})
@@ -208,6 +209,9 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     from policy.heads import MLP_LOSSES
     if cfg.loss not in MLP_LOSSES:
         raise ValueError(f"unknown loss {cfg.loss!r}; valid: {', '.join(MLP_LOSSES)}")
+    from policy.baku import AUGS
+    if cfg.baku_aug not in AUGS:
+        raise ValueError(f"unknown baku_aug {cfg.baku_aug!r}; valid: {', '.join(AUGS)}")
     for name in ("episodes", "random_weight_episodes"):
         if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
@@ -237,11 +241,13 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     for policy in policies:
         steps = cfg.state_steps if policy in CONTROLS else cfg.baku_steps if policy in FRAME_POLICIES else cfg.steps
         batch = cfg.baku_batch if policy in FRAME_POLICIES else cfg.batch
-        tc = TrainConfig(policy=policy, head="mlp", head_options=f"loss={cfg.loss}", steps=steps, batch=batch,
+        aug = cfg.baku_aug if policy in FRAME_POLICIES else "none"
+        tc = TrainConfig(policy=policy, head="mlp", head_options=f"loss={cfg.loss}", steps=steps, batch=batch, aug=aug,
                          lr=cfg.lr, seed=cfg.seed, val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
                          log_every=max(1, min(100, steps)))
         ckpt = stages.train(f"train {policy}", tc, stores[policy],
-                            run_dir(f"learncheck_{policy}_{head_tag(cfg)}_s{cfg.seed}_{steps}", root), progress)
+                            run_dir(f"learncheck_{policy}_{head_tag(cfg)}{'' if aug == 'none' else '_' + aug}_s{cfg.seed}_{steps}", root),
+                            progress)
         runs[policy] = ckpt.parent
         episodes = episodes_of(cfg, policy)
         ec = EvalConfig(suite=cfg.suite, ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=episodes,

@@ -152,6 +152,8 @@ def test_learn_check_refuses_an_unknown_loss_and_names_runs_by_it():
         check_config(LearnCheckConfig(loss="huber"))
     with pytest.raises(ValueError, match="random_weight_episodes must be >= 1, got 0"):
         check_config(LearnCheckConfig(random_weight_episodes=0))
+    with pytest.raises(ValueError, match="unknown baku_aug 'crop'; valid: none, shift"):
+        check_config(LearnCheckConfig(baku_aug="crop"))
     assert head_tag(LearnCheckConfig(loss="mse")) == "mlp" and head_tag(LearnCheckConfig(loss="l1")) == "mlp-l1"
 
 
@@ -160,12 +162,13 @@ def test_learn_check_trains_baku_and_evo0_on_their_own_stores(cache_demo_dir, tm
     root = tmp_path / "learn-check" / "fixed"
     shutil.copytree(cache_demo_dir, root / "demos" / "object")
     cfg = LearnCheckConfig(protocol="fixed", tasks="0", n=6, policies="blind,baku,evo0", state_steps=2, baku_steps=2,
-                           baku_batch=2, baku_image_size=32, views="original", episodes=1, max_steps=2, workers=1,
-                           artifacts=str(tmp_path))
+                           baku_batch=2, baku_image_size=32, baku_aug="shift", views="original", episodes=1, max_steps=2,
+                           workers=1, artifacts=str(tmp_path))
     text = run_check(cfg, [], progress=False).read_text()
     summary = json.loads((root / "summary.json").read_text())
     assert set(summary["policies"]) == {"blind", "baku", "evo0"} and summary["policies"]["baku"]["steps"] == 2
     ck = load_checkpoint(root / summary["policies"]["baku"]["run"] / "last.pt")
+    assert "_shift_" in summary["policies"]["baku"]["run"] and "_shift_" not in summary["policies"]["blind"]["run"]
     assert ck["inputs"] == ["images"] and FeatureStore(ck["store"]).image_size == 32 and not FeatureStore(ck["store"]).has_tokens
     assert "| **BAKU" in text and "BAKU (ResNet-18 + FiLM trained from scratch on frames) on `original`" in text
     evo = load_checkpoint(root / summary["policies"]["evo0"]["run"] / "last.pt")     # tokens of the last layer + frames
