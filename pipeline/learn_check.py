@@ -76,6 +76,9 @@ SUITE_DEFAULTS = {"object": {"protocols": PROTOCOLS, "tasks": "0,1", "noise": 0.
 KEEP_RECORDED_BELOW_S = 10.0   # a stage that finds its outputs complete takes seconds: keep the time it ran
 
 
+SCHEDULES = ("constant", "cosine")   # learning-rate schedules of the frame policies in the check
+
+
 @dataclass
 class LearnCheckConfig:
     """Learning check: demos -> features -> train -> eval on two LIBERO-Object (or CALVIN) tasks, with controls."""
@@ -89,6 +92,9 @@ class LearnCheckConfig:
     baku_steps: int = field(default=10000, metadata={"help": "training steps of BAKU and Evo-0 BAKU (policies baku, evo0; 10000 at 64 px: 69 min on 2 cores, BAKU 30% of the held-out wide placements; at 128 px 3000 steps fit, 0%; README)"})
     baku_batch: int = field(default=32, metadata={"help": "training batch of BAKU and Evo-0 BAKU (their encoder trains: the costly step)"})
     baku_aug: str = field(default="none", metadata={"help": "image augmentation of BAKU and Evo-0 BAKU in training: none (BAKU's loader has none) or shift (DrQ random shift, +-4 px)"})
+    baku_lr: Optional[float] = field(default=None, metadata={"help": "peak learning rate of BAKU and Evo-0 BAKU (default: lr)"})
+    baku_schedule: str = field(default="constant", metadata={"help": "learning-rate schedule of BAKU and Evo-0 BAKU: constant (BAKU's) or cosine (linear warm-up over baku_warmup steps, then cosine decay to 0)"})
+    baku_warmup: int = field(default=500, metadata={"help": "warm-up steps of baku_schedule cosine"})
     baku_image_size: int = field(default=64, metadata={"help": "frame size of BAKU and Evo-0 BAKU (64: a step costs 0.42 s at batch 32 on 2 cores against 1.3 s at the paper's 128, so 3.3x the steps fit the budget; README)"})
     state_steps: int = field(default=8000, metadata={"help": "training steps of each control (8000: at 4000 the state control solved 70% of the held-out wide placements after the reset fix, at 8000 95%; README)"})
     batch: int = field(default=64, metadata={"help": "training batch"})
@@ -212,6 +218,12 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     from policy.baku import AUGS
     if cfg.baku_aug not in AUGS:
         raise ValueError(f"unknown baku_aug {cfg.baku_aug!r}; valid: {', '.join(AUGS)}")
+    if cfg.baku_schedule not in SCHEDULES:
+        raise ValueError(f"unknown baku_schedule {cfg.baku_schedule!r}; valid: {', '.join(SCHEDULES)}")
+    if cfg.baku_lr is not None and not cfg.baku_lr > 0:
+        raise ValueError(f"baku_lr must be > 0, got {cfg.baku_lr}")
+    if cfg.baku_schedule == "cosine" and not 0 <= cfg.baku_warmup < cfg.baku_steps:
+        raise ValueError(f"baku_warmup must be in [0, baku_steps={cfg.baku_steps}), got {cfg.baku_warmup}")
     for name in ("episodes", "random_weight_episodes"):
         if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
@@ -219,6 +231,14 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     if not policies or any(p not in POLICIES for p in policies):
         raise ValueError(f"policies {cfg.policies!r}: valid entries are {', '.join(POLICIES)}")
     return policies
+
+
+def recipe_tag(aug: str, lr: float, default_lr: float, warmup: int, cosine: bool) -> str:
+    """The run-name part of a training recipe that differs from the check's default ('' when none does):
+    `_shift`, `_lr0.0003`, `_cos500` (cosine decay after 500 warm-up steps), so runs of different recipes
+    never share a run folder (README, learning check)."""
+    return (("" if aug == "none" else f"_{aug}") + ("" if lr == default_lr else f"_lr{lr:g}")
+            + (f"_cos{warmup}" if cosine else ""))
 
 
 def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bool = True) -> Path:
@@ -241,12 +261,16 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     for policy in policies:
         steps = cfg.state_steps if policy in CONTROLS else cfg.baku_steps if policy in FRAME_POLICIES else cfg.steps
         batch = cfg.baku_batch if policy in FRAME_POLICIES else cfg.batch
-        aug = cfg.baku_aug if policy in FRAME_POLICIES else "none"
+        frames = policy in FRAME_POLICIES
+        aug = cfg.baku_aug if frames else "none"
+        lr = cfg.baku_lr if frames and cfg.baku_lr is not None else cfg.lr
+        cosine = frames and cfg.baku_schedule == "cosine"
         tc = TrainConfig(policy=policy, head="mlp", head_options=f"loss={cfg.loss}", steps=steps, batch=batch, aug=aug,
-                         lr=cfg.lr, seed=cfg.seed, val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
+                         lr=lr, warmup=cfg.baku_warmup if cosine else 0, cosine=cosine, seed=cfg.seed,
+                         val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
                          log_every=max(1, min(100, steps)))
         ckpt = stages.train(f"train {policy}", tc, stores[policy],
-                            run_dir(f"learncheck_{policy}_{head_tag(cfg)}{'' if aug == 'none' else '_' + aug}_s{cfg.seed}_{steps}", root),
+                            run_dir(f"learncheck_{policy}_{head_tag(cfg)}{recipe_tag(aug, lr, cfg.lr, tc.warmup, cosine)}_s{cfg.seed}_{steps}", root),
                             progress)
         runs[policy] = ckpt.parent
         episodes = episodes_of(cfg, policy)
@@ -352,7 +376,10 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     lines += ["", "Verdicts (computed from the episodes above):", "", *verdicts(res, views), ""]
     for policy, s in summary["policies"].items():
         target = TARGETS.get(policy)
-        lines.append(f"* {POLICY_LABEL[policy]}: {s['steps']} steps, MLP head ({cfg.loss.upper()} loss), train loss {s['train_loss_first']:.4f} -> "
+        recipe = (f", batch {cfg.baku_batch}, {cfg.baku_image_size} px, lr {cfg.baku_lr or cfg.lr:g} "
+                  + (f"(warm-up {cfg.baku_warmup}, cosine to 0)" if cfg.baku_schedule == "cosine" else "constant")
+                  + f", augmentation {cfg.baku_aug}") if policy in FRAME_POLICIES else ""
+        lines.append(f"* {POLICY_LABEL[policy]}: {s['steps']} steps{recipe}, MLP head ({cfg.loss.upper()} loss), train loss {s['train_loss_first']:.4f} -> "
                      f"{s['train_loss_last']:.4f}" + (f", validation {s['val_loss_last']:.4f}" if s["val_loss_last"] else "")
                      + (f"; target >= {100 * target:.0f}% on `{views[0]}`: {'met' if s['success'][views[0]] >= target else 'NOT met'}"
                         if target is not None else "; no target (random weights)" if policy in RANDOM_WEIGHT_POLICIES else "")

@@ -154,6 +154,16 @@ def test_learn_check_refuses_an_unknown_loss_and_names_runs_by_it():
         check_config(LearnCheckConfig(random_weight_episodes=0))
     with pytest.raises(ValueError, match="unknown baku_aug 'crop'; valid: none, shift"):
         check_config(LearnCheckConfig(baku_aug="crop"))
+    with pytest.raises(ValueError, match="unknown baku_schedule 'step'; valid: constant, cosine"):
+        check_config(LearnCheckConfig(baku_schedule="step"))
+    with pytest.raises(ValueError, match="baku_lr must be > 0, got 0.0"):
+        check_config(LearnCheckConfig(baku_lr=0.0))
+    with pytest.raises(ValueError, match=r"baku_warmup must be in \[0, baku_steps=100\), got 100"):
+        check_config(LearnCheckConfig(baku_schedule="cosine", baku_steps=100, baku_warmup=100))
+    check_config(LearnCheckConfig(baku_steps=100, baku_warmup=100))        # warm-up unused by the constant schedule
+    from pipeline.learn_check import recipe_tag
+    assert recipe_tag("none", 1e-4, 1e-4, 0, False) == ""
+    assert recipe_tag("shift", 3e-4, 1e-4, 500, True) == "_shift_lr0.0003_cos500"
     assert head_tag(LearnCheckConfig(loss="mse")) == "mlp" and head_tag(LearnCheckConfig(loss="l1")) == "mlp-l1"
 
 
@@ -162,13 +172,22 @@ def test_learn_check_trains_baku_and_evo0_on_their_own_stores(cache_demo_dir, tm
     root = tmp_path / "learn-check" / "fixed"
     shutil.copytree(cache_demo_dir, root / "demos" / "object")
     cfg = LearnCheckConfig(protocol="fixed", tasks="0", n=6, policies="blind,baku,evo0", state_steps=2, baku_steps=2,
-                           baku_batch=2, baku_image_size=32, baku_aug="shift", views="original", episodes=1, max_steps=2,
-                           workers=1, artifacts=str(tmp_path))
+                           baku_batch=2, baku_image_size=32, baku_aug="shift", baku_lr=3e-4, baku_schedule="cosine",
+                           baku_warmup=1, views="original", episodes=1, max_steps=2, workers=1, artifacts=str(tmp_path))
     text = run_check(cfg, [], progress=False).read_text()
     summary = json.loads((root / "summary.json").read_text())
     assert set(summary["policies"]) == {"blind", "baku", "evo0"} and summary["policies"]["baku"]["steps"] == 2
     ck = load_checkpoint(root / summary["policies"]["baku"]["run"] / "last.pt")
-    assert "_shift_" in summary["policies"]["baku"]["run"] and "_shift_" not in summary["policies"]["blind"]["run"]
+    assert "_shift_lr0.0003_cos1_" in summary["policies"]["baku"]["run"]
+    assert summary["policies"]["blind"]["run"].endswith("learncheck_blind_mlp-l1_s0_2")   # the control's recipe is untouched
+    tc = ck["train_config"]
+    assert (tc["lr"], tc["warmup"], tc["cosine"], tc["aug"]) == (3e-4, 1, True, "shift")
+    blind_tc = load_checkpoint(root / summary["policies"]["blind"]["run"] / "last.pt")["train_config"]
+    assert (blind_tc["lr"], blind_tc["warmup"], blind_tc["cosine"]) == (1e-4, 0, False)
+    lrs = [json.loads(x)["lr"] for x in (root / summary["policies"]["baku"]["run"] / "metrics.jsonl").read_text().splitlines()
+           if '"lr"' in x]
+    assert lrs and lrs[-1] < 3e-4                                                     # decayed after the warm-up step
+    assert "lr 0.0003 (warm-up 1, cosine to 0), augmentation shift" in text
     assert ck["inputs"] == ["images"] and FeatureStore(ck["store"]).image_size == 32 and not FeatureStore(ck["store"]).has_tokens
     assert "| **BAKU" in text and "BAKU (ResNet-18 + FiLM trained from scratch on frames) on `original`" in text
     evo = load_checkpoint(root / summary["policies"]["evo0"]["run"] / "last.pt")     # tokens of the last layer + frames
