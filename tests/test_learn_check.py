@@ -184,9 +184,10 @@ def test_learn_check_trains_baku_and_evo0_on_their_own_stores(cache_demo_dir, tm
     assert (tc["lr"], tc["warmup"], tc["cosine"], tc["aug"]) == (3e-4, 1, True, "shift")
     blind_tc = load_checkpoint(root / summary["policies"]["blind"]["run"] / "last.pt")["train_config"]
     assert (blind_tc["lr"], blind_tc["warmup"], blind_tc["cosine"]) == (1e-4, 0, False)
-    lrs = [json.loads(x)["lr"] for x in (root / summary["policies"]["baku"]["run"] / "metrics.jsonl").read_text().splitlines()
-           if '"lr"' in x]
-    assert lrs and lrs[-1] < 3e-4                                                     # decayed after the warm-up step
+    from policy.training import TrainConfig, lr_at                                    # the schedule the recipe trains with
+    recipe = TrainConfig(**{**tc, "steps": 8000, "warmup": 500})
+    assert lr_at(0, recipe) == pytest.approx(3e-4 / 500) and lr_at(500, recipe) == pytest.approx(3e-4)
+    assert lr_at(7999, recipe) < 1e-9
     assert "lr 0.0003 (warm-up 1, cosine to 0), augmentation shift" in text
     assert ck["inputs"] == ["images"] and FeatureStore(ck["store"]).image_size == 32 and not FeatureStore(ck["store"]).has_tokens
     assert "| **BAKU" in text and "BAKU (ResNet-18 + FiLM trained from scratch on frames) on `original`" in text
