@@ -241,6 +241,16 @@ def recipe_tag(aug: str, lr: float, default_lr: float, warmup: int, cosine: bool
             + (f"_cos{warmup}" if cosine else ""))
 
 
+def train_recipe(cfg: LearnCheckConfig, policy: str) -> dict:
+    """The optimiser and augmentation settings `policy` trains with: the frame policies take the baku_*
+    recipe, the controls and GeoAware `lr`, constant, no augmentation (one place for the run and its report)."""
+    if policy not in FRAME_POLICIES:
+        return {"aug": "none", "lr": cfg.lr, "warmup": 0, "cosine": False}
+    cosine = cfg.baku_schedule == "cosine"
+    return {"aug": cfg.baku_aug, "lr": cfg.lr if cfg.baku_lr is None else cfg.baku_lr,
+            "warmup": cfg.baku_warmup if cosine else 0, "cosine": cosine}
+
+
 def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bool = True) -> Path:
     from policy.training import TrainConfig, plot_losses
 
@@ -261,16 +271,12 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     for policy in policies:
         steps = cfg.state_steps if policy in CONTROLS else cfg.baku_steps if policy in FRAME_POLICIES else cfg.steps
         batch = cfg.baku_batch if policy in FRAME_POLICIES else cfg.batch
-        frames = policy in FRAME_POLICIES
-        aug = cfg.baku_aug if frames else "none"
-        lr = cfg.baku_lr if frames and cfg.baku_lr is not None else cfg.lr
-        cosine = frames and cfg.baku_schedule == "cosine"
-        tc = TrainConfig(policy=policy, head="mlp", head_options=f"loss={cfg.loss}", steps=steps, batch=batch, aug=aug,
-                         lr=lr, warmup=cfg.baku_warmup if cosine else 0, cosine=cosine, seed=cfg.seed,
-                         val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
+        recipe = train_recipe(cfg, policy)
+        tc = TrainConfig(policy=policy, head="mlp", head_options=f"loss={cfg.loss}", steps=steps, batch=batch, **recipe,
+                         seed=cfg.seed, val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
                          log_every=max(1, min(100, steps)))
         ckpt = stages.train(f"train {policy}", tc, stores[policy],
-                            run_dir(f"learncheck_{policy}_{head_tag(cfg)}{recipe_tag(aug, lr, cfg.lr, tc.warmup, cosine)}_s{cfg.seed}_{steps}", root),
+                            run_dir(f"learncheck_{policy}_{head_tag(cfg)}{recipe_tag(tc.aug, tc.lr, cfg.lr, tc.warmup, tc.cosine)}_s{cfg.seed}_{steps}", root),
                             progress)
         runs[policy] = ckpt.parent
         episodes = episodes_of(cfg, policy)
@@ -376,9 +382,10 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     lines += ["", "Verdicts (computed from the episodes above):", "", *verdicts(res, views), ""]
     for policy, s in summary["policies"].items():
         target = TARGETS.get(policy)
-        recipe = (f", batch {cfg.baku_batch}, {cfg.baku_image_size} px, lr {cfg.baku_lr or cfg.lr:g} "
-                  + (f"(warm-up {cfg.baku_warmup}, cosine to 0)" if cfg.baku_schedule == "cosine" else "constant")
-                  + f", augmentation {cfg.baku_aug}") if policy in FRAME_POLICIES else ""
+        r = train_recipe(cfg, policy)
+        recipe = (f", batch {cfg.baku_batch}, {cfg.baku_image_size} px, lr {r['lr']:g} "
+                  + (f"(warm-up {r['warmup']}, cosine to 0)" if r["cosine"] else "constant")
+                  + f", augmentation {r['aug']}") if policy in FRAME_POLICIES else ""
         lines.append(f"* {POLICY_LABEL[policy]}: {s['steps']} steps{recipe}, MLP head ({cfg.loss.upper()} loss), train loss {s['train_loss_first']:.4f} -> "
                      f"{s['train_loss_last']:.4f}" + (f", validation {s['val_loss_last']:.4f}" if s["val_loss_last"] else "")
                      + (f"; target >= {100 * target:.0f}% on `{views[0]}`: {'met' if s['success'][views[0]] >= target else 'NOT met'}"
