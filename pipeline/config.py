@@ -36,5 +36,5 @@ def parse(cls, argv: list[str] | None, prog: str | None = None, description: str
             f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
         p.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=_caster(hints[f.name]),
                        default=default, required=f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING,
-                       help=f"{f.metadata.get('help', '')} (default: {default})")
+                       help=f"{f.metadata.get('help', '')} (default: {default})".replace("%", "%%"))  # argparse %-formats help
     return cls(**vars(p.parse_args(argv)))

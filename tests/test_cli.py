@@ -79,6 +79,19 @@ def test_dataclass_flags_get_their_annotated_types():
         parse(C, ["--b", "seven"])
 
 
+@pytest.mark.parametrize("stage", sorted(__import__("pipeline.__main__", fromlist=["STAGES"]).STAGES))
+def test_every_stage_help_lists_its_options(stage, capsys):
+    """`python -m pipeline <stage> --help` exits 0 with the usage and each option's help, a '%' in a help
+    text included (argparse %-formats help strings: learn-check's '30% of ...' once crashed it)."""
+    import importlib
+    from pipeline.__main__ import STAGES
+    with pytest.raises(SystemExit) as e:
+        importlib.import_module(STAGES[stage][0]).main(["--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0
+    assert out.startswith("usage: make ") and "--" in out and "(default: " in out
+
+
 def test_artifact_paths_keep_the_layout(tmp_path):
     """pipeline/paths.py: the folders the stages used to build by hand, unchanged."""
     from pipeline import paths
