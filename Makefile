@@ -76,11 +76,11 @@ demo: setup
 
 # ~2 h on 2 CPU cores (116 min measured 2026-12-22 on an AVX2 machine; README): demos, features, state and blind controls, the vision policy, evaluation (issues 9, 14)
 learn-check: setup
-	$(PY) -m pipeline learn-check $(call opt,suite,$(SUITE)) $(call opt,protocol,$(PROTOCOL)) $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,noise,$(NOISE)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,loss,$(LOSS)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,random-weight-episodes,$(RW_EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS)) $(call opt,baku-aug,$(AUG)) $(call opt,baku-steps,$(BAKU_STEPS)) $(call opt,baku-lr,$(BAKU_LR)) $(call opt,baku-schedule,$(SCHEDULE))
+	$(PY) -m pipeline learn-check $(call opt,suite,$(SUITE)) $(call opt,protocol,$(PROTOCOL)) $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,noise,$(NOISE)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,loss,$(LOSS)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,random-weight-episodes,$(RW_EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS)) $(call opt,baku-aug,$(AUG)) $(call opt,baku-steps,$(BAKU_STEPS)) $(call opt,baku-lr,$(BAKU_LR)) $(call opt,baku-schedule,$(SCHEDULE)) $(call opt,baku-warmup,$(WARMUP)) $(call opt,baku-image-size,$(BAKU_SIZE)) $(call opt,baku-batch,$(BAKU_BATCH))
 
 help:
 	@echo "make demo                        the whole pipeline small (random-weight backbone: a smoke run)"
-	@echo "make learn-check [SUITE=object|calvin] [PROTOCOL=wide|fixed|seeded] [N=..] [NOISE=..] [POLICY=state,blind,geoaware[,baku][,evo0]] [STEPS=..] [STATE_STEPS=8000] [LOSS=l1|mse] [AUG=none|shift] [BAKU_STEPS=10000] [BAKU_LR=..] [SCHEDULE=constant|cosine] [SEED=0] [RW_EPISODES=..]   does the loop learn, does it see? (~2 h on 2 cores)"
+	@echo "make learn-check [SUITE=object|calvin] [PROTOCOL=wide|fixed|seeded] [N=..] [NOISE=..] [POLICY=state,blind,geoaware[,baku][,evo0]] [STEPS=..] [STATE_STEPS=8000] [LOSS=l1|mse] [AUG=none|shift] [BAKU_STEPS=10000] [BAKU_LR=..] [SCHEDULE=constant|cosine] [WARMUP=500] [BAKU_SIZE=64] [BAKU_BATCH=32] [SEED=0] [RW_EPISODES=..]   does the loop learn, does it see? (~2 h on 2 cores)"
 	@echo "make setup                       create .venv and install everything (idempotent)"
 	@echo "make test                        run the test suite (sets up first if needed)"
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
