@@ -1,4 +1,5 @@
 """Stage commands: `make render` end to end on a recorded demo, and one-line errors for bad input."""
+import importlib
 import os
 import subprocess
 import sys
@@ -7,6 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
+from pipeline.__main__ import STAGES
 from pipeline.paths import REPO_ROOT
 from sims.demos import DemoFile, view_path
 
@@ -79,12 +81,10 @@ def test_dataclass_flags_get_their_annotated_types():
         parse(C, ["--b", "seven"])
 
 
-@pytest.mark.parametrize("stage", sorted(__import__("pipeline.__main__", fromlist=["STAGES"]).STAGES))
+@pytest.mark.parametrize("stage", sorted(STAGES))
 def test_every_stage_help_lists_its_options(stage, capsys):
     """`python -m pipeline <stage> --help` exits 0 with the usage and each option's help, a '%' in a help
     text included (argparse %-formats help strings: learn-check's '30% of ...' once crashed it)."""
-    import importlib
-    from pipeline.__main__ import STAGES
     with pytest.raises(SystemExit) as e:
         importlib.import_module(STAGES[stage][0]).main(["--help"])
     out = capsys.readouterr().out
