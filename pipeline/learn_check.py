@@ -233,12 +233,17 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     return policies
 
 
-def recipe_tag(aug: str, lr: float, default_lr: float, warmup: int, cosine: bool) -> str:
+def recipe_tag(aug: str, lr: float, default_lr: float, warmup: int, cosine: bool, size: int | None = None,
+               batch: int | None = None) -> str:
     """The run-name part of a training recipe that differs from the check's default ('' when none does):
-    `_shift`, `_lr0.0003`, `_cos500` (cosine decay after 500 warm-up steps), so runs of different recipes
-    never share a run folder (README, learning check)."""
+    `_shift`, `_lr0.0003`, `_cos500` (cosine decay after 500 warm-up steps), and for the frame policies
+    `_128px` and `_b16` (frame size and batch other than LearnCheckConfig's), so runs of different recipes
+    never share a run folder: a 128 px run never resumes a 64 px checkpoint (README, learning check)."""
+    defaults = LearnCheckConfig()
     return (("" if aug == "none" else f"_{aug}") + ("" if lr == default_lr else f"_lr{lr:g}")
-            + (f"_cos{warmup}" if cosine else ""))
+            + (f"_cos{warmup}" if cosine else "")
+            + ("" if size in (None, defaults.baku_image_size) else f"_{size}px")
+            + ("" if batch in (None, defaults.baku_batch) else f"_b{batch}"))
 
 
 def train_recipe(cfg: LearnCheckConfig, policy: str) -> dict:
@@ -272,11 +277,13 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
         steps = cfg.state_steps if policy in CONTROLS else cfg.baku_steps if policy in FRAME_POLICIES else cfg.steps
         batch = cfg.baku_batch if policy in FRAME_POLICIES else cfg.batch
         recipe = train_recipe(cfg, policy)
+        tag = recipe_tag(recipe["aug"], recipe["lr"], cfg.lr, recipe["warmup"], recipe["cosine"],
+                         *((cfg.baku_image_size, batch) if policy in FRAME_POLICIES else ()))
         tc = TrainConfig(policy=policy, head="mlp", head_options=f"loss={cfg.loss}", steps=steps, batch=batch, **recipe,
                          seed=cfg.seed, val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
                          log_every=max(1, min(100, steps)))
         ckpt = stages.train(f"train {policy}", tc, stores[policy],
-                            run_dir(f"learncheck_{policy}_{head_tag(cfg)}{recipe_tag(tc.aug, tc.lr, cfg.lr, tc.warmup, tc.cosine)}_s{cfg.seed}_{steps}", root),
+                            run_dir(f"learncheck_{policy}_{head_tag(cfg)}{tag}_s{cfg.seed}_{steps}", root),
                             progress)
         runs[policy] = ckpt.parent
         episodes = episodes_of(cfg, policy)

@@ -164,6 +164,9 @@ def test_learn_check_refuses_an_unknown_loss_and_names_runs_by_it():
     from pipeline.learn_check import recipe_tag
     assert recipe_tag("none", 1e-4, 1e-4, 0, False) == ""
     assert recipe_tag("shift", 3e-4, 1e-4, 500, True) == "_shift_lr0.0003_cos500"
+    assert recipe_tag("none", 1e-4, 1e-4, 0, False, 64, 32) == ""                  # the frame policies' defaults
+    assert recipe_tag("none", 1e-4, 1e-4, 0, False, 128, 32) == "_128px"           # never resumes a 64 px run
+    assert recipe_tag("none", 1e-4, 1e-4, 0, False, 128, 16) == "_128px_b16"
     assert head_tag(LearnCheckConfig(loss="mse")) == "mlp" and head_tag(LearnCheckConfig(loss="l1")) == "mlp-l1"
 
 
@@ -178,7 +181,7 @@ def test_learn_check_trains_baku_and_evo0_on_their_own_stores(cache_demo_dir, tm
     summary = json.loads((root / "summary.json").read_text())
     assert set(summary["policies"]) == {"blind", "baku", "evo0"} and summary["policies"]["baku"]["steps"] == 2
     ck = load_checkpoint(root / summary["policies"]["baku"]["run"] / "last.pt")
-    assert "_shift_lr0.0003_cos1_" in summary["policies"]["baku"]["run"]
+    assert summary["policies"]["baku"]["run"].endswith("learncheck_baku_mlp-l1_shift_lr0.0003_cos1_32px_b2_s0_2")
     assert summary["policies"]["blind"]["run"].endswith("learncheck_blind_mlp-l1_s0_2")   # the control's recipe is untouched
     tc = ck["train_config"]
     assert (tc["lr"], tc["warmup"], tc["cosine"], tc["aug"]) == (3e-4, 1, True, "shift")
