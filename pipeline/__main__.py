@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import signal
 import sys
 
 from sims.threads import passive_openmp
@@ -36,6 +37,10 @@ def usage() -> str:
     return "\n".join(lines)
 
 
+def interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] in ("-h", "--help"):
@@ -55,7 +60,10 @@ def main(argv: list[str] | None = None) -> int:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"error: {msg}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
+        if getattr(e, "signum", None) is not None:       # policy.training.TrainingStopped: its checkpoint is written
+            print(f"interrupted: {e}", file=sys.stderr)
+            return 128 + e.signum
         kept = ("nothing of this import was kept (it is all or nothing)" if stage == "import"
                 else "finished files are kept, partial ones were removed")
         print(f"interrupted: {kept}", file=sys.stderr)
@@ -64,4 +72,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    signal.signal(signal.SIGTERM, interrupt)   # a SIGTERM (preemption, `kill`) unwinds as Ctrl-C does: partial
+    sys.exit(main())                            # files are removed, a training writes its checkpoint first

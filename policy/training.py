@@ -12,6 +12,10 @@ the RNG states are checkpointed. A call on a run that is already complete return
 Under torchrun (WORLD_SIZE > 1) it trains with DDP, each rank sampling its own stream of batches;
 rank 0 writes checkpoints and metrics. At the end the ranks compare a checksum of their weights and
 the checkpoint records them (`ddp`), so a broken gradient sync is visible.
+
+A first SIGTERM (a scheduler's preemption, `kill`) or SIGINT (Ctrl-C) stops the loop gracefully: the step
+in flight finishes, `last.pt` is written at that step and `TrainingStopped` is raised, so `resume=True`
+loses nothing; a second signal stops at once (StopSignal). Under DDP the ranks agree on the step to stop.
 """
 from __future__ import annotations
 
@@ -19,6 +23,8 @@ import dataclasses
 import json
 import math
 import os
+import signal
+import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -38,6 +44,43 @@ from .factory import POLICIES, build_policy
 from .geoaware import PolicyConfig
 from .heads import HEADS
 from .train_config import TrainConfig, finished_run
+
+
+class TrainingStopped(KeyboardInterrupt):
+    """Training stopped on a signal after writing its checkpoint; `signum` is the signal's number."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message, signum)
+        self.signum = signum
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+class StopSignal:
+    """While entered (in the main thread; elsewhere it does nothing): the first SIGTERM or SIGINT sets
+    `requested` and puts the previous handler back, so a second signal acts at once; on exit every
+    handler is restored."""
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.requested: int | None = None
+        self.previous: dict[int, object] = {}
+
+    def _handle(self, signum, frame) -> None:
+        self.requested = signum
+        signal.signal(signum, self.previous[signum])
+
+    def __enter__(self) -> "StopSignal":
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self.previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+        self.previous = {}
 
 
 # ---- pieces ---------------------------------------------------------------------------------------
@@ -402,6 +445,15 @@ class Trainer:
             print(f"WARNING: DDP ranks' weights differ after training: checksums {sums}")
         return {"world": self.world, "weight_checksums": sums}
 
+    def stop_requested(self, stop: StopSignal) -> int | None:
+        """The signal that asks to stop after this step, on any rank (None: go on); under DDP every rank
+        takes part in one tiny all-reduce per step, so they all stop at the same step."""
+        if self.world == 1:
+            return stop.requested
+        flag = torch.tensor([stop.requested or 0], dtype=torch.int64, device=self.device)
+        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+        return int(flag) or None
+
     def loop(self, model, opt, start: int) -> None:
         cfg = self.cfg
         autocast = torch.autocast("cuda", dtype=torch.bfloat16) if self.device.type == "cuda" else \
@@ -415,7 +467,7 @@ class Trainer:
         last_good = start
         t_log, n_log, loss_acc = time.perf_counter(), 0, 0.0
         prefetch = Prefetcher(self.batches.batch, start, cfg.steps)
-        with open(self.metrics_path, "a") if self.rank == 0 else open(os.devnull, "w") as mlog:
+        with open(self.metrics_path, "a") if self.rank == 0 else open(os.devnull, "w") as mlog, StopSignal() as stop:
             for step in range(start, cfg.steps):
                 lr = lr_at(step, cfg)
                 for g in opt.param_groups:
@@ -455,6 +507,15 @@ class Trainer:
                 if s % cfg.ckpt_every == 0 or is_last:
                     self.checkpoint(opt, s, self.ddp_summary() if is_last else None)
                     last_good = s
+                signum = self.stop_requested(stop)
+                if signum is not None and not is_last:
+                    if last_good != s:
+                        self.checkpoint(opt, s)
+                    bar.close()
+                    prefetch.close()
+                    name = signal.Signals(signum).name
+                    raise TrainingStopped(f"training stopped by {name} after step {s} of {cfg.steps}; {self.ckpt_path} "
+                                          f"holds step {s}: rerun with --resume 1 to continue", signum)
         bar.close()
         prefetch.close()
 

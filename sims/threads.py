@@ -47,7 +47,8 @@ def spinning_environ(environ: dict[str, str] | None = None) -> dict[str, str]:
 
 def run_alone(fn, *args, **kwargs):
     """fn(*args, **kwargs) in a fresh (spawned) process with `spinning_environ()`; returns its result and
-    re-raises its exception. For work that has the cores to itself (a training between simulator stages):
+    re-raises its exception; interrupted while it waits (Ctrl-C, or a SIGTERM the CLI turns into one), it sends
+    the process a SIGTERM and waits for it to end. For work that has the cores to itself (a training between simulator stages):
     its torch threads spin instead of sleeping at every barrier. fn and its arguments must pickle."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -68,6 +69,11 @@ def run_alone(fn, *args, **kwargs):
         except BrokenProcessPool as e:
             raise WorkerDied(f"{getattr(fn, '__name__', fn)} ran in its own process, which ended before it returned "
                              f"(killed, or out of memory?): {e}") from None
+        except BaseException:
+            if not future.done():      # interrupted while waiting: pass a SIGTERM on (a training checkpoints and stops)
+                for proc in list(pool._processes.values()):
+                    proc.terminate()
+            raise
 
 
 def simulator_process() -> None:

@@ -52,3 +52,21 @@ def test_run_alone_errors_reach_the_caller(environ):
         threads.run_alone(int, "x")
     with pytest.raises(WorkerDied, match="_exit ran in its own process"):
         threads.run_alone(os._exit, 3)
+
+
+def test_run_alone_interrupted_while_it_waits_passes_a_sigterm_on(environ):
+    import signal
+    import time
+
+    def ctrl_c(signum, frame):
+        raise KeyboardInterrupt
+    before = signal.signal(signal.SIGALRM, ctrl_c)
+    t = time.perf_counter()
+    try:
+        signal.setitimer(signal.ITIMER_REAL, 3.0)                   # Ctrl-C in the parent while the child sleeps
+        with pytest.raises(KeyboardInterrupt):
+            threads.run_alone(time.sleep, 60)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, before)
+    assert time.perf_counter() - t < 30                              # the child got the SIGTERM: not its 60 s

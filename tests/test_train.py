@@ -249,3 +249,93 @@ def test_rerun_on_a_finished_run_stops_before_building_anything(tiny_store, tmp_
     assert f"{ckpt} is complete (4 steps, 4 asked); nothing to do" in r.stdout and "early exit ok" in r.stdout
     assert {p.name: p.stat().st_mtime_ns for p in ckpt.parent.iterdir()} == before                  # nothing rewritten
     print(f"train rerun on a finished run: {took:.2f} s wall (fresh interpreter)")
+
+
+def test_a_sigterm_stops_after_the_step_in_flight_with_its_checkpoint_and_resume_loses_nothing(tiny_store, tmp_path,
+                                                                                                 monkeypatch):
+    import os
+    import signal
+
+    import policy.training as T
+    full = train_run(tiny_store, tmp_path / "full", val_every=100)
+    real, calls = T.to_torch, {"n": 0}
+
+    def signalled(batch, device="cpu", dtype=torch.float32):
+        calls["n"] += 1
+        if calls["n"] == 8:                                          # a scheduler's SIGTERM during step 8
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(batch, device, dtype)
+
+    monkeypatch.setattr(T, "to_torch", signalled)
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(T.TrainingStopped, match=r"stopped by SIGTERM after step 8 of 12; .*last.pt holds step 8") as e:
+        train_run(tiny_store, tmp_path / "part", val_every=100)      # checkpoints every 6: step 8 is the signal's
+    assert e.value.signum == signal.SIGTERM and signal.getsignal(signal.SIGTERM) is before   # the handler is restored
+    assert load_checkpoint(tmp_path / "part" / "last.pt")["step"] == 8
+    monkeypatch.undo()
+    resumed = train_run(tiny_store, tmp_path / "part", val_every=100, resume=True)
+    assert [x["train_loss"] for x in rows(full.parent)] == [x["train_loss"] for x in rows(resumed.parent)]
+    sa, sb = load_checkpoint(full)["model"], load_checkpoint(resumed)["model"]
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_stop_signal_takes_the_first_signal_and_lets_the_second_through():
+    import os
+    import signal
+    import time
+
+    from policy.training import StopSignal
+    with StopSignal() as stop:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)
+        assert stop.requested == signal.SIGINT                       # noted, the loop goes on
+        with pytest.raises(KeyboardInterrupt):                        # a second Ctrl-C: at once
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def rank_pid(launcher: int, rank: int) -> int:
+    """The pid of torchrun's worker process of `rank` (read from /proc: children and their RANK)."""
+    from pathlib import Path
+    kids = [int(k) for t in Path(f"/proc/{launcher}/task").iterdir() for k in (t / "children").read_text().split()]
+    for k in kids:
+        env = Path(f"/proc/{k}/environ").read_bytes().split(b"\0")
+        if f"RANK={rank}".encode() in env:
+            return k
+    raise AssertionError(f"no worker of rank {rank} among {kids}")
+
+
+@pytest.mark.parametrize("ranks", [1, 2])
+def test_sigterm_to_the_cli_or_to_one_ddp_rank_stops_every_rank_at_one_checkpointed_step(tiny_store, tmp_path, ranks):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    launcher = ([str(Path(sys.executable).parent / "torchrun"), "--standalone", f"--nproc_per_node={ranks}"]
+                if ranks > 1 else [sys.executable])
+    run = tmp_path / "runs" / "stop"
+    p = subprocess.Popen(launcher + ["-m", "pipeline", "train", "--suite", "object", "--store", str(tiny_store),
+                                     "--steps", "100000", "--batch", "4", "--log-every", "1", "--val-every", "100000",
+                                     "--ckpt-every", "100000", "--run-name", "stop", "--artifacts", str(tmp_path)],
+                         cwd=Path(__file__).resolve().parent.parent, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    deadline = time.time() + 240
+    while not ((run / "metrics.jsonl").exists() and len(rows(run)) >= 3) and time.time() < deadline and p.poll() is None:
+        time.sleep(0.5)
+    if ranks == 1:
+        p.send_signal(signal.SIGTERM)
+    else:                                  # one rank only: the other stops at the same step, or it would hang
+        os.kill(rank_pid(p.pid, 1), signal.SIGTERM)
+    try:
+        out, err = p.communicate(timeout=120)
+    finally:
+        p.kill()
+    assert p.returncode != 0 and "training stopped by SIGTERM after step" in err, err[-2000:]
+    step = load_checkpoint(run / "last.pt")["step"]
+    assert 3 <= step < 100000 and rows(run)[-1]["step"] == step            # the step in flight, written before exit
+    assert err.count(f"interrupted: training stopped by SIGTERM after step {step} of 100000") == ranks   # ranks agree
+    if ranks == 1:
+        assert p.returncode == 128 + signal.SIGTERM
