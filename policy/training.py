@@ -60,7 +60,7 @@ class TrainingStopped(KeyboardInterrupt):
 class StopSignal:
     """While entered (in the main thread; elsewhere it does nothing): the first SIGTERM or SIGINT sets
     `requested` and puts the previous handler back, so a second signal acts at once; on exit every
-    handler is restored."""
+    handler is restored. An ignored signal stays ignored (SIGINT in a shell's `cmd &` job)."""
     SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
     def __init__(self):
@@ -74,7 +74,8 @@ class StopSignal:
     def __enter__(self) -> "StopSignal":
         if threading.current_thread() is threading.main_thread():
             for sig in self.SIGNALS:
-                self.previous[sig] = signal.signal(sig, self._handle)
+                if signal.getsignal(sig) is not signal.SIG_IGN:   # e.g. SIGINT in a shell's background job
+                    self.previous[sig] = signal.signal(sig, self._handle)
         return self
 
     def __exit__(self, *exc) -> None:

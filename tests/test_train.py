@@ -293,6 +293,14 @@ def test_stop_signal_takes_the_first_signal_and_lets_the_second_through():
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(1)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    signal.signal(signal.SIGINT, signal.SIG_IGN)                     # a shell's background job ignores SIGINT
+    try:
+        with StopSignal() as stop:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+            assert stop.requested is None
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def rank_pid(launcher: int, rank: int) -> int:
