@@ -491,8 +491,10 @@ class Trainer:
                 n_log += 1
                 bar.update(1)
                 is_last = s == cfg.steps
+                signum = self.stop_requested(stop)
+                stopping = signum is not None and not is_last     # a signal: log and checkpoint this step, then stop
                 val = self.validate(model, autocast) if (s % cfg.val_every == 0 or is_last) else None
-                if s % cfg.log_every == 0 or is_last or val is not None:
+                if s % cfg.log_every == 0 or is_last or val is not None or stopping:
                     now = time.perf_counter()
                     row = {"step": s, "train_loss": loss_acc / n_log, "val_loss": val, "lr": lr,
                            "steps_per_s": n_log / max(now - t_log, 1e-9)}
@@ -505,13 +507,10 @@ class Trainer:
                             if k != "step" and v is not None:
                                 tb.add_scalar(k, v, s)
                     t_log, n_log, loss_acc = now, 0, 0.0
-                if s % cfg.ckpt_every == 0 or is_last:
+                if s % cfg.ckpt_every == 0 or is_last or stopping:
                     self.checkpoint(opt, s, self.ddp_summary() if is_last else None)
                     last_good = s
-                signum = self.stop_requested(stop)
-                if signum is not None and not is_last:
-                    if last_good != s:
-                        self.checkpoint(opt, s)
+                if stopping:
                     bar.close()
                     prefetch.close()
                     name = signal.Signals(signum).name

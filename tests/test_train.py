@@ -269,12 +269,17 @@ def test_a_sigterm_stops_after_the_step_in_flight_with_its_checkpoint_and_resume
     monkeypatch.setattr(T, "to_torch", signalled)
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(T.TrainingStopped, match=r"stopped by SIGTERM after step 8 of 12; .*last.pt holds step 8") as e:
-        train_run(tiny_store, tmp_path / "part", val_every=100)      # checkpoints every 6: step 8 is the signal's
+        train_run(tiny_store, tmp_path / "part", val_every=100, log_every=5)   # checkpoints every 6: 8 is the signal's
     assert e.value.signum == signal.SIGTERM and signal.getsignal(signal.SIGTERM) is before   # the handler is restored
     assert load_checkpoint(tmp_path / "part" / "last.pt")["step"] == 8
+    assert [x["step"] for x in rows(tmp_path / "part")] == [5, 8]             # the stop step is logged too
     monkeypatch.undo()
-    resumed = train_run(tiny_store, tmp_path / "part", val_every=100, resume=True)
-    assert [x["train_loss"] for x in rows(full.parent)] == [x["train_loss"] for x in rows(resumed.parent)]
+    resumed = train_run(tiny_store, tmp_path / "part", val_every=100, log_every=5, resume=True)
+    per_step = {x["step"]: x["train_loss"] for x in rows(full.parent)}        # logged every step
+    got = {x["step"]: x["train_loss"] for x in rows(resumed.parent)}
+    assert list(got) == [5, 8, 10, 12]
+    assert got[8] == pytest.approx(np.mean([per_step[k] for k in (6, 7, 8)]), rel=1e-12)
+    assert got[10] == pytest.approx(np.mean([per_step[k] for k in (9, 10)]), rel=1e-12)   # resumed: the same losses
     sa, sb = load_checkpoint(full)["model"], load_checkpoint(resumed)["model"]
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
 
