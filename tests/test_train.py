@@ -290,22 +290,23 @@ def test_stop_signal_takes_the_first_signal_and_lets_the_second_through():
     import time
 
     from policy.training import StopSignal
-    with StopSignal() as stop:
-        os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.01)
-        assert stop.requested == signal.SIGINT                       # noted, the loop goes on
-        with pytest.raises(KeyboardInterrupt):                        # a second Ctrl-C: at once
+    started_with = signal.signal(signal.SIGINT, signal.default_int_handler)   # as in a terminal, even when this runs
+    try:                                                                     # as a background job (SIGINT ignored)
+        with StopSignal() as stop:
             os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(1)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    signal.signal(signal.SIGINT, signal.SIG_IGN)                     # a shell's background job ignores SIGINT
-    try:
+            time.sleep(0.01)
+            assert stop.requested == signal.SIGINT                       # noted, the loop goes on
+            with pytest.raises(KeyboardInterrupt):                        # a second Ctrl-C: at once
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        signal.signal(signal.SIGINT, signal.SIG_IGN)                     # a shell's background job ignores SIGINT
         with StopSignal() as stop:
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.01)
             assert stop.requested is None
     finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, started_with)
 
 
 def rank_pid(launcher: int, rank: int) -> int:
