@@ -99,7 +99,7 @@ help:
 	@echo "make experiment PLAN=paper|layers SUITE=object [SEEDS=0,1,2] [BACKBONE=..] [STEPS=..] [SHARD=i/n] [DRY=1]   a grid of runs, resumable, then the report"
 	@echo "make ablation SUITE=object [LAYERS=even4,last4,all] [DTYPE=int8]   the layer ablation (disk checked first)"
 	@echo "make report [RUNS='artifacts/runs/* artifacts/analysis/*/*'] [OUT=report]   the paper's tables and plots from eval.json / analysis.json"
-	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|levels|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk|first] [SAMPLE=1 TEMPERATURE=1.0] [PLACEMENT=wide [FIRST=100000]] [ABLATE=zero:agentview|shuffle:wrist|..]"
+	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|levels|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk|first] [SAMPLE=1 TEMPERATURE=1.0] [PLACEMENT=wide [FIRST=100000] [HELD_OUT=0: FIRST=0 replays the demos' placements, a fit diagnostic]] [ABLATE=zero:agentview|shuffle:wrist|..]"
 
 setup: sysdeps $(STAMP)
 
@@ -181,7 +181,7 @@ else
 endif
 
 eval: setup
-	$(PY) -m pipeline eval $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,max-steps,$(MAX_STEPS)) $(call opt,workers,$(WORKERS)) $(call opt,video,$(VIDEO)) $(call opt,exec,$(EXEC)) $(call opt,sample,$(SAMPLE)) $(call opt,temperature,$(TEMPERATURE)) $(call opt,backbone,$(BACKBONE)) $(call opt,placement,$(PLACEMENT)) $(call opt,first,$(FIRST)) $(call opt,ablate,$(ABLATE))
+	$(PY) -m pipeline eval $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,max-steps,$(MAX_STEPS)) $(call opt,workers,$(WORKERS)) $(call opt,video,$(VIDEO)) $(call opt,exec,$(EXEC)) $(call opt,sample,$(SAMPLE)) $(call opt,temperature,$(TEMPERATURE)) $(call opt,backbone,$(BACKBONE)) $(call opt,placement,$(PLACEMENT)) $(call opt,first,$(FIRST)) $(call opt,held-out,$(HELD_OUT)) $(call opt,ablate,$(ABLATE))
 
 analyze: setup
 	$(PY) -m pipeline analyze $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,data,$(DATA)) $(call opt,frames,$(FRAMES)) $(call opt,seed,$(SEED)) $(call opt,reference,$(REFERENCE)) $(call opt,layers,$(LAYERS)) $(call opt,batch,$(BATCH))

@@ -60,6 +60,7 @@ class EvalConfig:
     temperature: float = field(default=1.0, metadata={"help": "VQ-BeT head: softmax temperature when sampling"})
     placement: str | None = field(default=None, metadata={"help": "initial scenes: fixed (LIBERO's init states; its default), sampled (LIBERO's sampler), wide (widened regions); sims/placement.py; CALVIN: seeded (its default) or wide (the task's fixture anywhere in its travel; sims/calvin.py)"})
     first: Optional[int] = field(default=None, metadata={"help": f"first init state (fixed) or placement seed (default: 0 for fixed, {EVAL_SEED_START} for sampled/wide, disjoint from demo seeds)"})
+    held_out: bool = field(default=True, metadata={"help": "seeded placements (sampled, wide): refuse a seed a training demo started from (default); 0 allows them: `--first 0 --held-out 0` replays the training demos' own placements, a fit diagnostic the results and `make report` label as such (never pooled with held-out episodes)"})
     ablate: str = field(default="", metadata={"help": "zero:agentview, zero:wrist, shuffle:agentview or shuffle:wrist (a camera's tokens zeroed or taken from another episode)"})
     backbone: str | None = field(default=None, metadata={"help": "checkpoint path of the real backbone weights (default: vggt-1b from the hub cache)"})
     device: str = field(default="auto", metadata={"help": "auto, cpu or cuda (the model's device)"})
@@ -116,6 +117,9 @@ def check_config(cfg: EvalConfig) -> None:
                          f"--first {first_index(cfg)}, got {cfg.episodes}")
     if cfg.episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
+    if not cfg.held_out and cfg.placement == "fixed":
+        raise ValueError("--held-out 0 applies to seeded placements (sampled, wide; CALVIN's seeded, wide); fixed "
+                         "init states are LIBERO's 50, which the demos share: they are never held out")
     if cfg.workers < 1:
         raise ValueError(f"workers must be >= 1, got {cfg.workers}")
     if cfg.ablate:   # the name, before anything loads (whether the policy can be ablated: RolloutPolicy)
@@ -155,12 +159,18 @@ def check_held_out(cfg: EvalConfig, ckpt: dict, tasks: list[Task]) -> str:
         return (f"init states {first}..{last} of LIBERO's {N_FIXED_INIT_STATES} fixed ones; demos made on fixed "
                 f"placements start from the same {N_FIXED_INIT_STATES}, so these episodes may start where a training demo started")
     names = {t.name for t in tasks}
+    reused = []
     for t in ckpt["tasks"]:
         seeds = set(t.get("placement_seeds") or [])   # any placement's seeds: never reuse a demo's seed
         clash = sorted(seeds & set(range(first, last + 1))) if t["name"] in names else []
-        if clash:
+        if t["name"] in names:
+            reused.append(f"{t['name']} {len(clash)}")
+        if clash and cfg.held_out:
             raise ValueError(f"evaluation seeds {first}..{last} ({cfg.placement}) include {len(clash)} seed(s) a training "
                              f"demo of {t['name']} started from (first: {clash[0]}); choose --first above {max(seeds)}")
+    if not cfg.held_out:
+        return (f"{cfg.placement} placements, seeds {first}..{last}, NOT held out (--held-out 0; a fit diagnostic, not a "
+                f"generalisation result): seeds a training demo started from, per task: {', '.join(reused)} of {cfg.episodes}")
     return (f"{cfg.placement} placements, seeds {first}..{last}, disjoint from every training demo's placement seed: "
             f"no episode starts where a training demo started")
 
@@ -214,7 +224,7 @@ def make_policy(cfg: EvalConfig, ckpt: dict, ckpt_path: Path, device):
 
 def default_name(cfg: EvalConfig) -> str:
     plain = cfg.placement == "fixed" or (cfg.placement == simulator(cfg.suite).placement and cfg.first is None)
-    place = "" if plain else f"_{cfg.placement}{first_index(cfg)}"
+    place = "" if plain else f"_{cfg.placement}{first_index(cfg)}" + ("" if cfg.held_out else "_fit")
     ablate = f"_ablate-{cfg.ablate.replace(':', '-')}" if cfg.ablate else ""
     return f"{cfg.views.replace(',', '+').replace('=', '')}_{cfg.exec}_{cfg.episodes}ep{place}{ablate}"[:100]
 
@@ -317,7 +327,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
             "exec": cfg.exec, "episodes": cfg.episodes, "max_steps": max_steps, "views": [v.name for v in views],
             "random_weights": uses_random_backbone(ckpt), "policy": pcfg.name,
             "head": pcfg.head, "inputs": ckpt["inputs"], "placement": cfg.placement,
-            "first": first_index(cfg), "starts": starts, "view_independent": view_independent,
+            "first": first_index(cfg), "starts": starts, "held_out": cfg.held_out, "view_independent": view_independent,
             "ablate": cfg.ablate or None, "config": asdict(cfg),
             "layers": list(ckpt["layers"]) if "tokens" in ckpt["inputs"] else None,
             "backbone": ckpt["backbone"]["weights"] if "tokens" in ckpt["inputs"] else None,

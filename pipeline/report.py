@@ -94,7 +94,10 @@ class Evaluation:
     @property
     def protocol(self) -> str:
         place = self.meta.get("placement", "fixed")
-        return "LIBERO's fixed init states" if place == "fixed" else f"{place} placements (held-out seeds)"
+        if place == "fixed":
+            return "LIBERO's fixed init states"
+        held_out = self.meta.get("held_out", True)
+        return f"{place} placements ({'held-out seeds' if held_out else 'training-demo seeds: a fit diagnostic'})"
 
     @property
     def view_independent(self) -> bool:

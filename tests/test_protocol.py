@@ -110,3 +110,25 @@ def test_evaluation_seeds_that_a_demo_started_from_are_refused(tiny_ckpt, tmp_pa
     torch.save(ck, path)
     with pytest.raises(ValueError, match=r"evaluation seeds 100000..100004 \(wide\) include 1 seed\(s\) a training demo"):
         evaluate(EvalConfig(suite="object", ckpt=str(path), placement="wide", episodes=5), progress=False)
+
+
+def test_held_out_0_allows_demo_seeds_and_says_how_many_were_reused(tiny_ckpt):
+    """`--held-out 0` (a fit diagnostic) lets episodes start at the demos' own seeds; the sentence the
+    results print counts the reused seeds per task, and `make report` files it under its own protocol."""
+    from pipeline.eval import EvalConfig, check_config, check_held_out, default_name, resolved
+    from pipeline.report import Evaluation
+    from types import SimpleNamespace
+    ck = load_checkpoint(tiny_ckpt)
+    ck["tasks"][0]["placement"], ck["tasks"][0]["placement_seeds"] = "wide", [0, 1, 2, 7, 100_003]
+    tasks = [SimpleNamespace(name=ck["tasks"][0]["name"])]      # check_held_out reads the task's name
+    fit = resolved(EvalConfig(suite="object", placement="wide", first=0, episodes=5, held_out=False))
+    starts = check_held_out(fit, ck, tasks)
+    assert "seeds 0..4, NOT held out" in starts and starts.endswith(f"{tasks[0].name} 3 of 5")
+    assert default_name(fit).endswith("_wide0_fit")
+    with pytest.raises(ValueError, match=r"evaluation seeds 0..4 \(wide\) include 3 seed\(s\)"):
+        check_held_out(resolved(EvalConfig(suite="object", placement="wide", first=0, episodes=5)), ck, tasks)
+    with pytest.raises(ValueError, match="--held-out 0 applies to seeded placements"):
+        check_config(resolved(EvalConfig(suite="object", placement="fixed", held_out=False)))
+    label = lambda meta: Evaluation(None, {"placement": "wide", **meta}, {}, "", "baku", None).protocol  # noqa: E731
+    assert label({}) == "wide placements (held-out seeds)"
+    assert label({"held_out": False}) == "wide placements (training-demo seeds: a fit diagnostic)"
