@@ -36,6 +36,7 @@ Everything lives under `$ARTIFACTS/learn-check/<protocol>/` (CALVIN: `learn-chec
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -49,7 +50,7 @@ from sims.threads import run_alone
 
 from .config import parse
 from .paths import learn_check_root, relative, run_dir
-from .stats import paired_difference, wilson
+from .stats import paired_difference, unpaired_difference, wilson
 
 BANNER = ("RANDOM WEIGHTS: the vision policy's backbone is vggt-tiny with random weights (no pretrained VGGT "
           "here); its numbers test the pipeline, not the method.")
@@ -102,6 +103,7 @@ class LearnCheckConfig:
     lr: float = field(default=1e-4, metadata={"help": "learning rate"})
     views: str = field(default="original,unseen_left", metadata={"help": "evaluation views"})
     episodes: int = field(default=20, metadata={"help": "evaluation episodes per task and view"})
+    fit_episodes: int = field(default=0, metadata={"help": "also evaluate each vision policy (not the controls) on the first view from placement seeds 0..N-1, the training demos' own scenes (a failed try has none; the results count them; `make eval HELD_OUT=0`): the fit diagnostic beside the held-out rate tells under-fitting from poor generalisation (0: skip)"})
     random_weight_episodes: Optional[int] = field(default=None, metadata={"help": "evaluation episodes per task and view of the random-weight vision policies (geoaware, evo0), their first seeds, paired with the controls' same episodes (default: all `episodes`; fewer shortens their rendered evaluation, the check's largest stage, on a slower machine)"})
     max_steps: Optional[int] = field(default=None, metadata={"help": "evaluation step limit (default: the suite's, 280)"})
     workers: int = field(default=2, metadata={"help": "simulator processes (demos and evaluation)"})
@@ -224,6 +226,10 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
         raise ValueError(f"baku_lr must be > 0, got {cfg.baku_lr}")
     if cfg.baku_schedule == "cosine" and not 0 <= cfg.baku_warmup < cfg.baku_steps:
         raise ValueError(f"baku_warmup must be in [0, baku_steps={cfg.baku_steps}), got {cfg.baku_warmup}")
+    if not 0 <= cfg.fit_episodes <= cfg.n:
+        raise ValueError(f"fit_episodes must be in 0..n={cfg.n} (the demos' seeds), got {cfg.fit_episodes}")
+    if cfg.fit_episodes and cfg.protocol == "fixed":
+        raise ValueError("fit_episodes needs a seeded protocol (wide, seeded): LIBERO's fixed init states are the demos' own")
     for name in ("episodes", "random_weight_episodes"):
         if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
@@ -272,7 +278,7 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
         stores["baku"] = stages.frames(cfg.tasks, cfg.baku_image_size, progress)
     if "evo0" in policies:
         stores["evo0"] = stages.fused(cfg.tasks, cfg.backbone, cfg.baku_image_size, progress)
-    runs, evals = {}, {}
+    runs, evals, fits = {}, {}, {}
     for policy in policies:
         steps = cfg.state_steps if policy in CONTROLS else cfg.baku_steps if policy in FRAME_POLICIES else cfg.steps
         batch = cfg.baku_batch if policy in FRAME_POLICIES else cfg.batch
@@ -291,8 +297,12 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
                         max_steps=cfg.max_steps, workers=cfg.workers, placement=cfg.protocol,
                         name=f"learncheck_{cfg.protocol}_{episodes}ep")
         evals[policy] = stages.eval(f"eval {policy}", ec, progress)
+        if cfg.fit_episodes and policy not in CONTROLS:
+            fc = dataclasses.replace(ec, views=cfg.views.split(",")[0].strip(), episodes=cfg.fit_episodes, first=0,
+                                     held_out=False, name=f"learncheck_{cfg.protocol}_{cfg.fit_episodes}ep_fit")
+            fits[policy] = stages.eval(f"fit {policy}", fc, progress)
     plot_losses({p: d / "metrics.jsonl" for p, d in runs.items()}, root / "curves.png", "learn-check training curves")
-    return write_report(cfg, root, store, runs, evals, stages.times, argv)
+    return write_report(cfg, root, store, runs, evals, stages.times, argv, fits)
 
 
 # ---- the report ---------------------------------------------------------------------------------
@@ -361,7 +371,7 @@ def view_drops(res: dict, views: list[str]) -> list[str]:
 
 
 def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, evals: dict, times: dict,
-                 argv: list[str] | None) -> Path:
+                 argv: list[str] | None, fits: dict | None = None) -> Path:
     from sims.suites import parse_tasks
     tasks = [t.name for t in parse_tasks(cfg.suite, cfg.tasks)]
     views = [v.strip() for v in cfg.views.split(",")]
@@ -398,6 +408,11 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
                      + (f"; target >= {100 * target:.0f}% on `{views[0]}`: {'met' if s['success'][views[0]] >= target else 'NOT met'}"
                         if target is not None else "; no target (random weights)" if policy in RANDOM_WEIGHT_POLICIES else "")
                      + f"; run `{s['run']}`")
+    fit_lines = fit_diagnostic(res, fits or {}, views[0], summary, root)
+    if fit_lines:
+        fit_starts = json.loads((next(iter(fits.values())) / "eval.json").read_text())["meta"]["starts"]
+        lines += ["", f"Fit diagnostic (`{views[0]}`, the training demos' own scenes: {fit_starts}) against the "
+                  "held-out episodes above, unpaired 95% interval:", "", *fit_lines]
     drops = view_drops(res, views)
     if drops:
         lines += ["", f"Unseen-view drop (`{views[0]}` minus each other view, same tasks and episodes, paired 95% interval):", "",
@@ -417,6 +432,22 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     summary["view_drops"] = drops
     write_json(root / "summary.json", summary)
     return write_text(root / "report.md", "\n".join(lines))
+
+
+def fit_diagnostic(res: dict, fits: dict, view: str, summary: dict, root: Path) -> list[str]:
+    """Per policy with a fit evaluation: success on its training demos' placements vs held-out (unpaired:
+    different scenes). High fit and low held-out: it generalises poorly; both low: it under-fits."""
+    lines = []
+    for policy, out in fits.items():
+        fit, held = outcomes(out, [view])[view], res[policy][view]
+        k1, n1, k2, n2 = sum(fit.values()), len(fit), sum(held.values()), len(held)
+        d, lo, hi = unpaired_difference(k1, n1, k2, n2)
+        summary["policies"][policy]["fit"] = {"success": k1 / n1, "episodes": n1, "ci": list(wilson(k1, n1)),
+                                              "minus_held_out": d, "minus_held_out_ci": [lo, hi], "eval": relative(out, root)}
+        per_task = ", ".join(f"{t} {cell(fit, t)[0]}" for t in sorted({t for t, _ in fit}))
+        lines.append(f"* {POLICY_LABEL[policy]}: training placements {cell(fit)[0]} vs held-out {cell(held)[0]}: "
+                     f"{100 * d:+.1f} points (95% interval {100 * lo:+.1f} to {100 * hi:+.1f}); per task: {per_task}")
+    return lines
 
 
 def episodes_line(cfg: LearnCheckConfig, policies: list[str]) -> str:

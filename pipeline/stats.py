@@ -5,6 +5,8 @@
 * `paired_difference(a, b)`: difference of two success rates measured on the same episodes (same
   task, view and initial scene), with Newcombe's hybrid score interval for paired proportions
   (Newcombe 1998, method 10), built from the two Wilson intervals and the correlation of the pairs.
+* `unpaired_difference(k1, n1, k2, n2)`: the same for two independent samples of episodes (different
+  initial scenes), Newcombe's hybrid score interval for independent proportions (1998, method 10).
 * `mean_ci(x)`: mean with a normal-approximation 95% interval (t quantile for small n).
 * `invariance(ref, moved)`: how far embeddings of the same frames move when the camera moves:
   cosine similarity, unit-normalised L2 and the invariance ratio (module docstring of that function).
@@ -50,6 +52,16 @@ def paired_difference(a: Sequence[bool], b: Sequence[bool], z: float = Z95) -> t
     low = d - math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2))
     high = d + math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2))
     return d, max(-1.0, low), min(1.0, high)
+
+
+def unpaired_difference(k1: int, n1: int, k2: int, n2: int, z: float = Z95) -> tuple[float, float, float]:
+    """(k1/n1 - k2/n2, low, high) for success counts on two independent sets of episodes."""
+    if n1 <= 0 or n2 <= 0:
+        raise ValueError(f"unpaired outcomes need two non-empty samples; got {n1} and {n2} episodes")
+    p1, p2 = k1 / n1, k2 / n2
+    (l1, u1), (l2, u2) = wilson(k1, n1, z), wilson(k2, n2, z)
+    d = p1 - p2
+    return d, max(-1.0, d - math.hypot(p1 - l1, u2 - p2)), min(1.0, d + math.hypot(u1 - p1, p2 - l2))
 
 
 # Two-sided 97.5% quantiles of Student's t for n - 1 = 1..30 degrees of freedom; Z95 beyond.

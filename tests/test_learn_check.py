@@ -242,3 +242,32 @@ def test_an_interrupted_stage_keeps_its_time_and_the_run_that_completes_it_adds_
     assert json.loads((tmp_path / "times_partial.json").read_text()) == {}
     lc.Stages("t", tmp_path)("demos", lambda: None)                     # found complete (1 s): keeps 900
     assert json.loads((tmp_path / "times.json").read_text()) == {"demos": 900.0}
+
+
+def test_fit_diagnostic_sets_training_placements_against_held_out_with_an_unpaired_interval(tmp_path):
+    from pipeline.learn_check import LearnCheckConfig, check_config, fit_diagnostic
+    from pipeline.stats import unpaired_difference
+
+    def eval_dir(name, wins):          # wins: {task: successes out of len}, episodes 0..n-1
+        out = tmp_path / "runs" / "r" / "eval" / name
+        out.mkdir(parents=True)
+        eps = {f"{t}/original/{e}": {"task": t, "view": "original", "episode": e, "success": e < k}
+               for t, (k, n) in wins.items() for e in range(n)}
+        (out / "eval.json").write_text(json.dumps({"meta": {"view_independent": False}, "episodes": eps}))
+        return out
+    fit = eval_dir("fit", {"soup": (9, 10), "cheese": (7, 10)})          # 16/20 on the demos' own scenes
+    held = eval_dir("held", {"soup": (1, 20), "cheese": (11, 20)})       # 12/40 held out
+    from pipeline.learn_check import outcomes
+    res = {"baku": outcomes(held, ["original"])}
+    summary = {"policies": {"baku": {}}}
+    line, = fit_diagnostic(res, {"baku": fit}, "original", summary, tmp_path)
+    d, lo, hi = unpaired_difference(16, 20, 12, 40)
+    assert (d, lo, hi) == pytest.approx((0.5, 0.2345, 0.6687), abs=1e-4)  # Wilson (.584, .919), (.181, .455)
+    assert "training placements 80% (16/20, 58-92) vs held-out 30% (12/40, 18-45): +50.0 points" in line
+    assert f"(95% interval {100 * lo:+.1f} to {100 * hi:+.1f}); per task: cheese 70% (7/10" in line and "soup 90% (9/10" in line
+    f = summary["policies"]["baku"]["fit"]
+    assert (f["success"], f["episodes"], f["minus_held_out"]) == (0.8, 20, pytest.approx(0.5)) and f["eval"].endswith("fit")
+    with pytest.raises(ValueError, match="fit_episodes must be in 0..n=50"):
+        check_config(LearnCheckConfig(fit_episodes=51))
+    with pytest.raises(ValueError, match="fit_episodes needs a seeded protocol"):
+        check_config(LearnCheckConfig(protocol="fixed", fit_episodes=5))

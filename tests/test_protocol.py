@@ -20,6 +20,16 @@ def test_wilson_interval_matches_the_closed_form_and_stays_inside_0_1():
         wilson(11, 10)
 
 
+def test_unpaired_difference_matches_newcombes_published_intervals():
+    from pipeline.stats import unpaired_difference
+    # Newcombe (1998), Statistics in Medicine 17:873, Table II, method 10
+    assert unpaired_difference(56, 70, 48, 80) == pytest.approx((0.2, 0.0524, 0.3339), abs=1e-4)
+    assert unpaired_difference(9, 10, 3, 10) == pytest.approx((0.6, 0.1705, 0.8090), abs=1e-4)
+    assert unpaired_difference(10, 10, 0, 20)[2] == 1.0                # clipped to [-1, 1]
+    with pytest.raises(ValueError, match="two non-empty samples; got 5 and 0"):
+        unpaired_difference(1, 5, 0, 0)
+
+
 def test_eval_json_summary_counts_each_view_and_task_with_wilson_intervals():
     from pipeline.results import success_summary
     res = {}
