@@ -143,8 +143,10 @@ def finished(cfg: EvalConfig, ckpt_path: Path, out: Path) -> dict | None:
         data = json.loads((out / "eval.json").read_text())
         meta, episodes = data["meta"], data["episodes"]
         request = lambda config: {k: v for k, v in config.items() if k not in RERUN_FREE}  # noqa: E731
+        # an option added after the file was written counts at its default (older evaluations stay complete)
+        recorded = {**asdict(EvalConfig()), **meta["config"]}
         same = (meta.get("complete") is True and meta["ckpt"] == str(ckpt_path)
-                and meta["ckpt_stats"] == file_stats(ckpt_path) and request(meta["config"]) == request(asdict(cfg)))
+                and meta["ckpt_stats"] == file_stats(ckpt_path) and request(recorded) == request(asdict(cfg)))
         planned = [episode_key(t, v, e) for t in meta["tasks"] for v in meta["views"] for e in episode_indices(cfg)]
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None

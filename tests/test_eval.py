@@ -186,6 +186,9 @@ def test_rerun_of_a_finished_evaluation_builds_nothing(tiny_ckpt, monkeypatch):
     monkeypatch.setattr(E, "load_checkpoint", no)
     assert evaluate(EvalConfig(**{**cfg.__dict__, "workers": 3}), progress=False) == out   # workers: same episodes
     assert stamp() == before
+    older = {**data["meta"], "config": {k: v for k, v in data["meta"]["config"].items() if k != "held_out"}}
+    (out / "eval.json").write_text(json.dumps({**data, "meta": older}))   # written before the option existed
+    assert evaluate(cfg, progress=False) == out                           # still complete: nothing built
     # not marked complete (an older eval.json, or interrupted before the reports): no episode left, so the
     # reports are rewritten from the checkpoint's facts, still without building the policy
     monkeypatch.setattr(E, "load_checkpoint", load_checkpoint)
