@@ -88,7 +88,8 @@ def test_sigkill_then_rerun_gives_the_uninterrupted_store(demo_dir, fp16_store, 
     p = subprocess.Popen(features_cmd(demo_dir, out), cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 600   # generous: on a loaded 2-core machine start-up alone can take minutes
     while time.time() < deadline and p.poll() is None:
-        if (out / "done" / "c").is_dir() and any((out / "done" / "c").iterdir()):
+        # a finished chunk of `done` is named by its index; zarr writes it as <i>.<uuid>.partial, then renames
+        if (out / "done" / "c").is_dir() and any(f.name.isdigit() for f in (out / "done" / "c").iterdir()):
             break
         time.sleep(0.01)
     assert p.poll() is None, "the features process ended before it could be killed mid-run"
