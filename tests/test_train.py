@@ -337,7 +337,8 @@ def test_sigterm_to_the_cli_or_to_one_ddp_rank_stops_every_rank_at_one_checkpoin
                          cwd=Path(__file__).resolve().parent.parent, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
     deadline = time.time() + 240
-    while not ((run / "metrics.jsonl").exists() and len(rows(run)) >= 3) and time.time() < deadline and p.poll() is None:
+    metrics = run / "metrics.jsonl"      # counted in finished lines: a row may be mid-write when it is read
+    while not (metrics.exists() and metrics.read_text().count("\n") >= 3) and time.time() < deadline and p.poll() is None:
         time.sleep(0.5)
     if ranks == 1:
         p.send_signal(signal.SIGTERM)
