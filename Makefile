@@ -35,6 +35,7 @@ HEAD ?=
 POLICY ?=
 STATE_STEPS ?=
 STEPS ?=
+LOSS ?=
 LR ?=
 RESUME ?=
 RUN ?=
@@ -49,6 +50,8 @@ HEAD_OPTIONS ?=
 VQ_STEPS ?=
 PLACEMENT ?=
 FIRST ?=
+HELD_OUT ?=
+FIT ?=
 ABLATE ?=
 PROTOCOL ?=
 IMAGES ?=
@@ -57,6 +60,9 @@ AUG ?=
 BAKU_STEPS ?=
 BAKU_LR ?=
 SCHEDULE ?=
+WARMUP ?=
+BAKU_SIZE ?=
+BAKU_BATCH ?=
 SRC ?=
 FRAMES ?=
 PLAN ?=
@@ -96,7 +102,7 @@ help:
 	@echo "make features-verify [STORE=path | SUITE=object]   completeness, size, fidelity of feature stores"
 	@echo "make train SUITE=object [POLICY=geoaware|baku|evo0|state|blind] [HEAD=mlp|vqbet [VQ_STEPS=5000] [HEAD_OPTIONS=k=v,..]] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N]"
 	@echo "make analyze SUITE=object CKPT=a.pt[,b.pt] [VIEWS=original,unseen] [FRAMES=200] [SEED=0] [REFERENCE=auto|none|vggt-1b|vggt-tiny]   view invariance of embeddings"
-	@echo "make experiment PLAN=paper|layers SUITE=object [SEEDS=0,1,2] [BACKBONE=..] [STEPS=..] [SHARD=i/n] [DRY=1]   a grid of runs, resumable, then the report"
+	@echo "make experiment PLAN=paper|layers SUITE=object [SEEDS=0] [BACKBONE=..] [STEPS=..] [SHARD=i/n] [DRY=1]   a grid of runs, resumable, then the report"
 	@echo "make ablation SUITE=object [LAYERS=even4,last4,all] [DTYPE=int8]   the layer ablation (disk checked first)"
 	@echo "make report [RUNS='artifacts/runs/* artifacts/analysis/*/*'] [OUT=report]   the paper's tables and plots from eval.json / analysis.json"
 	@echo "make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|levels|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=chunk|first] [SAMPLE=1 TEMPERATURE=1.0] [PLACEMENT=wide [FIRST=100000] [HELD_OUT=0: FIRST=0 replays the demos' placements, a fit diagnostic]] [ABLATE=zero:agentview|shuffle:wrist|..]"

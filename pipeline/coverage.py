@@ -1,6 +1,6 @@
-"""`make coverage SUITE=object [TASKS=0,3] [EPISODES=50] [WORKERS=2]`: how often the scripted expert
-(sims/expert.py; CALVIN: sims/calvin_expert.py) solves each task, over the fixed init states
-0..EPISODES-1 (CALVIN: the seeded scenes 0..EPISODES-1), without noise.
+"""`make coverage SUITE=object [TASKS=0,3] [EPISODES=50] [FIRST=0] [WORKERS=2] [PLACEMENT=..]`: how often the
+scripted expert (sims/expert.py; CALVIN: sims/calvin_expert.py) solves each task, over the fixed init states
+FIRST..FIRST+EPISODES-1 (PLACEMENT=sampled|wide, and CALVIN: the placement seeds of that range), without noise.
 
 Prints a Markdown table (task, success rate, mean steps of the successful episodes, main failure
 reason) and keeps it in `$ARTIFACTS/reports/expert_coverage_<suite>.md` (+ `.json`). A run over some
@@ -28,7 +28,7 @@ from .paths import coverage_report_paths
 
 @dataclass
 class CoverageConfig:
-    """Scripted-expert success rate per task over the fixed init states."""
+    """Scripted-expert success rate per task over fixed init states or placement seeds."""
     suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90, calvin"})
     tasks: str = field(default="all", metadata={"help": "task indices or names, comma-separated, or all"})
     episodes: int = field(default=N_FIXED_INIT_STATES, metadata={"help": f"init states 0..episodes-1 per task (max {N_FIXED_INIT_STATES})"})

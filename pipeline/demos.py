@@ -1,4 +1,4 @@
-"""`make demos SUITE=object [TASKS=0,3] [N=50] [SEED=0] [WORKERS=2] [NOISE=0.0]`: N successful
+"""`make demos SUITE=object [TASKS=0,3] [N=50] [SEED=0] [WORKERS=2] [NOISE=0.0] [PLACEMENT=..]`: N successful
 scripted-expert demos per task, in the official LIBERO HDF5 layout with the simulator states.
 `SUITE=calvin`: CALVIN env D's expert (sims/calvin_expert.py), try k on the seeded scene k, the same
 layout with CALVIN's values (sims/record.py: calvin_demo). `SRC=<dir>` (`--source`, `make import-calvin`)
@@ -7,7 +7,8 @@ imports the official CALVIN dataset's annotated windows instead (sims/calvin_dat
     $ARTIFACTS/demos/<suite>/<task_name>_demo.hdf5        (or --data DIR)
     $ARTIFACTS/demos/<suite>/.parts/<task_name>/          work folder: ledger.jsonl, try_<k>.hdf5
 
-Try k of a task starts from init state k mod 50 (init states are cycled) with its own random stream
+Try k of a task starts from init state k mod 50 (init states are cycled; PLACEMENT=sampled|wide: from
+placement seed k, the objects' poses recorded with the demo) with its own random stream
 (seed, task index, k) for the optional Gaussian action noise, so every try is reproducible. Failed
 tries are discarded and counted. Worker processes (spawn) each write one finished try as a part
 file; the task's file is assembled from the first N successful tries (in try order, only once every

@@ -1,15 +1,17 @@
-"""`make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=aggregate|chunk]`
+"""`make eval SUITE=object [CKPT=..] VIEWS=original|unseen|all|sweep|<list> [TASKS=0,3] [EPISODES=10] [WORKERS=2] [VIDEO=1] [EXEC=aggregate|chunk|first]`
 
 Rollouts in the suite's simulator (LIBERO, or CALVIN env D for SUITE=calvin) with the policy's inputs
 computed live (policy/rollout.py: the backbone for a vision policy). For each task x view x episode
-(fixed init states 0..EPISODES-1; CALVIN: the seeded scenes from 100000 on, disjoint from the demos'):
+(LIBERO's fixed init states 0..EPISODES-1; PLACEMENT=sampled|wide and CALVIN: the seeded scenes from 100000 on,
+disjoint from the demos', unless HELD_OUT=0):
 reset, apply the view, settle, then query the policy every step, executing the temporal aggregate of
 all chunk predictions for the current step (weights exp(-0.01 i), i = 0 the oldest; BAKU) or, with
-EXEC=chunk, whole chunks open loop, until success or the suite's step limit (CALVIN: 360).
+EXEC=chunk, whole chunks open loop (EXEC=first: each step the newest chunk's first action), until
+success or the suite's step limit (CALVIN: 360).
 
-Parallel: WORKERS simulator processes (sims/pool.py) step their episodes; the model runs once per
-step in this process on the batch of all workers' observations (one forward for N environments, on
-the GPU when there is one). Results go to `<run>/eval/<name>/`: eval.json (atomic, after every
+Parallel: WORKERS simulator processes (sims/pool.py) step their episodes; the model runs in this
+process (on the GPU when there is one), one query per episode as soon as its worker has replied, so no
+worker waits for the slowest one and an episode's actions never depend on which others were ready. Results go to `<run>/eval/<name>/`: eval.json (atomic, after every
 episode; a rerun skips finished episodes), results.md, bars.png, sweep.png (for sweeps),
 videos/*.mp4 (VIDEO=1). A rerun of a finished evaluation (the same request on the same checkpoint
 file, every episode done) says so and stops before torch is imported.
@@ -233,7 +235,7 @@ def default_name(cfg: EvalConfig) -> str:
 
 # ---- the rollout loop -----------------------------------------------------------------------------
 class Rollouts:
-    """Drives a SimPool: resets, batched policy queries, per-episode action selection, recording."""
+    """Drives a SimPool: resets, one policy query per ready episode, per-episode action selection, recording."""
 
     def __init__(self, cfg: EvalConfig, policy, spec_of, record, progress: bool):
         self.cfg, self.policy, self.spec_of, self.record = cfg, policy, spec_of, record

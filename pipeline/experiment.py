@@ -1,4 +1,4 @@
-"""`make experiment PLAN=paper SUITE=object [SEEDS=0,1,2] [SHARD=i/n] [DRY=1]` and
+"""`make experiment PLAN=paper SUITE=object [SEEDS=0] (e.g. SEEDS=0,1,2) [SHARD=i/n] [DRY=1]` and
 `make ablation SUITE=object [LAYERS=even4,last4,all] [DTYPE=int8]`: a grid of runs, then the report.
 
 A plan is a list of runs; each run is features (its store, shared with every run that needs the same

@@ -53,7 +53,7 @@ class FeaturesConfig:
     data: str | None = field(default=None, metadata={"help": "folder of *_demo.hdf5 (default $ARTIFACTS/demos/<suite>)"})
     tasks: str = field(default="all", metadata={"help": "task indices or names, or all"})
     backbone: str = field(default="vggt-1b", metadata={"help": "vggt-1b (real weights), vggt-tiny (random, smoke runs), a checkpoint path, or none (no tokens: an image-only store, needs --images 1)"})
-    layers: str = field(default="even4", metadata={"help": "even4, last4, all, or 4,11,17,23"})
+    layers: str = field(default="even4", metadata={"help": "even4, last4, last1, all, or 4,11,17,23"})
     dtype: str = field(default="fp16", metadata={"help": "fp16, bf16 or int8"})
     batch: int = field(default=16, metadata={"help": "frames per backbone forward"})
     image_size: Optional[int] = field(default=None, metadata={"help": f"backbone input size (multiple of 14; default: the simulator's, LIBERO {BACKBONE_IMAGE_SIZE}, CALVIN 196)"})

@@ -105,7 +105,7 @@ class LearnCheckConfig:
     episodes: int = field(default=20, metadata={"help": "evaluation episodes per task and view"})
     fit_episodes: int = field(default=0, metadata={"help": "also evaluate each vision policy (not the controls) on the first view from placement seeds 0..N-1, the training demos' own scenes (a failed try has none; the results count them; `make eval HELD_OUT=0`): the fit diagnostic beside the held-out rate tells under-fitting from poor generalisation (0: skip)"})
     random_weight_episodes: Optional[int] = field(default=None, metadata={"help": "evaluation episodes per task and view of the random-weight vision policies (geoaware, evo0), their first seeds, paired with the controls' same episodes (default: all `episodes`; fewer shortens their rendered evaluation, the check's largest stage, on a slower machine)"})
-    max_steps: Optional[int] = field(default=None, metadata={"help": "evaluation step limit (default: the suite's, 280)"})
+    max_steps: Optional[int] = field(default=None, metadata={"help": "evaluation step limit (default: the suite's: LIBERO-Object 280, CALVIN 360)"})
     workers: int = field(default=2, metadata={"help": "simulator processes (demos and evaluation)"})
     seed: int = field(default=0, metadata={"help": "training seed"})
     backbone: str = field(default="vggt-tiny", metadata={"help": "backbone of the vision policy's features"})

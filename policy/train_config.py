@@ -19,7 +19,7 @@ RERUN_FREE = ("resume", "device", "threads", "tensorboard")
 @dataclass
 class TrainConfig:
     """Training settings (the stage adds where the store and the run live)."""
-    policy: str = field(default="geoaware", metadata={"help": "geoaware; controls: state (privileged object poses instead of vision tokens, DIAGNOSTIC), blind (no observation token)"})
+    policy: str = field(default="geoaware", metadata={"help": "geoaware; baselines: baku (ResNet-18 image encoder trained from scratch), evo0 (BAKU with the frozen backbone's final-layer tokens fused in by cross-attention); controls: state (privileged object poses instead of vision tokens, DIAGNOSTIC), blind (no observation token)"})
     head: str = field(default="mlp", metadata={"help": "action head: mlp or vqbet (policy/heads.py)"})
     steps: int = field(default=150_000, metadata={"help": "optimiser steps"})
     batch: int = field(default=64, metadata={"help": "batch size (per rank)"})
