@@ -10,7 +10,26 @@ import numpy as np
 from .demos import Demo
 
 
-class Recorder:
+class _Rows:
+    """Per-step rows of a rollout, stacked into arrays at the end (the part both recorders share)."""
+
+    def __init__(self, keys: tuple[str, ...]):
+        self._rows: dict[str, list] = {k: [] for k in keys}
+
+    def _clear(self) -> None:
+        for v in self._rows.values():
+            v.clear()
+
+    def __len__(self) -> int:
+        return len(self._rows["actions"])
+
+    def _stacked(self) -> dict[str, np.ndarray]:
+        if not len(self):
+            raise ValueError("no steps recorded")
+        return {k: np.stack(v) for k, v in self._rows.items()}
+
+
+class Recorder(_Rows):
     """    rec = Recorder(env); obs = env.reset(i); rec.start(obs)
     loop:  rec.add(obs, action); obs, success, done = env.step(action)
            demo = rec.demo()
@@ -19,18 +38,17 @@ class Recorder:
     def __init__(self, env):
         if not env.render_enabled:
             raise ValueError("Recorder needs an environment with rendering on (render=True)")
+        super().__init__(("actions", "states", "agentview", "wrist", "ee_states", "gripper_states", "joint_states",
+                          "robot_states"))
         self.env = env
         self.model_file = ""
         self.init_state: np.ndarray | None = None
-        self._rows: dict[str, list] = {k: [] for k in ("actions", "states", "agentview", "wrist", "ee_states",
-                                                       "gripper_states", "joint_states", "robot_states")}
 
     def start(self, obs: dict) -> None:
         """Call right after reset: remembers the model XML and the initial state."""
         self.model_file = self.env.sim.model.get_xml()
         self.init_state = np.array(obs["state"])
-        for v in self._rows.values():
-            v.clear()
+        self._clear()
 
     def add(self, obs: dict, action: np.ndarray) -> None:
         raw = self.env.raw_obs
@@ -45,13 +63,8 @@ class Recorder:
         r["robot_states"].append(np.concatenate([raw["robot0_gripper_qpos"], raw["robot0_eef_pos"],
                                                  raw["robot0_eef_quat"]]).astype(np.float64))
 
-    def __len__(self) -> int:
-        return len(self._rows["actions"])
-
     def demo(self) -> Demo:
-        if not len(self):
-            raise ValueError("no steps recorded")
-        a = {k: np.stack(v) for k, v in self._rows.items()}
+        a = self._stacked()
         return Demo(actions=a["actions"], states=a["states"], agentview=a["agentview"], wrist=a["wrist"],
                     ee_states=a["ee_states"], gripper_states=a["gripper_states"], joint_states=a["joint_states"],
                     robot_states=a["robot_states"], model_file=self.model_file, init_state=self.init_state)
@@ -76,19 +89,18 @@ def calvin_demo(actions, states, agentview, wrist, init_state=None) -> Demo:
                 init_state=np.array(states[0] if init_state is None else init_state, np.float64))
 
 
-class CalvinRecorder:
+class CalvinRecorder(_Rows):
     """A CALVIN rollout (sims.calvin.CalvinEnv), same interface as `Recorder`. Without rendering
     (render=False: the expert's own checks) the demo's images are empty, (T, 0, 0, 3)."""
 
     def __init__(self, env):
+        super().__init__(("actions", "states", "agentview", "wrist"))
         self.env = env
         self.init_state: np.ndarray | None = None
-        self._rows: dict[str, list] = {k: [] for k in ("actions", "states", "agentview", "wrist")}
 
     def start(self, obs: dict) -> None:
         self.init_state = np.array(obs["state"])
-        for v in self._rows.values():
-            v.clear()
+        self._clear()
 
     def add(self, obs: dict, action: np.ndarray) -> None:
         r = self._rows
@@ -98,11 +110,6 @@ class CalvinRecorder:
         r["agentview"].append(obs.get("agentview", empty))
         r["wrist"].append(obs.get("wrist", empty))
 
-    def __len__(self) -> int:
-        return len(self._rows["actions"])
-
     def demo(self) -> Demo:
-        if not len(self):
-            raise ValueError("no steps recorded")
-        a = {k: np.stack(v) for k, v in self._rows.items()}
+        a = self._stacked()
         return calvin_demo(a["actions"], a["states"], a["agentview"], a["wrist"], self.init_state)
