@@ -13,10 +13,14 @@ wait:     OpenMP wait policy (sims/threads.py): the blind and the GeoAware step 
           (vggt-tiny tokens, 2 x 4 x 86 x 128, batch 64) in a child process with OMP_WAIT_POLICY=PASSIVE
           (every process here), with libgomp's default (spin, then sleep), with a short spin
           (GOMP_SPINCOUNT=10000) and with 1 thread, each alone and beside one busy process; ratios to PASSIVE.
+roofline: BAKU's train step (the learn-check's recipe: 64 px, batch 32; the paper's: 128 px, batch 64) against
+          this CPU's own ceiling: the step's FLOPs (torch's FlopCounterMode: convolutions and matmuls, forward and
+          backward) over its time, as a fraction of a bare fp32 matmul's FLOP/s in the same process; and what a
+          run of --roofline-steps such steps costs at the measured rate.
 Synthetic fp16 tokens at the real size (2 x 4 x 86 x 2048; Evo-0: the final layer, 2 x 1 x 86 x 2048),
 128 px uint8 frames, full-size policies.
 
-    python -m benchmarks.bench_train [--part all|loader|policies|wait] [--batch 16] [--steps 6] [--policy-batch 64]
+    python -m benchmarks.bench_train [--part all|loader|policies|wait|roofline] [--batch 16] [--steps 6] [--policy-batch 64]
 """
 from __future__ import annotations
 
@@ -40,8 +44,8 @@ from sims.conventions import ACTION_DIM, PROPRIO_DIM
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _train_steps(store_path: Path, batch: int, steps: int, in_memory: bool, policy: str = "geoaware",
-                 bf16: bool = False) -> float:
+def _model_and_batches(store_path: Path, batch: int, policy: str):
+    """A policy in train mode, its optimizer and its store's batches, as `make train` builds them."""
     from policy.training import TrainConfig, make_optimizer, policy_config
     from cache.store import FeatureStore
     from policy.factory import build_policy
@@ -49,9 +53,14 @@ def _train_steps(store_path: Path, batch: int, steps: int, in_memory: bool, poli
     torch.manual_seed(0)
     cfg = TrainConfig(batch=batch, policy=policy)
     model = build_policy(policy_config(cfg, store)).train()
-    opt = make_optimizer(model, cfg)
     data = TimestepBatches(store, batch_size=batch, chunk=10, seed=0, tokens="tokens" in model.obs_keys,
                            images="images" in model.obs_keys)
+    return model, make_optimizer(model, cfg), data
+
+
+def _train_steps(store_path: Path, batch: int, steps: int, in_memory: bool, policy: str = "geoaware",
+                 bf16: bool = False) -> float:
+    model, opt, data = _model_and_batches(store_path, batch, policy)
     cached = [data.batch(s) for s in range(steps + 1)] if in_memory else None
     source = (lambda s: cached[s]) if in_memory else None
     pre = None if in_memory else Prefetcher(data.batch, 0, steps + 1)
@@ -82,10 +91,11 @@ def _live_backbone_per_timestep(n: int = 2) -> float:
     return (time.perf_counter() - t) / n
 
 
-def synthetic_policy_store(root: Path, demos: int, steps: int, layers: list[int] | None, images: bool, dim: int = 2048):
-    """A store of random tokens of `layers` (None: none; width `dim`) and / or random 128 px frames."""
-    from benchmarks.bench_cache import FRAMES
+def synthetic_policy_store(root: Path, demos: int, steps: int, layers: list[int] | None, images: bool, dim: int = 2048,
+                           size: int = 128):
+    """A store of random tokens of `layers` (None: none; width `dim`) and / or random `size` px frames."""
     from cache.store import DemoRef, FeatureStore
+    frames = (2, size, size, 3)
     rng = np.random.default_rng(0)
     refs = [DemoRef(0, "synthetic_demo.hdf5", f"demo_{i}", steps) for i in range(demos)]
     shape = (2, len(layers), 86, dim) if layers else None
@@ -93,13 +103,14 @@ def synthetic_policy_store(root: Path, demos: int, steps: int, layers: list[int]
           "image_size": 126 if layers else None, "views": ["agentview", "wrist"], "dtype": "fp16" if layers else None,
           "sources": {}, "preprocess": "synthetic" if layers else None}
     if images:
-        fp["images"] = {"size": FRAMES[1], "views": ["agentview", "wrist"], "preprocess": "synthetic"}
-    name = ("tokens" if layers else "") + ("images" if images else "") + (f"{dim}" if dim != 2048 else "")
+        fp["images"] = {"size": size, "views": ["agentview", "wrist"], "preprocess": "synthetic"}
+    name = ("tokens" if layers else "") + ("images" if images else "") + (f"{dim}" if dim != 2048 else "") + (
+        f"_{size}px" if images and size != 128 else "")
     store = FeatureStore.create_or_open(root / f"{name}.zarr", fp, refs, [{"name": "t", "instruction": "x"}],
                                         np.zeros((1, LANG_DIM), np.float32), shape)
     for i in range(demos):
         x = rng.standard_normal((steps, *shape), dtype=np.float32).astype(np.float16) if layers else None
-        im = rng.integers(0, 256, (steps, *FRAMES), dtype=np.uint8) if images else None
+        im = rng.integers(0, 256, (steps, *frames), dtype=np.uint8) if images else None
         store.write_demo(i, x, rng.uniform(-1, 1, (steps, ACTION_DIM)), rng.standard_normal((steps, PROPRIO_DIM)), images=im)
     return store.path
 
@@ -118,6 +129,41 @@ def bench_policies(root: Path, batch: int, steps: int) -> None:
     for k, v in t.items():
         print(f"| {k} | {v:.3f} | {v / t['geoaware']:.2f} |")
     print(f"| baku, bf16 autocast | {bf16:.3f} | {bf16 / t['geoaware']:.2f} (bf16 / fp32 = {bf16 / t['baku']:.2f}) |")
+
+
+def _matmul_flops(n: int = 4096, k: int = 512, reps: int = 30) -> float:
+    """FLOP/s of a bare fp32 [n, k] @ [k, k] matmul on this process's threads: the ceiling a step is held to."""
+    a, w = torch.randn(n, k), torch.randn(k, k)
+    for _ in range(3):
+        a @ w
+    t = time.perf_counter()
+    for _ in range(reps):
+        a @ w
+    return 2 * n * k * k * reps / (time.perf_counter() - t)
+
+
+def _step_flops(store_path: Path, batch: int, policy: str) -> float:
+    """FLOPs of one training step's forward and backward (FlopCounterMode: convolutions and matmuls)."""
+    from torch.utils.flop_counter import FlopCounterMode
+    model, _, data = _model_and_batches(store_path, batch, policy)
+    with FlopCounterMode(display=False) as counter:
+        loss, _ = model(to_torch(data.batch(0)))
+        loss.backward()
+    return float(counter.get_total_flops())
+
+
+def bench_roofline(root: Path, steps: int, run_steps: int) -> None:
+    recipes = {"learn-check (64 px, batch 32)": (64, 32), "paper (128 px, batch 64)": (128, 64)}
+    ceiling = _matmul_flops()
+    print(f"BAKU train step against this CPU's ceiling ({torch.get_num_threads()} threads; bare fp32 matmul "
+          f"{ceiling / 1e9:.0f} GFLOP/s), in-memory batches, {steps} steps:")
+    print(f"| recipe | GFLOP/step | s/step | GFLOP/s | of the matmul ceiling | {run_steps} steps |\n|---|---|---|---|---|---|")
+    for label, (size, batch) in recipes.items():
+        store = synthetic_policy_store(root, 4, 32, None, True, size=size)
+        flops = _step_flops(store, batch, "baku")
+        t = _train_steps(store, batch, steps, True, "baku")
+        print(f"| {label} | {flops / 1e9:.1f} | {t:.3f} | {flops / t / 1e9:.0f} | {flops / t / ceiling:.2f} | "
+              f"{run_steps * t / 3600:.1f} h |")
 
 
 def _wait_child(spec: str) -> None:
@@ -172,10 +218,11 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--steps", type=int, default=6)
-    p.add_argument("--part", default="all", choices=("all", "loader", "policies", "wait"))
+    p.add_argument("--part", default="all", choices=("all", "loader", "policies", "wait", "roofline"))
     p.add_argument("--policy-batch", type=int, default=64)
     p.add_argument("--policy-steps", type=int, default=3)
     p.add_argument("--wait-steps", type=int, default=30)
+    p.add_argument("--roofline-steps", type=int, default=50000, help="run length the roofline part projects (h)")
     p.add_argument("--rss-child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--wait-child", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -191,7 +238,9 @@ def main(argv=None) -> None:
             bench_wait(root, a.policy_batch, a.wait_steps)
         if a.part in ("all", "policies"):
             bench_policies(root, a.policy_batch, a.policy_steps)
-        if a.part in ("policies", "wait"):
+        if a.part in ("all", "roofline"):
+            bench_roofline(root, a.policy_steps, a.roofline_steps)
+        if a.part in ("policies", "wait", "roofline"):
             return
         small = synthetic_store(root / "small", demos=4, steps=32).path
         large = synthetic_store(root / "large", demos=16, steps=32).path
