@@ -148,7 +148,11 @@ def test_int8_and_bf16_stores_dequantise_close_to_fp16(demo_dir, fp16_store, tmp
     x = np.random.default_rng(0).standard_normal((3, 86, 64)).astype(np.float32) * np.linspace(0.1, 50, 64)
     q, sc = quantize_int8(x)
     assert q.dtype == np.int8 and sc.shape == (3, 64)
-    assert np.abs(dequantize_int8(q, sc) - x).max() <= (np.abs(x).max(axis=-2) / 127 * 0.51 + 1e-3).max()
+    err = np.abs(dequantize_int8(q, sc) - x)
+    # per channel: half a step of that channel's own scale (a per-tensor absmax would give channel 0, whose
+    # values are 500x smaller than channel 63's, an error of up to half of channel 63's step)
+    assert (err <= np.abs(x).max(axis=-2, keepdims=True) / 127 * 0.51).all()
+    assert err[..., 0].max() < 3e-3 < err[..., -1].max()
 
 
 def _copy_with(demo_dir, tmp_path, edit):

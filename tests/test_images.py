@@ -68,8 +68,12 @@ def test_stored_frames_equal_resized_and_rerendered_demo_frames(image_store, tok
         assert np.array_equal(stored[t, 1], resize_frames(obs["wrist"][None], 128)[0]), t
     s64 = tokens_and_images_store
     assert s64.image_size == 64 and s64.has_tokens and s64.fingerprint["images"]["size"] == 64
-    assert np.array_equal(s64.read_demo_images(2), np.stack([resize_frames(d.agentview, 64),
-                                                             resize_frames(d.wrist, 64)], 1))
+    got64 = s64.read_demo_images(2)
+    assert np.array_equal(got64, np.stack([resize_frames(d.agentview, 64), resize_frames(d.wrist, 64)], 1))
+    # INTER_AREA at exactly 2x is the mean of each 2 x 2 block, rounded: an independent reference (on random
+    # frames cubic is off by up to 61 levels, nearest by 173; bilinear agrees at exactly 2x)
+    box = np.stack([v.reshape(-1, 64, 2, 64, 2, 3).astype(np.float64).mean((2, 4)) for v in (d.agentview, d.wrist)], 1)
+    assert np.abs(got64 - box).max() <= 0.5
     # storing frames changes nothing about the tokens
     assert np.array_equal(np.asarray(s64.tokens[:]), np.asarray(FeatureStore(tiny_store).tokens[:]))
     assert s64.bytes_per_timestep == FeatureStore(tiny_store).bytes_per_timestep + 2 * 64 * 64 * 3
