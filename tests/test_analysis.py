@@ -8,7 +8,7 @@ from conftest import train_run
 from pipeline.analyze import AnalyzeConfig, analyze, select_frames
 from pipeline.stats import invariance, mean_ci
 from policy.checkpoint import load_checkpoint
-from sims.demos import list_demo_files
+from sims.demos import DemoFile, list_demo_files
 from sims.suites import get_task
 
 
@@ -46,6 +46,26 @@ def test_frames_are_spread_over_demos_and_time(cache_demo_dir):
         assert len(ts) == 2 and ts[0] != ts[1]                 # two different time bins
     assert select_frames(files, [task], 12, seed=0) == frames
     assert select_frames(files, [task], 12, seed=1) != frames
+
+
+def test_rendered_training_view_frames_are_the_demos_own_frames(cache_demo_dir):
+    """The reference row of every analysis (cosine 1 at the original view) is the embedding of the frames
+    re-rendered from the stored states: they must be the frames the demo recorded, exactly, or the
+    reference is not the policy's training input. The moved view must change the agentview only."""
+    from pipeline.analyze import render_frames
+    from sims.views import resolve_views
+    task = get_task("object", 0)
+    files = {task.name: list_demo_files(cache_demo_dir)[0]}
+    frames = select_frames(files, [task], 6, seed=0)
+    r = render_frames("object", frames, resolve_views("original,unseen_left", "libero"), progress=False)
+    with DemoFile(files[task.name]) as df:
+        demos = {f.demo: df.demo(f.demo) for f in frames}
+    for i, f in enumerate(frames):
+        d = demos[f.demo]
+        assert np.array_equal(r.agentview["original"][i], d.agentview[f.t]), f
+        assert np.array_equal(r.wrist[i], d.wrist[f.t]), f
+        assert np.allclose(r.proprio[i], d.proprio[f.t], atol=1e-6), f
+        assert np.abs(r.agentview["unseen_left"][i].astype(int) - d.agentview[f.t]).mean() > 5, f
 
 
 def test_analyze_gives_cosine_one_at_the_training_view_and_less_at_a_moved_view(tiny_ckpt, cache_demo_dir, tmp_path):
