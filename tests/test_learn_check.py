@@ -64,10 +64,13 @@ def test_state_policy_trains_without_tokens_and_normalises_its_input(tiny_store,
     # + each object's offset to the hand, coarse (/ 10 cm) and fine (tanh of / 1 cm)
     assert ck["policy_config"]["state_fine_scale"] == 0.01
     assert model.state_encoder[0].in_features == 14 + 2 * 3 * 2
-    st = np.asarray(FeatureStore(tiny_store).root["object_state"][0, :12])
+    fs = FeatureStore(tiny_store)                 # val_frac 0: the statistics are over every demo's real steps
+    st = np.concatenate([np.asarray(fs.root["object_state"][i, :n]) for i, n in enumerate(fs.lengths)])
+    assert len(st) == sum(fs.lengths) < fs.T_max * len(fs.lengths)    # the padding would shift a mean over all rows
     assert torch.allclose(model.state_mean, torch.tensor(ck["normalization"]["state_mean"]))
     assert float(model.state_std.min()) >= model.STATE_STD_FLOOR * 0.999  # constant coordinates are not blown up
-    assert np.allclose(ck["normalization"]["state_mean"], st.mean(0), atol=0.05)
+    assert np.allclose(ck["normalization"]["state_mean"], st.mean(0), atol=1e-5)
+    assert np.allclose(ck["normalization"]["state_std"], st.std(0), atol=1e-5)
 
 
 def test_fine_offsets_resolve_millimetres_that_the_coarse_copy_hardly_shows():
