@@ -22,10 +22,13 @@ def test_two_stages_report_held_out_reconstruction(tiny_store, tmp_path):
     assert ck["stage"] == 2 and ck["step"] == 12
     assert ck["policy_config"]["head_options"] == {"codebook_size": 8}
     vq = ck["vqvae"]
-    assert vq["steps"] == 40 and 0 <= vq["val_recon_l1"] < 1.0
     rows = [json.loads(x) for x in (ckpt.parent / "vqvae.jsonl").read_text().splitlines()]
     assert [r["vq_step"] for r in rows] == [5, 10, 15, 20, 25, 30, 35, 40]
     assert rows[-1]["recon_l1"] < rows[0]["recon_l1"]                    # stage 1 learns
+    # held out, measured at steps 20 and 40: it improves, and beats a decoder that outputs zeros (the chunks'
+    # mean |a| is about (6 x 0.25 + 1) / 7 = 0.36: uniform(-0.5, 0.5) on 6 dimensions, gripper +-1)
+    assert vq["steps"] == 40 and vq["val_recon_l1"] == pytest.approx(rows[-1]["val_recon_l1"])
+    assert vq["val_recon_l1"] < rows[3]["val_recon_l1"] and vq["val_recon_l1"] < 0.3
     model = build_from_checkpoint(ck)
     assert bool(model.head.vq_trained) and not any(p.requires_grad for p in model.head.vqvae.parameters())
     out = model.predict({"tokens": torch.randn(3, 2, 4, 86, 128), "lang": torch.randn(3, 384),
