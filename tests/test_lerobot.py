@@ -113,8 +113,13 @@ def test_export_import_roundtrip(exported, demos_dir, tasks, tmp_path, encoding)
                 assert np.array_equal(db.ee_states, da.ee_states) and np.array_equal(db.gripper_states, da.gripper_states)
                 assert np.array_equal(db.proprio, da.proprio)
                 for view in ("agentview", "wrist"):
-                    err = np.abs(getattr(da, view).astype(np.int16) - getattr(db, view)).mean()
+                    va, vb = getattr(da, view).astype(np.int16), getattr(db, view)
+                    err = np.abs(va - vb).mean()
                     assert err <= tol, (view, err)
+                    # frame by frame, each decoded frame is nearest its own source frame: a lag of one frame
+                    # (neighbours differ by ~5 levels here) would pass the mean tolerance, not this
+                    d = np.abs(va[None] - vb[:, None]).mean(axis=(2, 3, 4))      # [decoded, source]
+                    assert (d.argmin(axis=1) == np.arange(len(va))).all(), (view, d.round(1))
                 assert db.states.shape == (len(da), t.init_states().shape[1]) and np.isnan(db.states).all()
                 from sims.conventions import quat_xyzw_to_axis_angle
                 assert np.allclose(quat_xyzw_to_axis_angle(db.robot_states[:, 5:9]), db.ee_states[:, 3:])
