@@ -123,3 +123,15 @@ def tiny_ckpt(tiny_store, tmp_path_factory):
     """A 4-step GeoAware (MLP head) run on the tiny store."""
     return train_run(tiny_store, tmp_path_factory.mktemp("runs") / "tiny", steps=4, batch=4, val_every=100,
                      ckpt_every=100)
+
+
+def calvin_or_skip() -> None:
+    """At a CALVIN test module's top: skip it only where calvin_env cannot be installed (no copy of it in
+    shared/third_party, nothing at CALVIN_ENV). Where a copy exists, `make setup` installs it, so a broken
+    install or a missing dependency is an error here, never a silent skip."""
+    from sims import calvin_install
+    if calvin_install.default_src() is None and not os.environ.get("CALVIN_ENV") and calvin_install.locate() is None:
+        pytest.skip("calvin_env is not available (no shared/third_party copy, no CALVIN_ENV): "
+                    "`python -m sims.calvin_install --src <calvin_env checkout>`", allow_module_level=True)
+    calvin_install.require()    # raises with a one-line fix when anything is missing
+    import calvin_env  # noqa: F401

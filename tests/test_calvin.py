@@ -1,5 +1,5 @@
 """CALVIN env D (sims/calvin.py), its installer and its scripted expert; the camera-shift levels on its
-static camera. Skipped without calvin_env."""
+static camera. Skipped where no calvin_env copy exists (conftest.calvin_or_skip)."""
 import math
 import os
 import subprocess
@@ -9,13 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import calvin_or_skip
 from sims import calvin_install
 
 ROOT = Path(__file__).resolve().parent.parent
-pytest.importorskip("pybullet", reason="pybullet not installed (pip install -r requirements.txt)")
-if calvin_install.locate() is None:   # puts $CALVIN_ENV or the installed copy on sys.path
-    pytest.skip("calvin_env is not installed: run `python -m sims.calvin_install`", allow_module_level=True)
-pytest.importorskip("calvin_env", reason="calvin_env is not installed: run `python -m sims.calvin_install`")
+calvin_or_skip()   # puts $CALVIN_ENV or the installed copy on sys.path; an error where a copy exists
 
 from sims.calvin import (CALVIN_UNSEEN, DRAWER, LED, LIGHTBULB, SLIDER, STATE_DIM, SWITCH, TASKS,  # noqa: E402
                          CalvinEnv, calvin_views, get_task)

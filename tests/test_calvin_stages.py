@@ -1,18 +1,15 @@
 """CALVIN through the stages: suite registry, coverage, demos, render, features, train, eval (tiny
 settings: one fast task, small images, vggt-tiny), the official-dataset importer on files written here
-in CALVIN's layout, and the refusal of a policy of the other simulator. Skipped without calvin_env."""
+in CALVIN's layout, and the refusal of a policy of the other simulator. Skipped where no calvin_env copy exists (conftest.calvin_or_skip)."""
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from sims import calvin_install
+from conftest import calvin_or_skip
 
-pytest.importorskip("pybullet", reason="pybullet not installed (pip install -r requirements.txt)")
-if calvin_install.locate() is None:
-    pytest.skip("calvin_env is not installed: run `python -m sims.calvin_install`", allow_module_level=True)
-pytest.importorskip("calvin_env", reason="calvin_env is not installed: run `python -m sims.calvin_install`")
+calvin_or_skip()   # puts $CALVIN_ENV or the installed copy on sys.path; an error where a copy exists
 
 from sims.demos import DemoFile  # noqa: E402
 
