@@ -18,7 +18,7 @@ def run(*args, env=None):
                           text=True, env={**os.environ, **(env or {})}, timeout=600)
 
 
-def test_render_writes_views_next_to_the_demos_and_is_resumable(demo_file):
+def test_render_writes_views_next_to_the_demos_and_is_resumable(demo_file, env):
     from pipeline.render import main
     main(["--suite", "object", "--views", "unseen_left,yaw=-20,elev=5", "--data", str(demo_file.parent)])
     out = view_path(demo_file, "unseen_left")
@@ -32,7 +32,16 @@ def test_render_writes_views_next_to_the_demos_and_is_resumable(demo_file):
         assert imgs.shape == orig.shape == (12, 128, 128, 3)
         assert np.abs(imgs.astype(int) - orig).mean() > 10  # a different viewpoint
         assert f["data"].attrs["camera_K"].shape == (3, 3)
-    assert out2.exists()
+    # the frames are the simulator's at that view, in both demos (not another view, not the flip undone twice)
+    for path, view in ((out, "unseen_left"), (out2, "yaw=-20,elev=5")):
+        env.set_view(view)
+        with h5py.File(path) as f, DemoFile(demo_file) as src:
+            for k in ("demo_0", "demo_1"):
+                states, imgs = src.demo(k).states, f[f"data/{k}/obs/agentview_rgb"][()][:, ::-1]
+                for t in (0, len(states) // 2, len(states) - 1):
+                    assert np.array_equal(imgs[t], env.render_camera(states[t])), (view, k, t)
+    with h5py.File(out) as a, h5py.File(out2) as b:                                   # two different views
+        assert np.abs(b["data/demo_0/obs/agentview_rgb"][()].astype(int) - a["data/demo_0/obs/agentview_rgb"][()]).mean() > 5
     mtime = out.stat().st_mtime_ns
     main(["--suite", "object", "--views", "unseen_left", "--data", str(demo_file.parent)])
     assert out.stat().st_mtime_ns == mtime  # finished files are not redone
