@@ -96,8 +96,14 @@ def test_render_stage_rerenders_calvin_demos_at_an_unseen_view(demos):
     with h5py.File(view_path(demos, "unseen_left")) as f, DemoFile(demos) as df:
         imgs = f["data/demo_0/obs/agentview_rgb"][()][:, ::-1]   # stored OpenGL-style, like the demo file
         assert f["data"].attrs["view"] == "unseen_left" and f["data"].attrs["camera_K"].shape == (3, 3)
-        stored = df.demo(0).agentview
-    assert imgs.shape == stored.shape and np.abs(imgs.astype(int) - stored).mean() > 5
+        d = df.demo(0)
+    assert imgs.shape == d.agentview.shape and np.abs(imgs.astype(int) - d.agentview).mean() > 5
+    from sims.calvin import CalvinEnv
+    with CalvinEnv(TASK, image_size=SIZE) as env:                  # the simulator's frames at that view
+        env.reset(0)
+        env.set_view("unseen_left")
+        for t in (0, len(d.states) // 2, len(d.states) - 1):
+            assert np.array_equal(imgs[t], env.render_camera(d.states[t])), t
 
 
 @pytest.fixture(scope="module")
