@@ -437,9 +437,12 @@ def test_features_stage_reads_imported_demos(exported, tmp_path):
     store = FeatureStore(out)
     assert store.done_flags().all() and store.lengths.tolist() == list(LENGTHS)
     with DemoFile(res.files[0]) as df:
-        d = df.demo(0)
-    i = next(j for j, ref in enumerate(store.demos) if ref.file == res.files[0].name and ref.key == "demo_0")
-    assert np.array_equal(store.root["actions"][i, :len(d)], d.actions.astype(np.float32))
+        demos = {k: df.demo(k) for k in df.keys}
+    for k, d in demos.items():
+        i = next(j for j, ref in enumerate(store.demos) if ref.file == res.files[0].name and ref.key == k)
+        assert np.array_equal(store.root["actions"][i, :len(d)], d.actions.astype(np.float32)), k
+        assert np.array_equal(store.root["proprio"][i, :len(d)], d.proprio.astype(np.float32)), k
+        assert np.array_equal(store.read_demo_images(i), np.stack([d.agentview, d.wrist], 1)), k   # 128 px: as stored
 
 
 # ---- the CLI, the hub, the official files ----------------------------------------------------------------
