@@ -305,9 +305,16 @@ def test_video_ends_early_while_decoding(exported, tmp_path):
     partly written file."""
     from sims.lerobot import VideoCursor
     mp4 = exported["h264"] / "videos/observation.images.image/chunk-000/file-000.mp4"
+    whole = VideoCursor(20).read(mp4, 0, 2 * sum(LENGTHS))                      # one sequential decode
+    for ahead in (VideoCursor.SEEK_AHEAD, 4):                  # 4: the 11-frame gap below seeks instead
+        cur = VideoCursor(20)
+        cur.SEEK_AHEAD = ahead
+        for first, count in ((0, 3), (14, 2), (1, 2), (5, 2)):  # forward, a gap of 11, backwards (a seek), a gap of 2
+            got = cur.read(mp4, first, count)
+            assert len(got) == count and all(np.array_equal(g, w) for g, w in zip(got, whole[first:first + count])), \
+                (ahead, first)
+        cur.close()
     cur = VideoCursor(20)
-    assert len(cur.read(mp4, 0, 3)) == 3 and len(cur.read(mp4, 14, 2)) == 2   # forward, then a seek
-    assert len(cur.read(mp4, 1, 2)) == 2                                        # backwards: a seek
     with pytest.raises(ValueError) as e:
         cur.read(mp4, 2 * sum(LENGTHS) - 2, 5)
     assert "ends at frame" in one_line(e)
