@@ -77,9 +77,9 @@ def test_report_tables_recompute_every_cell_and_leave_missing_cells_empty(runs, 
     assert row(md, "GeoAware BAKU, layers 20-23 [random weights]", t1) == [tiny, rate_cell(9, 10), rate_cell(8, 10)]
     assert "pooled" not in section(md, t1)
     baku = row(md, "BAKU", t1)
-    assert baku == ["none (raw frames)", rate_cell(10, 10), "-"]      # never evaluated on unseen views: '-'
+    assert baku == ["none (raw frames)", "100% (10/10, 72-100)", "-"]   # never evaluated on unseen views: '-'
     blind = row(md, "blind control (no image)", t1)                   # evaluated once, holds for every view
-    assert blind == ["none (no image)", rate_cell(4, 10) + "*", rate_cell(4, 10) + "*"]
+    assert blind == ["none (no image)", "40% (4/10, 17-69)*", "40% (4/10, 17-69)*"]   # Wilson 0.168-0.687
     # per-view table: a view one run lacks stays '-' for that row
     per_view = row(md, "BAKU", "### object, every view")
     assert per_view == ["none (raw frames)", rate_cell(10, 10), "-", "-"]
