@@ -73,6 +73,7 @@ RUNS ?=
 OUT ?=
 FORMAT ?=
 CODEC ?=
+PROJ_NORM ?=
 opt = $(if $(strip $(2)),--$(1) $(2))
 
 .PHONY: setup sysdeps test demo learn-check demos import-calvin coverage features features-verify train eval render views analyze report experiment ablation bench bench-sim bench-backbone bench-cache bench-train bench-heads bench-datasets bench-analyze import export download clean-venv help
@@ -82,11 +83,11 @@ demo: setup
 
 # ~2 h on 2 CPU cores (116 min measured 2026-12-22 on an AVX2 machine; README): demos, features, state and blind controls, the vision policy, evaluation (issues 9, 14)
 learn-check: setup
-	$(PY) -m pipeline learn-check $(call opt,suite,$(SUITE)) $(call opt,protocol,$(PROTOCOL)) $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,noise,$(NOISE)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,loss,$(LOSS)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,fit-episodes,$(FIT)) $(call opt,random-weight-episodes,$(RW_EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS)) $(call opt,baku-aug,$(AUG)) $(call opt,baku-steps,$(BAKU_STEPS)) $(call opt,baku-lr,$(BAKU_LR)) $(call opt,baku-schedule,$(SCHEDULE)) $(call opt,baku-warmup,$(WARMUP)) $(call opt,baku-image-size,$(BAKU_SIZE)) $(call opt,baku-batch,$(BAKU_BATCH))
+	$(PY) -m pipeline learn-check $(call opt,suite,$(SUITE)) $(call opt,protocol,$(PROTOCOL)) $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,noise,$(NOISE)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,loss,$(LOSS)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,fit-episodes,$(FIT)) $(call opt,random-weight-episodes,$(RW_EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS)) $(call opt,baku-aug,$(AUG)) $(call opt,baku-steps,$(BAKU_STEPS)) $(call opt,baku-lr,$(BAKU_LR)) $(call opt,baku-schedule,$(SCHEDULE)) $(call opt,baku-warmup,$(WARMUP)) $(call opt,baku-image-size,$(BAKU_SIZE)) $(call opt,baku-batch,$(BAKU_BATCH)) $(call opt,proj-norm,$(PROJ_NORM))
 
 help:
 	@echo "make demo                        the whole pipeline small (random-weight backbone: a smoke run)"
-	@echo "make learn-check [SUITE=object|calvin] [PROTOCOL=wide|fixed|seeded] [N=..] [NOISE=..] [POLICY=state,blind,geoaware[,baku][,evo0]] [STEPS=..] [STATE_STEPS=8000] [LOSS=l1|mse] [AUG=none|shift] [BAKU_STEPS=10000] [BAKU_LR=..] [SCHEDULE=constant|cosine] [WARMUP=500] [BAKU_SIZE=64] [BAKU_BATCH=32] [SEED=0] [RW_EPISODES=..] [FIT=20: also the demos' own placements]   does the loop learn, does it see? (~2 h on 2 cores)"
+	@echo "make learn-check [SUITE=object|calvin] [PROTOCOL=wide|fixed|seeded] [N=..] [NOISE=..] [POLICY=state,blind,geoaware[,oracle][,baku][,evo0]] [STEPS=8000: every policy] [STATE_STEPS=..] [PROJ_NORM=none|layernorm] [LOSS=l1|mse] [AUG=none|shift] [BAKU_STEPS=..] [BAKU_LR=..] [SCHEDULE=constant|cosine] [WARMUP=500] [BAKU_SIZE=64] [BAKU_BATCH=..] [SEED=0] [RW_EPISODES=..] [FIT=20: also the demos' own placements]   does the loop learn, does it see? (~2 h on 2 cores)"
 	@echo "make setup                       create .venv and install everything (idempotent)"
 	@echo "make test                        run the test suite (sets up first if needed)"
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
@@ -98,9 +99,9 @@ help:
 	@echo "make export FORMAT=lerobot SUITE=object [VIEWS=original,..] [TASKS=..] [CODEC=av1|h264|png] [OUT=dir]   demo files -> a LeRobot v3.0 dataset"
 	@echo "make download SUITE=long [DATA=dir]   the official LIBERO demo files from the Hub (resumable), where make features finds them"
 	@echo "make coverage SUITE=object [EPISODES=50] [PLACEMENT=fixed|sampled|wide FIRST=0]   expert success rate per task"
-	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path|none] [LAYERS=even4|last1] [DTYPE=fp16|bf16|int8] [IMAGES=1 [POLICY_IMAGE_SIZE=128]] [SHARD=i/n]"
+	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path|oracle|none] [LAYERS=even4|last1] [DTYPE=fp16|bf16|int8] [IMAGES=1 [POLICY_IMAGE_SIZE=128]] [SHARD=i/n]"
 	@echo "make features-verify [STORE=path | SUITE=object]   completeness, size, fidelity of feature stores"
-	@echo "make train SUITE=object [POLICY=geoaware|baku|evo0|state|blind] [HEAD=mlp|vqbet [VQ_STEPS=5000] [HEAD_OPTIONS=k=v,..]] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N]"
+	@echo "make train SUITE=object [POLICY=geoaware|baku|evo0|state|blind] [HEAD=mlp|vqbet [VQ_STEPS=5000] [HEAD_OPTIONS=k=v,..]] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N] [PROJ_NORM=none|layernorm]"
 	@echo "make analyze SUITE=object CKPT=a.pt[,b.pt] [VIEWS=original,unseen] [FRAMES=200] [SEED=0] [REFERENCE=auto|none|vggt-1b|vggt-tiny]   view invariance of embeddings"
 	@echo "make experiment PLAN=paper|layers SUITE=object [SEEDS=0] [BACKBONE=..] [STEPS=..] [SHARD=i/n] [DRY=1]   a grid of runs, resumable, then the report"
 	@echo "make ablation SUITE=object [LAYERS=even4,last4,all] [DTYPE=int8]   the layer ablation (disk checked first)"
@@ -178,7 +179,7 @@ features: setup
 features-verify: setup
 	$(PY) -m pipeline features-verify $(call opt,store,$(STORE)) $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,backbone,$(BACKBONE))
 
-TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,policy,$(POLICY)) $(call opt,head,$(HEAD)) $(call opt,head-options,$(HEAD_OPTIONS)) $(call opt,vq-steps,$(VQ_STEPS)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run-name,$(RUN)) $(call opt,aug,$(AUG))
+TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,policy,$(POLICY)) $(call opt,head,$(HEAD)) $(call opt,head-options,$(HEAD_OPTIONS)) $(call opt,vq-steps,$(VQ_STEPS)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run-name,$(RUN)) $(call opt,aug,$(AUG)) $(call opt,proj-norm,$(PROJ_NORM))
 train: setup
 ifeq ($(NPROC),1)
 	$(PY) -m pipeline train $(TRAIN_ARGS)

@@ -341,8 +341,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
         # the camera resolution the training demos were recorded at (the live frames go through the same resize)
         size = ckpt.get("store_fingerprint", {}).get("source_image_size") or simulator(suite).render_size
         render = policy.needs_images or cfg.video   # the state control needs no images (10x faster steps)
+        options = policy.env_options(cfg.video)   # the oracle backbone's geometry (sims/geometry.py)
         spec_of = lambda task: EnvSpec(suite.name, task.index, image_size=size, render=render,  # noqa: E731
-                                       max_steps=max_steps, factory=env_factory)
+                                       max_steps=max_steps, factory=env_factory, options=options)
         meta["timing"] = run_episodes(cfg, policy, todo, spec_of, out, results, meta, progress, device)
     meta["complete"] = True   # written after the reports: a rerun trusts a complete eval.json
     write_reports(out, results, [t.name for t in tasks], meta["views"], meta)

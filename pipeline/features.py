@@ -1,11 +1,13 @@
-"""`make features SUITE=long [DATA=..] [BACKBONE=vggt-1b|vggt-tiny|<path>|none] [LAYERS=even4] [DTYPE=fp16] [BATCH=16] [SHARD=i/n] [IMAGES=1]`
+"""`make features SUITE=long [DATA=..] [BACKBONE=vggt-1b|vggt-tiny|<path>|oracle|none] [LAYERS=even4] [DTYPE=fp16] [BATCH=16] [SHARD=i/n] [IMAGES=1]`
 
 Runs the frozen backbone once over every demo frame (both views together, agentview first) and
 stores the selected layers' tokens in a zarr feature store under `$ARTIFACTS/features/<suite>/`.
 `--images 1` also stores both views' uint8 frames at `--policy-image-size` (default: the simulator's
 render size, BAKU's input: LIBERO 128, CALVIN 200), resized with `policy.preprocess.resize_frames` (INTER_AREA), for
 baselines that train their own image encoder; `--backbone none --images 1` stores only the frames
-(no backbone is built, no tokens: `images_<S>px.zarr`).
+(no backbone is built, no tokens: `images_<S>px.zarr`). `--backbone oracle` reads no pixels: it re-renders
+each stored simulator state's depth and segmentation at the backbone input size (one simulator per task,
+in this process) and stores the oracle's geometry tokens (policy/backbones/oracle.py, a DIAGNOSTIC).
 Reading + preprocessing the next demo and writing the previous one run on their own threads,
 overlapped with the backbone's forward passes. Resumable: demos whose `done` flag is set are skipped.
 
@@ -52,7 +54,7 @@ class FeaturesConfig:
     suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90, calvin"})
     data: str | None = field(default=None, metadata={"help": "folder of *_demo.hdf5 (default $ARTIFACTS/demos/<suite>)"})
     tasks: str = field(default="all", metadata={"help": "task indices or names, or all"})
-    backbone: str = field(default="vggt-1b", metadata={"help": "vggt-1b (real weights), vggt-tiny (random, smoke runs), a checkpoint path, or none (no tokens: an image-only store, needs --images 1)"})
+    backbone: str = field(default="vggt-1b", metadata={"help": "vggt-1b (real weights), vggt-tiny (random, smoke runs), a checkpoint path, oracle (the simulator's geometry as tokens: a DIAGNOSTIC ceiling, re-rendered from the demos' states), or none (no tokens: an image-only store, needs --images 1)"})
     layers: str = field(default="even4", metadata={"help": "even4, last4, last1, all, or 4,11,17,23"})
     dtype: str = field(default="fp16", metadata={"help": "fp16, bf16 or int8"})
     batch: int = field(default=16, metadata={"help": "frames per backbone forward"})
@@ -130,9 +132,11 @@ def store_name(backbone_fp: dict | None, layers: tuple[int, ...] | None, image_s
     if backbone_fp is None:
         return f"images_{frames}px.zarr"
     from policy.backbones import weights_tag
+    img = f"_img{frames}px" if frames else ""
+    if backbone_fp["config"] == "oracle":   # one layer, no weights: `oracle-v1_126px_fp16.zarr`
+        return f"oracle-{weights_tag(backbone_fp['weights'])}_{image_size}px_{dtype}{img}.zarr"
     presets = {(4, 11, 17, 23): "even4", (20, 21, 22, 23): "last4", (23,): "last1", tuple(range(24)): "all"}
     ltag = presets.get(tuple(layers), "L" + "-".join(map(str, layers)))
-    img = f"_img{frames}px" if frames else ""
     return f"{backbone_fp['config']}-{weights_tag(backbone_fp['weights'])}_{ltag}_{image_size}px_{dtype}{img}.zarr"
 
 
@@ -224,12 +228,14 @@ class LoadedDemo:
     actions: np.ndarray
     proprio: np.ndarray
     object_state: np.ndarray | None
+    states: np.ndarray | None = None   # the simulator states (the oracle backbone re-renders them)
 
 
 def load_demo(folder: Path, ref: DemoRef, image_size: int | None, source_size: int, task: dict, state_dim: int,
-              frame_size: int | None = None) -> LoadedDemo:
+              frame_size: int | None = None, states: bool = False) -> LoadedDemo:
     """Read and validate one demo. `image_size`: backbone input size (None: no backbone frames);
-    `frame_size`: size of the uint8 frames to store (None: none)."""
+    `frame_size`: size of the uint8 frames to store (None: none); `states`: keep the simulator states
+    (checked finite: demos imported without states cannot be re-rendered)."""
     from sims.privileged import object_state
     path = folder / ref.file
     with DemoFile(path) as df:
@@ -256,7 +262,10 @@ def load_demo(folder: Path, ref: DemoRef, image_size: int | None, source_size: i
         from policy.preprocess import prepare_views
         frames = prepare_views(d.agentview, d.wrist, image_size)
     images = None if frame_size is None else policy_frames(d.agentview, d.wrist, frame_size)
-    return LoadedDemo(frames, images, d.actions, d.proprio, obj)
+    if states and not np.isfinite(d.states).all():
+        raise ValueError(f"{where}/states is not finite (a demo imported without simulator states?): the oracle "
+                         f"backbone re-renders each step's state and cannot use it")
+    return LoadedDemo(frames, images, d.actions, d.proprio, obj, d.states if states else None)
 
 
 def encode_frames(model, frames, batch: int, device) -> np.ndarray:
@@ -270,13 +279,18 @@ def encode_frames(model, frames, batch: int, device) -> np.ndarray:
     return torch.cat(outs).numpy()
 
 
+def is_oracle(model) -> bool:
+    return getattr(model, "is_oracle", False)
+
+
 def token_fingerprint(cfg: FeaturesConfig, model) -> dict:
     """The fingerprint fields describing the tokens; all None without a backbone (`model` None)."""
     if model is None:
         return dict.fromkeys(("backbone", "layers", "image_size", "dtype", "preprocess", "channels", "tokens_per_view"))
     from policy.preprocess import PREPROCESS_ID
+    preprocess = f"simulator geometry at {cfg.image_size} px (depth, segmentation, cameras)" if is_oracle(model) else PREPROCESS_ID
     return {"backbone": model.fingerprint(cfg.image_size), "layers": list(model.layers), "image_size": cfg.image_size,
-            "dtype": cfg.dtype, "preprocess": PREPROCESS_ID, "channels": model.out_dim,
+            "dtype": cfg.dtype, "preprocess": preprocess, "channels": model.out_dim,
             "tokens_per_view": model.num_tokens(cfg.image_size, cfg.image_size)}
 
 
@@ -328,9 +342,10 @@ class Pipeline:
                 if self.stop.is_set():
                     break
                 ref = self.src.demos[i]
-                self.to_encode.put((i, load_demo(self.data, ref, self.cfg.image_size if self.model is not None else None,
+                frames = self.model is not None and not is_oracle(self.model)
+                self.to_encode.put((i, load_demo(self.data, ref, self.cfg.image_size if frames else None,
                                                  self.src.source_image_size, self.src.tasks[ref.task_index],
-                                                 self.store.state_dim, self.store.image_size)))
+                                                 self.store.state_dim, self.store.image_size, states=is_oracle(self.model))))
         except BaseException as e:  # noqa: BLE001 - re-raised in the main thread
             self.errors.append(e)
         finally:
@@ -350,6 +365,8 @@ class Pipeline:
 
     def run(self, todo: list[int], total_steps: int, progress: bool) -> tuple[int, float]:
         """Encode the demos `todo`; returns (demos encoded, seconds in the backbone)."""
+        self.geometry = OracleRenderer(self.cfg.suite, self.cfg.image_size, self.src.source_image_size) \
+            if is_oracle(self.model) else None
         threads = [threading.Thread(target=self.reader, args=(todo,), daemon=True),
                    threading.Thread(target=self.writer, daemon=True)]
         for t in threads:
@@ -364,7 +381,10 @@ class Pipeline:
                 tokens = None
                 if self.model is not None:
                     tf = time.perf_counter()
-                    tokens = encode_frames(self.model, d.frames, self.cfg.batch, self.device)
+                    if is_oracle(self.model):
+                        tokens = self.geometry.tokens(self.src.tasks[self.src.demos[i].task_index], d.states)
+                    else:
+                        tokens = encode_frames(self.model, d.frames, self.cfg.batch, self.device)
                     forward_s += time.perf_counter() - tf
                 self.to_write.put((i, tokens, d))
                 n_done += 1
@@ -374,9 +394,36 @@ class Pipeline:
             self.to_write.put(None)
             threads[1].join()
             bar.close()
+            if self.geometry is not None:
+                self.geometry.close()
         if self.errors:
             raise self.errors[0]
         return n_done, forward_s
+
+
+class OracleRenderer:
+    """The oracle backbone's input for stored demos: each state re-rendered as geometry (sims/geometry.py)
+    by a simulator of the demo's task (one at a time, kept while consecutive demos share the task)."""
+
+    def __init__(self, suite: str, size: int, source_size: int):
+        self.suite, self.size, self.source_size = suite, size, source_size
+        self.env, self.task = None, None
+
+    def tokens(self, task: dict, states: np.ndarray) -> np.ndarray:
+        """[T, V, 1, P, C] float32 oracle tokens of the demo's states."""
+        from policy.backbones.oracle import oracle_tokens
+        from sims.suites import make_env
+        if self.task != task["suite_index"]:
+            self.close()
+            self.env = make_env(self.suite, task["suite_index"], image_size=self.source_size, geometry=self.size, rgb=False)
+            self.env.reset(0)   # builds the scene (LIBERO: the model, its cameras)
+            self.task = task["suite_index"]
+        return np.stack([oracle_tokens(self.env.render_geometry(s, self.size)) for s in states])
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+        self.env, self.task = None, None
 
 
 def run(cfg: FeaturesConfig, progress: bool = True) -> FeaturesResult:
@@ -414,6 +461,9 @@ def build_backbone(cfg: FeaturesConfig):
     from policy.device import select_device
     device = select_device(cfg.device)
     model = load_backbone(cfg.backbone, cfg.layers, device=device)
+    if is_oracle(model):
+        print("NOTE: backbone oracle: the simulator's geometry as tokens (privileged, a DIAGNOSTIC ceiling, never a baseline)")
+        return model, "none (oracle: simulator geometry, re-rendered from the demos' states)"
     if model.weights_id.startswith("random:"):
         print(f"NOTE: backbone {model.weights_id}: RANDOM WEIGHTS - a smoke run, not pretrained features")
     return model, device

@@ -1,4 +1,4 @@
-"""`make learn-check [PROTOCOL=wide|fixed] [POLICY=state,blind,geoaware] [STEPS=..] [SEED=0] [EPISODES=20] [RW_EPISODES=..] [WORKERS=2]`
+"""`make learn-check [PROTOCOL=wide|fixed] [POLICY=state,blind,geoaware[,oracle]] [STEPS=8000] [SEED=0] [EPISODES=20] [RW_EPISODES=..] [WORKERS=2]`
 
 Does the whole loop learn, and does the vision policy use its images? Unit tests prove the parts; a
 misaligned observation/action index, a flip or resize that differs between the cache and the live
@@ -19,7 +19,15 @@ simulator, next to two controls:
     it needs no pretrained weights at all: the one vision policy here whose images can carry
     information without VGGT's weights;
   * `evo0` (opt-in): Evo-0 BAKU, BAKU's encoder with the random-weight backbone's final-layer tokens
-    fused in by cross-attention (a third store: those tokens and the frames); BAKU's steps and batch.
+    fused in by cross-attention (a third store: those tokens and the frames); BAKU's steps and batch;
+  * `oracle` (opt-in): the GeoAware policy on the ORACLE backbone (policy/backbones/oracle.py: the
+    simulator's depth, segmentation and cameras as tokens, re-rendered from the demos' states and
+    rendered live in evaluation): the geometry ceiling of the token path, a DIAGNOSTIC like the state
+    control. Target: it beats the blind control and comes within 15 points of the state control.
+
+Budgets: every policy (all of them train the same trunk) gets `--steps` and `--batch` unless
+`--state-steps` (the controls), `--baku-steps` or `--baku-batch` (the frame policies) override them;
+the report lists each policy's steps and batch.
 
 Protocol `wide` (default): demos start from `wide` placements (sims/placement.py: objects and the
 basket spread over +-10 cm), evaluation from held-out `wide` placements (seeds from 100000, never a
@@ -56,14 +64,18 @@ BANNER = ("RANDOM WEIGHTS: the vision policy's backbone is vggt-tiny with random
           "here); its numbers test the pipeline, not the method.")
 CONTROLS = ("state", "blind")
 # Success targets on the original view (issues 14, 15). The random-weight vision policy has none: its
-# numbers are reported with their intervals, whatever they are.
+# numbers are reported with their intervals, whatever they are. The oracle's target is relative: within
+# ORACLE_GAP of the state control (and above the blind control), issue 37.
 TARGETS = {"state": 0.80, "baku": 0.50}
+ORACLE_GAP = 0.15
 RANDOM_WEIGHT_POLICIES = ("geoaware", "evo0")   # their VGGT is vggt-tiny with random weights
-POLICIES = ("state", "blind", "geoaware", "baku", "evo0")
+POLICIES = ("state", "blind", "geoaware", "oracle", "baku", "evo0")
+TRAINS_AS = {"oracle": "geoaware"}   # the oracle row is the GeoAware policy on the oracle backbone's store
 FRAME_POLICIES = ("baku", "evo0")   # train their own image encoder: BAKU's steps, batch and frame size
 POLICY_LABEL = {"geoaware": "GeoAware (vision, random-weight vggt-tiny)",
                 "baku": "BAKU (ResNet-18 + FiLM trained from scratch on frames)",
                 "evo0": "Evo-0 BAKU (BAKU's encoder + random-weight vggt-tiny final-layer tokens, cross-attention)",
+                "oracle": "oracle (GeoAware on the oracle backbone: privileged simulator geometry, the geometry ceiling, DIAGNOSTIC)",
                 "state": "state control (privileged poses of the task's objects, DIAGNOSTIC)",
                 "blind": "blind control (no observation)"}
 PROTOCOLS = ("wide", "fixed")
@@ -88,16 +100,17 @@ class LearnCheckConfig:
     tasks: Optional[str] = field(default=None, metadata={"help": "tasks (default: object 0,1; calvin open_drawer,move_slider_left)"})
     n: int = field(default=50, metadata={"help": "scripted demos per task (50: after the reset fix, with the 8,000-step controls, the state control solved 90% of the held-out wide placements with 50; README)"})
     noise: Optional[float] = field(default=None, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label; default: object 0.1, calvin 0)"})
-    policies: str = field(default="state,blind,geoaware", metadata={"help": "state and blind (controls, quick: no tokens read) and geoaware"})
-    steps: int = field(default=3000, metadata={"help": "training steps of the vision policy (3000: shrunk from 6000 to fit the 2 h budget; README)"})
-    baku_steps: int = field(default=10000, metadata={"help": "training steps of BAKU and Evo-0 BAKU (policies baku, evo0; 10000 at 64 px: 69 min on 2 cores, BAKU 30% of the held-out wide placements; at 128 px 3000 steps fit, 0%; README)"})
-    baku_batch: int = field(default=32, metadata={"help": "training batch of BAKU and Evo-0 BAKU (their encoder trains: the costly step)"})
+    policies: str = field(default="state,blind,geoaware", metadata={"help": "comma-separated: state and blind (controls, quick: no tokens read), geoaware, oracle (GeoAware on the oracle backbone: the geometry ceiling, DIAGNOSTIC), baku, evo0"})
+    steps: int = field(default=8000, metadata={"help": "training steps of every policy, unless --state-steps / --baku-steps override them (8000: the controls' budget since the reset fix; every trunk-based policy gets the same)"})
+    baku_steps: Optional[int] = field(default=None, metadata={"help": "training steps of BAKU and Evo-0 BAKU (default: --steps; BAKU at 64 px and batch 32: 10000 steps in 69 min on 2 cores, 30% of the held-out wide placements; README)"})
+    baku_batch: Optional[int] = field(default=None, metadata={"help": "training batch of BAKU and Evo-0 BAKU (default: --batch; their encoder trains: the costly step)"})
     baku_aug: str = field(default="none", metadata={"help": "image augmentation of BAKU and Evo-0 BAKU in training: none (BAKU's loader has none) or shift (DrQ random shift, +-4 px)"})
     baku_lr: Optional[float] = field(default=None, metadata={"help": "peak learning rate of BAKU and Evo-0 BAKU (default: lr)"})
     baku_schedule: str = field(default="constant", metadata={"help": "learning-rate schedule of BAKU and Evo-0 BAKU: constant (BAKU's) or cosine (linear warm-up over baku_warmup steps, then cosine decay to 0)"})
     baku_warmup: int = field(default=500, metadata={"help": "warm-up steps of baku_schedule cosine"})
     baku_image_size: int = field(default=64, metadata={"help": "frame size of BAKU and Evo-0 BAKU (64: a step costs 0.42 s at batch 32 on 2 cores against 1.3 s at the paper's 128, so 3.3x the steps fit the budget; README)"})
-    state_steps: int = field(default=8000, metadata={"help": "training steps of each control (8000: at 4000 the state control solved 70% of the held-out wide placements after the reset fix, at 8000 95%; README)"})
+    state_steps: Optional[int] = field(default=None, metadata={"help": "training steps of each control (default: --steps; at 4000 the state control solved 70% of the held-out wide placements after the reset fix, at 8000 95%; README)"})
+    proj_norm: str = field(default="none", metadata={"help": "token normalisation before the projector's conv of the token policies (geoaware, oracle): none (the paper's) or layernorm (per layer, as VGGT's own heads)"})
     batch: int = field(default=64, metadata={"help": "training batch"})
     loss: str = field(default="l1", metadata={"help": "MLP head loss of every policy: l1 (ACT's; README, learning check) or mse (BAKU's, make train's default)"})
     lr: float = field(default=1e-4, metadata={"help": "learning rate"})
@@ -171,6 +184,12 @@ class Stages:
                                                          policy_image_size=size, artifacts=str(self.root)),
                                           progress=progress).path)
 
+    def oracle(self, tasks: str, progress: bool) -> Path:
+        """The oracle backbone's store: the demos' states re-rendered as geometry tokens (a DIAGNOSTIC)."""
+        from .features import FeaturesConfig, run
+        return self("features oracle", lambda: run(FeaturesConfig(suite=self.suite, tasks=tasks, backbone="oracle",
+                                                                  artifacts=str(self.root)), progress=progress).path)
+
     def fused(self, tasks: str, backbone: str, size: int, progress: bool) -> Path:
         """Evo-0's store: the backbone's final-layer tokens and both views' frames at `size`."""
         from .features import FeaturesConfig, run
@@ -224,8 +243,15 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
         raise ValueError(f"unknown baku_schedule {cfg.baku_schedule!r}; valid: {', '.join(SCHEDULES)}")
     if cfg.baku_lr is not None and not cfg.baku_lr > 0:
         raise ValueError(f"baku_lr must be > 0, got {cfg.baku_lr}")
-    if cfg.baku_schedule == "cosine" and not 0 <= cfg.baku_warmup < cfg.baku_steps:
-        raise ValueError(f"baku_warmup must be in [0, baku_steps={cfg.baku_steps}), got {cfg.baku_warmup}")
+    baku_steps = budget(cfg, "baku")[0]
+    if cfg.baku_schedule == "cosine" and not 0 <= cfg.baku_warmup < baku_steps:
+        raise ValueError(f"baku_warmup must be in [0, baku_steps={baku_steps}), got {cfg.baku_warmup}")
+    from policy.projector import PROJ_NORMS
+    if cfg.proj_norm not in PROJ_NORMS:
+        raise ValueError(f"unknown proj_norm {cfg.proj_norm!r}; valid: {', '.join(PROJ_NORMS)}")
+    for name in ("steps", "batch", "state_steps", "baku_steps", "baku_batch"):
+        if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
     if not 0 <= cfg.fit_episodes <= cfg.n:
         raise ValueError(f"fit_episodes must be in 0..n={cfg.n} (the demos' seeds), got {cfg.fit_episodes}")
     if cfg.fit_episodes and cfg.protocol == "fixed":
@@ -239,17 +265,35 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     return policies
 
 
+TOKEN_POLICIES = ("geoaware", "oracle")   # read backbone tokens through the projector (--proj-norm applies)
+FRAME_NAME_BATCH = 32   # frame-policy run names carry `_b<batch>` when it differs from this (their folders' convention)
+
+
+def budget(cfg: LearnCheckConfig, policy: str) -> tuple[int, int]:
+    """(training steps, batch) of `policy`: --steps and --batch, unless --state-steps (the controls),
+    --baku-steps or --baku-batch (the frame policies) override them: one budget for every trunk."""
+    steps = cfg.steps
+    if policy in CONTROLS and cfg.state_steps is not None:
+        steps = cfg.state_steps
+    elif policy in FRAME_POLICIES and cfg.baku_steps is not None:
+        steps = cfg.baku_steps
+    batch = cfg.baku_batch if policy in FRAME_POLICIES and cfg.baku_batch is not None else cfg.batch
+    return steps, batch
+
+
 def recipe_tag(aug: str, lr: float, default_lr: float, warmup: int, cosine: bool, size: int | None = None,
-               batch: int | None = None) -> str:
+               batch: int | None = None, proj_norm: str = "none") -> str:
     """The run-name part of a training recipe that differs from the check's default ('' when none does):
     `_shift`, `_lr0.0003`, `_cos500` (cosine decay after 500 warm-up steps), and for the frame policies
     `_128px` and `_b16` (frame size and batch other than LearnCheckConfig's), so runs of different recipes
-    never share a run folder: a 128 px run never resumes a 64 px checkpoint (README, learning check)."""
+    never share a run folder: a 128 px run never resumes a 64 px checkpoint (README, learning check);
+    `_ln` for token policies with --proj-norm layernorm."""
     defaults = LearnCheckConfig()
     return (("" if aug == "none" else f"_{aug}") + ("" if lr == default_lr else f"_lr{lr:g}")
             + (f"_cos{warmup}" if cosine else "")
             + ("" if size in (None, defaults.baku_image_size) else f"_{size}px")
-            + ("" if batch in (None, defaults.baku_batch) else f"_b{batch}"))
+            + ("" if batch in (None, FRAME_NAME_BATCH) else f"_b{batch}")
+            + ("_ln" if proj_norm == "layernorm" else ""))
 
 
 def train_recipe(cfg: LearnCheckConfig, policy: str) -> dict:
@@ -278,14 +322,17 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
         stores["baku"] = stages.frames(cfg.tasks, cfg.baku_image_size, progress)
     if "evo0" in policies:
         stores["evo0"] = stages.fused(cfg.tasks, cfg.backbone, cfg.baku_image_size, progress)
+    if "oracle" in policies:
+        stores["oracle"] = stages.oracle(cfg.tasks, progress)
     runs, evals, fits = {}, {}, {}
     for policy in policies:
-        steps = cfg.state_steps if policy in CONTROLS else cfg.baku_steps if policy in FRAME_POLICIES else cfg.steps
-        batch = cfg.baku_batch if policy in FRAME_POLICIES else cfg.batch
+        steps, batch = budget(cfg, policy)
         recipe = train_recipe(cfg, policy)
+        norm = cfg.proj_norm if policy in TOKEN_POLICIES else "none"
         tag = recipe_tag(recipe["aug"], recipe["lr"], cfg.lr, recipe["warmup"], recipe["cosine"],
-                         *((cfg.baku_image_size, batch) if policy in FRAME_POLICIES else ()))
-        tc = TrainConfig(policy=policy, head="mlp", head_options=f"loss={cfg.loss}", steps=steps, batch=batch, **recipe,
+                         *((cfg.baku_image_size, batch) if policy in FRAME_POLICIES else (None, None)), proj_norm=norm)
+        tc = TrainConfig(policy=TRAINS_AS.get(policy, policy), head="mlp", head_options=f"loss={cfg.loss}", steps=steps,
+                         batch=batch, **recipe, proj_norm=norm,
                          seed=cfg.seed, val_every=max(1, min(500, steps)), ckpt_every=max(1, min(1000, steps)),
                          log_every=max(1, min(100, steps)))
         ckpt = stages.train(f"train {policy}", tc, stores[policy],
@@ -344,10 +391,18 @@ def verdicts(res: dict, views: list[str]) -> list[str]:
             continue
         for v in views:
             d, lo, hi, n = paired(res[policy][v], res["blind"][v])
-            word = "BEATS the blind control: it uses its images" if lo > 0 else \
+            seen = "its geometry tokens" if policy == "oracle" else "its images"
+            word = f"BEATS the blind control: it uses {seen}" if lo > 0 else \
                 "does NOT beat the blind control (the paired interval includes 0 or lies below it)"
             lines.append(f"* {POLICY_LABEL[policy]} on `{v}`: {100 * d:+.1f} points vs blind over {n} paired episodes "
                          f"(95% interval {100 * lo:+.1f} to {100 * hi:+.1f}): {word}.")
+    if "oracle" in res and "state" in res:
+        v = views[0]
+        d, lo, hi, n = paired(res["oracle"][v], res["state"][v])
+        ok = d >= -ORACLE_GAP
+        lines.append(f"* Geometry ceiling: oracle - state control on `{v}` = {100 * d:+.1f} points ({n} paired episodes, "
+                     f"95% interval {100 * lo:+.1f} to {100 * hi:+.1f}); target within {100 * ORACLE_GAP:.0f} points: "
+                     f"{'met' if ok else 'NOT met'}.")
     if "state" in res and "blind" in res:
         v = views[0]
         d, lo, hi, n = paired(res["state"][v], res["blind"][v])
@@ -380,7 +435,10 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     starts = next(iter(meta.values()))["starts"]
     lines = [f"# Learning check (protocol `{cfg.protocol}`): does the loop learn, and does the policy see?", "",
              f"**{BANNER}** The state control is a DIAGNOSTIC on privileged simulator state and the blind control "
-             "sees nothing: controls, never baselines.", "",
+             "sees nothing: controls, never baselines."
+             + (" The oracle row is the GeoAware policy on the oracle backbone, privileged simulator geometry "
+                "(world points, depth, segmentation roles) as tokens: the geometry ceiling of the token path, a "
+                "DIAGNOSTIC, never a baseline." if "oracle" in evals else ""), "",
              f"Command: `python -m pipeline learn-check {' '.join(argv or [])}`".rstrip() + "  (`make learn-check`)",
              f"Seed {cfg.seed}; {cfg.n} scripted demos per task ({cfg.protocol} placements) for {SUITE_DEFAULTS[cfg.suite]['title']} tasks "
              f"{cfg.tasks}; evaluation: {episodes_line(cfg, list(evals))}, {starts}; features "
@@ -400,13 +458,19 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     for policy, s in summary["policies"].items():
         target = TARGETS.get(policy)
         r = train_recipe(cfg, policy)
-        recipe = (f", batch {cfg.baku_batch}, {cfg.baku_image_size} px, lr {r['lr']:g} "
+        batch = budget(cfg, policy)[1]
+        recipe = (f", {cfg.baku_image_size} px, lr {r['lr']:g} "
                   + (f"(warm-up {r['warmup']}, cosine to 0)" if r["cosine"] else "constant")
                   + f", augmentation {r['aug']}") if policy in FRAME_POLICIES else ""
-        lines.append(f"* {POLICY_LABEL[policy]}: {s['steps']} steps{recipe}, MLP head ({cfg.loss.upper()} loss), train loss {s['train_loss_first']:.4f} -> "
+        if policy in TOKEN_POLICIES:
+            recipe += f", projector token norm {cfg.proj_norm}"
+        s["batch"] = batch
+        lines.append(f"* {POLICY_LABEL[policy]}: {s['steps']} steps, batch {batch}{recipe}, MLP head ({cfg.loss.upper()} loss), train loss {s['train_loss_first']:.4f} -> "
                      f"{s['train_loss_last']:.4f}" + (f", validation {s['val_loss_last']:.4f}" if s["val_loss_last"] else "")
                      + (f"; target >= {100 * target:.0f}% on `{views[0]}`: {'met' if s['success'][views[0]] >= target else 'NOT met'}"
-                        if target is not None else "; no target (random weights)" if policy in RANDOM_WEIGHT_POLICIES else "")
+                        if target is not None else "; no target (random weights)" if policy in RANDOM_WEIGHT_POLICIES
+                        else f"; target: above blind, within {100 * ORACLE_GAP:.0f} points of the state control (verdicts)"
+                        if policy == "oracle" else "")
                      + f"; run `{s['run']}`")
     fit_lines = fit_diagnostic(res, fits or {}, views[0], summary, root)
     if fit_lines:

@@ -3,7 +3,10 @@
 Per layer: Conv1d over the token sequence (channels C -> D_conv, kernel 1 = a per-token linear map,
 then ReLU; `conv_layers=2` adds a kernel-3 conv that mixes neighbouring tokens), adaptive average
 pooling over tokens to one vector; the L vectors are concatenated and an MLP maps them to D_repr.
-Defaults: D_conv 256, one conv layer, D_repr 512; one projector shared by both views.
+Defaults: D_conv 256, one conv layer, D_repr 512; one projector shared by both views. `norm="layernorm"`
+LayerNorms each layer's tokens over their channels before its conv (VGGT's own heads normalise the
+aggregator's tokens first; the layers of VGGT-1B may differ in scale); `none` (the paper's design) feeds
+them as stored.
 """
 from __future__ import annotations
 
@@ -11,6 +14,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+
+PROJ_NORMS = ("none", "layernorm")
 
 
 @dataclass
@@ -21,18 +26,22 @@ class ProjectorConfig:
     conv_layers: int = 1
     d_repr: int = 512
     shared: bool = True      # one projector for all views (else one per view)
+    norm: str = "none"       # token normalisation before each layer's conv: none | layernorm
 
 
 class LayerConv(nn.Module):
     def __init__(self, cfg: ProjectorConfig):
         super().__init__()
+        if cfg.norm not in PROJ_NORMS:
+            raise ValueError(f"unknown projector norm {cfg.norm!r}; valid: {', '.join(PROJ_NORMS)}")
+        self.norm = nn.LayerNorm(cfg.in_dim) if cfg.norm == "layernorm" else nn.Identity()
         mods: list[nn.Module] = [nn.Conv1d(cfg.in_dim, cfg.d_conv, kernel_size=1), nn.ReLU()]
         for _ in range(cfg.conv_layers - 1):
             mods += [nn.Conv1d(cfg.d_conv, cfg.d_conv, kernel_size=3, padding=1), nn.ReLU()]
         self.net = nn.Sequential(*mods)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [N, P, C] -> [N, D_conv]
-        return self.net(x.transpose(1, 2)).mean(dim=-1)  # adaptive average pooling to length 1
+        return self.net(self.norm(x).transpose(1, 2)).mean(dim=-1)  # adaptive average pooling to length 1
 
 
 class ViewProjector(nn.Module):

@@ -8,8 +8,10 @@
 The live path sees what training saw: the same preprocessing function (policy/preprocess.py), the
 backbone recorded in the checkpoint (rebuilt and checked by policy.backbones.backbone_from_fingerprint)
 and the store's storage precision applied to the live tokens (cache.store.storage_roundtrip). What is
-computed live follows the checkpoint's `inputs`: "tokens" runs the backbone on the rendered views,
-"state" reads the privileged object state (the diagnostic control, no rendering needed).
+computed live follows the checkpoint's `inputs`: "tokens" runs the backbone on the rendered views (the
+oracle backbone: on the geometry the environment renders, obs["geometry"], through the same
+oracle_tokens function as `make features BACKBONE=oracle`), "state" reads the privileged object state
+(the diagnostic control, no rendering needed).
 """
 from __future__ import annotations
 
@@ -172,11 +174,34 @@ class RolloutPolicy:
         if fp["weights"].startswith("random:"):
             print(f"NOTE: backbone {fp['weights']}: RANDOM WEIGHTS - a smoke run, not a result")
         self.backbone = backbone_from_fingerprint(fp, ckpt["layers"], source=source, device=self.device)
-        if self.backbone.resolved_precision() != fp["precision"]:
+        if self.backbone.resolved_precision() != fp.get("precision", "fp32"):
             print(f"note: backbone precision {self.backbone.resolved_precision()} here, {fp['precision']} "
                   f"when the features were cached")
         self.image_size = ckpt["image_size"]
         self.dtype = ckpt["store_fingerprint"]["dtype"]
+        if self.oracle:
+            print("NOTE: backbone oracle: privileged simulator geometry (a DIAGNOSTIC ceiling, never a baseline)")
+
+    @property
+    def oracle(self) -> bool:
+        """True when the tokens come from the oracle backbone (simulator geometry, no pixels)."""
+        return getattr(getattr(self, "backbone", None), "is_oracle", False)
+
+    def env_options(self, video: bool = False) -> tuple:
+        """Build options (sims.pool.EnvSpec.options) the environments need for this policy's inputs: the
+        oracle's geometry at its size, and no RGB unless a video is recorded or another input reads it."""
+        if not self.oracle:
+            return ()
+        return (("geometry", int(self.image_size)), ("rgb", bool(video or "images" in self.inputs)))
+
+    def oracle_tokens(self, obs: list[dict]) -> torch.Tensor:
+        """Oracle tokens [N, V, 1, P, C] of N observations' geometry, as the store would serve them."""
+        from .backbones.oracle import oracle_tokens
+        if any("geometry" not in o for o in obs):
+            raise ValueError("the policy reads oracle tokens, but the observation has no `geometry`: build the "
+                             "environment with geometry=<size> (make eval does; sims/geometry.py)")
+        t = np.stack([oracle_tokens(o["geometry"]) for o in obs])
+        return torch.from_numpy(storage_roundtrip(t, self.dtype))
 
     @torch.inference_mode()
     def tokens(self, agentview: np.ndarray, wrist: np.ndarray) -> torch.Tensor:
@@ -190,7 +215,9 @@ class RolloutPolicy:
         """The policy's observation inputs for N simulator observations, on the CPU (ablated if asked:
         `steps` and `episodes` say which step of which episode each observation is)."""
         out = {}
-        if "tokens" in self.inputs:
+        if "tokens" in self.inputs and self.oracle:
+            out["tokens"] = self.oracle_tokens(obs)
+        elif "tokens" in self.inputs:
             out["tokens"] = self.tokens(np.stack([o["agentview"] for o in obs]), np.stack([o["wrist"] for o in obs]))
         if "images" in self.inputs:   # the frames as the store holds them: uint8 [N, V, S, S, 3]
             out["images"] = torch.from_numpy(policy_frames(np.stack([o["agentview"] for o in obs]),

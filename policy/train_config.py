@@ -37,6 +37,7 @@ class TrainConfig:
     d_conv: int = field(default=256, metadata={"help": "projector conv channels"})
     conv_layers: int = field(default=1, metadata={"help": "projector conv layers per backbone layer"})
     shared_projector: bool = field(default=True, metadata={"help": "one projector for both views"})
+    proj_norm: str = field(default="none", metadata={"help": "token normalisation before the projector's conv: none (the paper's) or layernorm (per layer, over channels, as VGGT's heads)"})
     dropout: float = field(default=0.1, metadata={"help": "trunk dropout"})
     aug: str = field(default="none", metadata={"help": "image augmentation of policies that see frames (baku, evo0): none or shift (random shift, DrQ)"})
     val_frac: float = field(default=0.1, metadata={"help": "fraction of each task's demos held out for validation"})
@@ -83,7 +84,8 @@ def finished_step(cfg: TrainConfig, store_path: str | Path, run_dir: str | Path)
         ck = peek_checkpoint(path)
         fp = FeatureStore(store_path).fingerprint
         same_store = ck["store_fingerprint"]["backbone"] == fp["backbone"] and ck["layers"] == fp["layers"]
-        theirs = {k: v for k, v in ck["train_config"].items() if k not in RERUN_FREE}
+        # an option added after the checkpoint was written counts at its default (older runs stay complete)
+        theirs = {k: v for k, v in {**asdict(TrainConfig()), **ck["train_config"]}.items() if k not in RERUN_FREE}
     except Exception:  # noqa: BLE001 - unreadable checkpoint or store: the training loop says what is wrong
         return None
     ours = {k: v for k, v in asdict(cfg).items() if k not in RERUN_FREE}

@@ -172,6 +172,7 @@ def policy_config(cfg: TrainConfig, store: FeatureStore) -> PolicyConfig:
     pc.projector.in_dim, pc.projector.num_layers = store.C, store.L
     pc.projector.d_conv, pc.projector.conv_layers = cfg.d_conv, cfg.conv_layers
     pc.projector.shared = cfg.shared_projector
+    pc.projector.norm = cfg.proj_norm
     pc.trunk.dropout = cfg.dropout
     return pc
 

@@ -7,6 +7,7 @@
     obs["proprio"]                       # (8,) float32 (below)
     obs["state"]                         # (47,) float64, determines the scene (below)
     env.render_state(state)              # the observation of a stored state, no physics step
+    CalvinEnv(..., geometry=196)         # also obs["geometry"]: depth + roles per camera (sims/geometry.py)
 
 Cameras: `agentview` is calvin_env's static camera (fov 10 deg, 4.1 m from the table) rendered at
 image_size; `wrist` its gripper camera (fov 75 deg) rendered at calvin_env's 84x84 and resized
@@ -121,6 +122,10 @@ WIDE_RANGES = {
     "open_drawer": (DRAWER, 0.0, 0.07), "close_drawer": (DRAWER, 0.15, 0.22),
     "turn_on_lightbulb": (SWITCH, 0.0, 0.034), "turn_off_lightbulb": (SWITCH, 0.054, 0.088),
 }
+# The table link each task acts on: the `target` of the oracle backbone's roles (sims/geometry.py).
+TARGET_LINKS = {"open_drawer": "drawer_link", "close_drawer": "drawer_link", "turn_on_lightbulb": "switch_link",
+                "turn_off_lightbulb": "switch_link", "turn_on_led": "button_link", "turn_off_led": "button_link",
+                "move_slider_left": "slide_link", "move_slider_right": "slide_link"}
 TABLE_TOP_Z = 0.44      # env D's table top: where the blocks rest (PyBullet's rays miss its concave mesh)
 BLOCK_MIN_DIST = 0.10   # metres between block centres when the seed places them (no initial contacts)
 
@@ -393,7 +398,8 @@ class CalvinEnv:
 
     def __init__(self, task: str | int = "open_drawer", view: str | View = "original", image_size: int = IMAGE_SIZE,
                  render: bool = True, max_steps: int | None = MAX_STEPS, settle_steps: int = 0,
-                 wrist_render_size: int = WRIST_RENDER_SIZE, hard_reset: bool | None = None):
+                 wrist_render_size: int = WRIST_RENDER_SIZE, hard_reset: bool | None = None, geometry: int = 0,
+                 rgb: bool = True):
         if not isinstance(image_size, int) or not 8 <= image_size <= 1024:
             raise ValueError(f"image_size must be an integer in [8, 1024], got {image_size!r}")
         self.task = get_task(task)
@@ -403,6 +409,8 @@ class CalvinEnv:
         self.image_size = image_size
         self.wrist_render_size = wrist_render_size
         self.render_enabled = render
+        self.geometry_size = int(geometry)   # > 0: obs["geometry"] at this size
+        self.rgb = rgb
         self.max_steps = max_steps or MAX_STEPS
         self.settle_steps = settle_steps
         self._view = self._as_view(view)
@@ -676,10 +684,58 @@ class CalvinEnv:
     def _observe(self) -> dict:
         state, cam_pose = self._read()
         obs = {"proprio": state[list(PROPRIO_INDEX)].astype(np.float32), "state": state}
-        if self.render_enabled:
+        if self.render_enabled and self.rgb:
             obs["agentview"] = self._render_static()
             obs["wrist"] = self._render_wrist(cam_pose)
+        if self.geometry_size:
+            obs["geometry"] = self._geometry(self.geometry_size, cam_pose)
         return obs
+
+    # ---- geometry (sims/geometry.py) -----------------------------------------------------------
+    def render_geometry(self, state: np.ndarray, size: int) -> list:
+        """Geometry of both cameras (static, gripper) for a stored state, no physics step."""
+        self._set_state(state)
+        return self._geometry(size, self._read()[1])
+
+    def _roles(self, seg: np.ndarray) -> np.ndarray:
+        """PyBullet's segmentation (uid + (link + 1) << 24, -1 for nothing) -> role codes."""
+        from .geometry import ROLE_CODE
+        seg = np.asarray(seg, dtype=np.int64)
+        uid, link = np.where(seg >= 0, seg & ((1 << 24) - 1), -1), np.where(seg >= 0, (seg >> 24) - 1, -2)
+        roles = np.zeros(seg.shape, dtype=np.uint8)
+        roles[uid == self.robot.robot_uid] = ROLE_CODE["robot"]
+        for o in self.scene.movable_objects:
+            roles[uid == o.uid] = ROLE_CODE["other"]
+        target = TARGET_LINKS[self.task.name]
+        links = self._env.get_info()["scene_info"]["fixed_objects"]["table"]["links"]
+        roles[(uid == self.table_uid) & (link == links[target])] = ROLE_CODE["target"]
+        return roles
+
+    def _geometry(self, size: int, cam_pose: tuple) -> list:
+        """Depth (metres) and roles of the static and gripper cameras at `size` px, TinyRenderer with
+        its segmentation mask (PyBullet's images are upright: no flip)."""
+        import dataclasses
+        from .geometry import Geometry, finish_depth, gl_depth_to_metric
+        p, flags = self._p, self._p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX
+        d, cam = self._static_default, self._gripper_cam
+        pos, orn = cam_pose
+        rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        wrist_view = p.computeViewMatrix(pos, np.array(pos) + rot[:, 1], -rot[:, 2])
+        wrist_proj = p.computeProjectionMatrixFOV(fov=cam.fov, aspect=cam.aspect, nearVal=cam.nearval, farVal=cam.farval)
+        out = []
+        for name, view, proj, near, far in (("agentview", self._static_view_matrix, self._static_proj, d.near, d.far),
+                                            ("wrist", wrist_view, wrist_proj, cam.nearval, cam.farval)):
+            img = p.getCameraImage(size, size, viewMatrix=view, projectionMatrix=proj, flags=flags,
+                                   renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid)
+            z = np.reshape(img[3], (size, size))
+            info = self.camera(name)
+            if name == "wrist":
+                info = dataclasses.replace(info, pos=np.array(pos, dtype=np.float64),
+                                           quat=mat_to_quat(self._gripper_pose(cam_pose)[1]))
+            info = dataclasses.replace(info, width=size, height=size)
+            out.append(Geometry(finish_depth(gl_depth_to_metric(z, near, far)), self._roles(np.reshape(img[4], (size, size))),
+                                info))
+        return out
 
     # privileged scene facts (the scripted expert, tests)
     def link_pose(self, link: str) -> tuple[np.ndarray, np.ndarray]:

@@ -6,6 +6,8 @@
     obs["agentview"], obs["wrist"]       # (H, W, 3) uint8, upright
     obs["proprio"]                       # (8,) float32: eef pos, eef axis-angle, gripper qpos
     obs["state"]                         # flat MuJoCo state (what the HDF5 `states` hold)
+    LiberoEnv(..., geometry=126)         # also obs["geometry"]: depth + roles per view (sims/geometry.py)
+    LiberoEnv(..., rgb=False)            # no RGB images (a policy that reads only geometry)
 
 The view survives every reset: LIBERO's default `hard_reset=True` rebuilds the MuJoCo model on
 `reset()`, so the wrapper re-applies the camera pose after each one.
@@ -45,7 +47,7 @@ class CameraDefault:
 class LiberoEnv:
     def __init__(self, suite: str, task: int | str | Task, view: str | View = "original",
                  image_size: int = 128, render: bool = True, settle_steps: int = DEFAULT_SETTLE_STEPS,
-                 max_steps: int | None = None, hard_reset: bool = True):
+                 max_steps: int | None = None, hard_reset: bool = True, geometry: int = 0, rgb: bool = True):
         configure_gl()
         if not isinstance(image_size, int) or not 8 <= image_size <= 1024:
             raise ValueError(f"image_size must be an integer in [8, 1024], got {image_size!r}")
@@ -54,6 +56,11 @@ class LiberoEnv:
         self.family = self.task.family
         self.image_size = image_size
         self.render_enabled = render
+        self.geometry_size = int(geometry)   # > 0: obs["geometry"] at this size (needs render=True)
+        self.rgb = rgb
+        if self.geometry_size and not render:
+            raise ValueError("geometry rendering needs render=True (a GL context)")
+        self._roles: tuple | None = None     # (model, geom role codes): rebuilt with the model
         self.settle_steps = settle_steps
         self.max_steps = max_steps or self.suite.max_steps
         self._view = self._as_view(view)
@@ -217,10 +224,68 @@ class LiberoEnv:
         self.raw_obs = raw
         obs = {"proprio": proprio_from_parts(raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"]),
                "state": self._env.get_sim_state()}
-        if self.render_enabled:
+        if self.render_enabled and self.rgb:
             for cam, short in zip(CAMERA_NAMES, VIEW_ORDER):
                 obs[short] = self._render(cam)
+        if self.geometry_size:
+            obs["geometry"] = self._geometry(self.geometry_size)
         return obs
+
+    # ---- geometry (sims/geometry.py) -----------------------------------------------------------
+    def render_geometry(self, state: np.ndarray, size: int) -> list:
+        """Geometry of both views (VIEW_ORDER) for a stored flat state, no physics step."""
+        if not self.render_enabled:
+            raise RuntimeError("render_geometry needs an environment created with render=True")
+        self.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
+        self.sim.forward()
+        return self._geometry(size)
+
+    def _geom_roles(self) -> np.ndarray:
+        """Role code of every geom of the current model (a hard reset builds a new model)."""
+        import mujoco
+        from .geometry import ROLE_CODE, interest_roles
+        m = self.sim.model._model
+        if self._roles is not None and self._roles[0] is m:
+            return self._roles[1]
+        inner = self._env.env
+        objects = {o.root_body for o in inner.objects_dict.values()}
+        owners = {**{k: o.root_body for k, o in inner.objects_dict.items()},
+                  **{k: o.root_body for k, o in inner.fixtures_dict.items()}}
+        interest = {owners[k]: code for k, code in interest_roles(self.objects_of_interest, owners).items()}
+        roles = np.zeros(m.ngeom, dtype=np.uint8)
+        for g in range(m.ngeom):
+            root = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(m.body_rootid[m.geom_bodyid[g]])) or ""
+            if root in interest:
+                roles[g] = interest[root]
+            elif root.startswith(("robot", "mount", "gripper")):
+                roles[g] = ROLE_CODE["robot"]
+            elif root in objects:
+                roles[g] = ROLE_CODE["other"]
+        self._roles = (m, roles)
+        return roles
+
+    def _geometry(self, size: int) -> list:
+        """Depth (metres) and roles of both cameras at `size` px, one segmentation pass each (its depth
+        buffer is the scene's: segmentation only changes the colours)."""
+        import mujoco
+        from .geometry import Geometry, finish_depth, gl_depth_to_metric
+        model = self.sim.model
+        extent = float(model._model.stat.extent)
+        near, far = model._model.vis.map.znear * extent, model._model.vis.map.zfar * extent
+        roles_of = self._geom_roles()
+        self._make_current()
+        out = []
+        for cam in CAMERA_NAMES:
+            seg, z = self.sim.render(width=size, height=size, camera_name=cam, depth=True, segmentation=True)
+            seg, z = upright(seg), upright(z[..., None])[..., 0]     # upright, as every image
+            kind, ids = seg[..., 0], seg[..., 1]
+            roles = np.where(kind == int(mujoco.mjtObj.mjOBJ_GEOM), roles_of[np.clip(ids, 0, None)], 0).astype(np.uint8)
+            cid = model.camera_name2id(cam)
+            info = CameraInfo(name=cam, width=size, height=size, fovy=float(model.cam_fovy[cid]),
+                              pos=np.array(self.sim.data.cam_xpos[cid]),
+                              quat=mat_to_quat(np.array(self.sim.data.cam_xmat[cid]).reshape(3, 3)))
+            out.append(Geometry(finish_depth(gl_depth_to_metric(z, near, far)), np.ascontiguousarray(roles), info))
+        return out
 
     def close(self) -> None:
         if getattr(self, "_env", None) is None:

@@ -7,6 +7,7 @@ Sources
 - `vggt-1b`: `model.pt` of the hub repo facebook/VGGT-1B via huggingface_hub's cache
   (HF_HUB_OFFLINE honoured). Never falls back to random weights.
 - `vggt-tiny`, `random:vggt-tiny`, `random:vggt-1b`: random weights (seeded) of that config.
+- `oracle`: no weights, no pixels: the simulator's geometry as tokens (oracle.py; a DIAGNOSTIC).
 
 Memory: the module is built on the meta device and the checkpoint tensors are assigned in place
 (`load_state_dict(assign=True)`) from an mmap-ed `torch.load(weights_only=True)`: one copy at most.
@@ -28,6 +29,7 @@ from sims.files import sha256_file
 from ..weights_id import parse_weights_id, weights_tag  # noqa: F401 (re-exported by policy.backbones)
 
 from ..device import select_device
+from .oracle import check_oracle_fingerprint, is_oracle_source, load_oracle
 from .vggt import CONFIGS, VGGT_1B, VGGTBackbone, VGGTConfig
 
 log = logging.getLogger("policy.backbones")
@@ -257,7 +259,7 @@ def load_backbone(source: str | os.PathLike = "vggt-1b", layers: str | int | Seq
     """Frozen VGGT aggregator returning the tokens of `layers`.
 
     source:    checkpoint path (.pt / .safetensors), "vggt-1b" (hub cache), "vggt-tiny" or
-               "random:<config>" (seeded random weights).
+               "random:<config>" (seeded random weights), or "oracle" (an OracleBackbone: simulator geometry).
     layers:    preset ("even4", "last4", "all"), "4,11,17,23", or ints; see resolve_layers.
     device:    default CUDA if available, else CPU.
     precision: "auto" (bf16 autocast on CUDA, fp32 on CPU), "fp32", or "bf16" (autocast on any device).
@@ -275,6 +277,8 @@ def load_backbone(source: str | os.PathLike = "vggt-1b", layers: str | int | Seq
         config = CONFIGS[config]
 
     name = str(source)
+    if is_oracle_source(name):
+        return load_oracle(layers)
     if name == "vggt-tiny":
         name = "random:vggt-tiny"  # the tiny config only exists with random weights
     if name.startswith("random:"):
@@ -316,6 +320,14 @@ def backbone_from_fingerprint(fp: dict, layers: Sequence[int] | None = None, *, 
     width must match too; a different precision is allowed and reported."""
     kind, config, seed = parse_weights_id(fp["weights"])
     layers = fp["layers"] if layers is None else layers
+    if kind == "oracle":
+        if source is not None and not is_oracle_source(source):
+            raise ValueError(f"backbone {source}: these features were made by the oracle backbone (simulator geometry), "
+                             f"which needs no weights; drop BACKBONE= (or pass BACKBONE=oracle)")
+        return check_oracle_fingerprint(fp)
+    if source is not None and is_oracle_source(source):
+        raise ValueError(f"BACKBONE=oracle: these features were made by {fp['config']} ({fp['weights']}), not the oracle; "
+                         f"pass the backbone they were made with, or rebuild them with `make features BACKBONE=oracle`")
     if kind == "random":
         model = load_backbone("random:" + config, layers, device=device, precision=precision, seed=seed)
     else:
