@@ -398,13 +398,22 @@ def step_breakdown(env_timing: dict, policy_timing: dict, steps: int, wall: floa
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int = 20) -> None:
-    import cv2
+    """An H.264 (yuv420p) MP4 through PyAV, which browsers and GitHub previews play (odd sizes padded by a
+    pixel: yuv420p needs even ones); written under a temp name, then renamed."""
+    import av
     h, w = frames[0].shape[:2]
+    H, W = h + h % 2, w + w % 2
     with atomic_path(path) as tmp:
-        vw = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        for f in frames:
-            vw.write(np.ascontiguousarray(f[..., ::-1]))
-        vw.release()
+        with av.open(str(tmp), "w", format="mp4") as container:
+            stream = container.add_stream("libx264", rate=fps)
+            stream.height, stream.width, stream.pix_fmt = H, W, "yuv420p"
+            stream.options = {"crf": "23", "preset": "veryfast"}
+            for f in frames:
+                f = np.pad(f, ((0, H - h), (0, W - w), (0, 0)), mode="edge") if (H, W) != (h, w) else f
+                for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
+                    container.mux(packet)
+            for packet in stream.encode():
+                container.mux(packet)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -405,8 +405,9 @@ class OracleRenderer:
     """The oracle backbone's input for stored demos: each state re-rendered as geometry (sims/geometry.py)
     by a simulator of the demo's task (one at a time, kept while consecutive demos share the task)."""
 
-    def __init__(self, suite: str, size: int, source_size: int):
+    def __init__(self, suite: str, size: int, source_size: int, factory=None):
         self.suite, self.size, self.source_size = suite, size, source_size
+        self.factory = factory    # (suite, task, **options) -> environment; default sims.suites.make_env
         self.env, self.task = None, None
 
     def tokens(self, task: dict, states: np.ndarray) -> np.ndarray:
@@ -415,7 +416,13 @@ class OracleRenderer:
         from sims.suites import make_env
         if self.task != task["suite_index"]:
             self.close()
-            self.env = make_env(self.suite, task["suite_index"], image_size=self.source_size, geometry=self.size, rgb=False)
+            self.env = (self.factory or make_env)(self.suite, task["suite_index"], image_size=self.source_size,
+                                                  geometry=self.size, rgb=False)
+            if not hasattr(self.env, "render_geometry"):
+                name = type(self.env).__name__
+                self.close()
+                raise ValueError(f"suite {self.suite}: its simulator ({name}) renders no geometry (depth, segmentation, "
+                                 f"cameras); BACKBONE=oracle needs one that does (LIBERO, CALVIN: sims/geometry.py)")
             self.env.reset(0)   # builds the scene (LIBERO: the model, its cameras)
             self.task = task["suite_index"]
         return np.stack([oracle_tokens(self.env.render_geometry(s, self.size)) for s in states])

@@ -31,7 +31,7 @@ class VerifyConfig:
     store: str | None = field(default=None, metadata={"help": "store path (default: every store of --suite)"})
     suite: str = field(default="object", metadata={"help": "suite whose stores to check when --store is not given"})
     data: str | None = field(default=None, metadata={"help": "demo folder for the fidelity sample (default $ARTIFACTS/demos/<suite>)"})
-    backbone: str | None = field(default=None, metadata={"help": "checkpoint path of the real weights for the sample (default: vggt-1b from the hub cache; random weights are rebuilt from the fingerprint)"})
+    backbone: str | None = field(default=None, metadata={"help": "checkpoint path of the real weights for the sample (default: vggt-1b from the hub cache; random weights are rebuilt from the fingerprint; an oracle store re-renders the demos' states)"})
     sample: int = field(default=8, metadata={"help": "timesteps to recompute (0 = skip the fidelity check)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root"})
 
@@ -58,12 +58,13 @@ def verify(path: Path, cfg: VerifyConfig) -> dict:
     batches = TimestepBatches(s, demos=np.flatnonzero(done), batch_size=cfg.sample, seed=1234,
                               tokens=s.has_tokens, images=s.has_images)
     demos, ts = batches.sample(0)
-    raw = []
+    raw, states = [], []
     for d, t in zip(demos, ts):
         ref = s.demos[int(d)]
         with DemoFile(data / ref.file) as df:
             demo = df.demo(ref.key)
         raw.append((demo.agentview[t], demo.wrist[t]))
+        states.append((s.tasks[ref.task_index], demo.states[t]))
     if s.has_images:
         from cache.reader import ChunkReader
         from policy.preprocess import policy_frames
@@ -77,9 +78,17 @@ def verify(path: Path, cfg: VerifyConfig) -> dict:
         model = backbone_from_fingerprint(s.fingerprint["backbone"], s.fingerprint["layers"], source=cfg.backbone,
                                           device="cpu", precision="fp32")
         served = to_torch(batches.batch_at(demos, ts))["tokens"].numpy()
-        frames = [prepare_views(a, w, s.fingerprint["image_size"]) for a, w in raw]
-        with torch.inference_mode():
-            fresh = model(torch.stack(frames)).float().numpy()
+        if getattr(model, "is_oracle", False):   # the oracle re-renders the stored states' geometry
+            from .features import OracleRenderer
+            renderer = OracleRenderer(s.fingerprint["suite"], s.fingerprint["image_size"], s.fingerprint["source_image_size"])
+            try:
+                fresh = np.concatenate([renderer.tokens(task, state[None]) for task, state in states])
+            finally:
+                renderer.close()
+        else:
+            frames = [prepare_views(a, w, s.fingerprint["image_size"]) for a, w in raw]
+            with torch.inference_mode():
+                fresh = model(torch.stack(frames)).float().numpy()
         rep["cosine_vs_fp32"], rep["rel_l2_vs_fp32"] = _metrics(fresh, served)
         if s.dtype != "fp16":
             rep["cosine_vs_fp16"], rep["rel_l2_vs_fp16"] = _metrics(fresh.astype(np.float16).astype(np.float32), served)

@@ -462,6 +462,12 @@ class Trainer:
             torch.autocast("cpu", enabled=False)
         tb = None
         if cfg.tensorboard and self.rank == 0:
+            try:
+                import tensorboard  # noqa: F401 - torch's SummaryWriter needs the package
+            except ImportError:
+                raise ValueError("--tensorboard 1 needs the tensorboard package, which make setup does not install: "
+                                  "`.venv/bin/pip install tensorboard`, or drop --tensorboard (metrics.jsonl and "
+                                  "loss.png are always written)") from None
             from torch.utils.tensorboard import SummaryWriter
             tb = SummaryWriter(str(self.run_dir / "tb"))
         model.train()

@@ -250,3 +250,40 @@ def test_analyze_on_calvin_gives_cosine_one_at_the_training_view(ckpt, demos, tm
     for name, r in runs.items():
         assert r["views"]["original"]["cosine"] == pytest.approx(1.0, abs=1e-6), name
         assert r["views"]["unseen_high"]["cosine"] < 1 - 1e-5, name
+
+
+def test_oracle_backbone_on_calvin_stored_equals_live_and_evaluates(demos, root):
+    """make features BACKBONE=oracle on a CALVIN demo (both cameras' depth and TinyRenderer segmentation
+    re-rendered from the stored states) equals the rollout policy's live tokens to the bit; the task's
+    target link (the button) is in view; make eval runs the oracle policy through the worker pool."""
+    import torch
+
+    from cache.reader import TokenReader
+    from cache.store import FeatureStore
+    from pipeline.eval import EvalConfig, evaluate
+    from pipeline.features import FeaturesConfig, run
+    from pipeline.train import TrainStageConfig, run as train
+    from policy.backbones.oracle import CHANNELS
+    from policy.checkpoint import load_checkpoint
+    from policy.rollout import RolloutPolicy
+    from sims.calvin import CalvinEnv
+    store_path = run(FeaturesConfig(suite="calvin", backbone="oracle", image_size=SIZE, artifacts=str(root)),
+                     progress=False).path
+    store = FeatureStore(store_path)
+    assert store_path.name == f"oracle-v1_{SIZE}px_fp16.zarr" and (store.V, store.L, store.P, store.C) == (2, 1, 16, 17)
+    ck = train(TrainStageConfig(suite="calvin", store=str(store_path), steps=2, batch=4, val_every=100, ckpt_every=100,
+                                log_every=1, threads=2, run_name="oracle_calvin", artifacts=str(root)), progress=False)
+    policy = RolloutPolicy(load_checkpoint(ck), torch.device("cpu"))
+    d = DemoFile(demos).demo(0)
+    T = len(d.states)
+    raw, _ = TokenReader(store, threads=1).read(np.array([0, 0]), np.array([0, T - 1]))
+    assert raw[:, :, 0, :, CHANNELS.index("frac_target")].max() > 0     # the button's link is seen
+    with CalvinEnv(TASK, image_size=SIZE, **dict(policy.env_options())) as env:
+        env.reset(0)
+        for j, t in enumerate((0, T - 1)):
+            live = policy.observe([env.render_state(d.states[t])], [TASK])["tokens"][0].numpy()
+            np.testing.assert_array_equal(live, raw[j].astype(np.float32))
+    out = evaluate(EvalConfig(suite="calvin", ckpt=str(ck), views="original,unseen_left", episodes=1, max_steps=2,
+                              workers=1), progress=False)
+    eps = json.loads((out / "eval.json").read_text())["episodes"]
+    assert sorted(e["steps"] for e in eps.values()) == [2, 2]

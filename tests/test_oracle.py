@@ -1,0 +1,281 @@
+"""The oracle backbone (policy/backbones/oracle.py) and the geometry it reads (sims/geometry.py): the
+ground-truth conventions, what its tokens say about the scene, stored == live, that a policy learns
+from them, and its one-line refusals."""
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from conftest import train_run
+
+SIZE = 126
+
+
+def body_qpos(env, body: str) -> int:
+    """Index in the flat state [time, qpos, qvel] of the x position of `body`'s free joint."""
+    m = env.sim.model._model
+    b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
+    return 1 + int(m.jnt_qposadr[m.body_jntadr[b]])
+
+
+def role_centroid(tokens: np.ndarray, view: int, role: str) -> np.ndarray:
+    """The mean world point (dm) of a role's pixels in one view, from the pooled token channels
+    (sum of frac x mean point over patches / sum of fractions): what a pooled projector can read."""
+    from policy.backbones.oracle import CHANNELS
+    t = tokens[view, 0]
+    frac = t[:, CHANNELS.index(f"frac_{role}")]
+    xyz = t[:, [CHANNELS.index(f"{role}_{a}") for a in "xyz"]]
+    return xyz.sum(0) / frac.sum()
+
+
+def test_lifted_pixels_land_on_the_surface_mujoco_reports(env):
+    """Depth (GL buffer -> metres) + intrinsics + extrinsics, both cameras: each lifted pixel (a grid off
+    depth edges) lies on the point mj_ray hits through that pixel's centre (an independent distance),
+    within 1 cm, median within 1 mm (measured: 0.1 mm)."""
+    geoms = env.render_geometry(env.sim_state(), SIZE)
+    m, d = env.sim.model._model, env.sim.data._data
+    for g in geoms:
+        P = g.world_points()
+        T, K = g.camera.world_from_camera, g.camera.K
+        errors = []
+        smooth = [(v, u) for v in range(8, SIZE - 8, 11) for u in range(8, SIZE - 8, 11)   # off depth edges
+                  if abs(g.depth[v, u - 1] + g.depth[v, u + 1] - 2 * g.depth[v, u]) < 0.001
+                  and abs(g.depth[v - 1, u] + g.depth[v + 1, u] - 2 * g.depth[v, u]) < 0.001]
+        assert len(smooth) > 40, len(smooth)
+        for v, u in smooth:
+            ray = T[:3, :3] @ np.array([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], 1.0])
+            ray /= np.linalg.norm(ray)
+            dist = mujoco.mj_ray(m, d, T[:3, 3], ray, None, 1, -1, np.zeros(1, dtype=np.int32))
+            assert dist > 0, (g.camera.name, v, u)
+            errors.append(np.linalg.norm(T[:3, 3] + dist * ray - P[v, u]))
+        assert max(errors) < 0.01 and np.median(errors) < 0.001, (g.camera.name, max(errors), np.median(errors))
+        assert 0 < g.depth.min() and g.depth.max() <= 8.0
+
+
+def test_roles_name_the_task_objects(env):
+    """LIBERO-Object task 0: the target is the alphabet soup, the container the basket; the robot and
+    five other objects are in view; the segmentation of a moved target moves with it."""
+    from sims.geometry import ROLE_CODE
+    agent, wrist = env.render_geometry(env.sim_state(), SIZE)
+    counts = np.bincount(agent.roles.ravel(), minlength=5)
+    assert all(counts[ROLE_CODE[r]] > 20 for r in ("robot", "target", "container", "other")), counts
+    # the target's pixels project back onto the soup can's body position (within its 5 cm size)
+    m, d = env.sim.model._model, env.sim.data._data
+    can = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "alphabet_soup_1_main")]
+    points = agent.world_points()[agent.roles == ROLE_CODE["target"]]
+    assert np.linalg.norm(points.mean(0)[:2] - can[:2]) < 0.05
+
+
+def test_moving_an_object_moves_its_oracle_points_by_the_same_amount(env):
+    """Shift the target 3 cm in x and -2 cm in y: the target centroid read from the pooled token channels
+    moves by (0.3, -0.2, 0) dm within 3 mm; the basket's stays within 1 mm."""
+    from policy.backbones.oracle import oracle_tokens
+    state = env.sim_state().copy()
+    before = oracle_tokens(env.render_geometry(state, SIZE))
+    moved = state.copy()
+    i = body_qpos(env, "alphabet_soup_1_main")
+    moved[i:i + 2] += (0.03, -0.02)
+    after = oracle_tokens(env.render_geometry(moved, SIZE))
+    shift = role_centroid(after, 0, "target") - role_centroid(before, 0, "target")
+    np.testing.assert_allclose(shift, [0.3, -0.2, 0.0], atol=0.03)
+    basket = role_centroid(after, 0, "container") - role_centroid(before, 0, "container")
+    assert np.abs(basket).max() < 0.01, basket
+    env.render_geometry(state, SIZE)
+
+
+def test_moving_the_camera_leaves_world_points_of_a_surface_unchanged(env):
+    """Every agentview pixel at `unseen_left`, projected into the `original` camera where that camera sees
+    the same surface (the four neighbouring pixels' depths agree with the projected depth within 1 cm),
+    has the world point the original image holds there (bilinear): median within 1 mm, 95% within 5 mm.
+    The depth channel does change: that is what a camera move changes."""
+    state = env.sim_state()
+    a = env.render_geometry(state, SIZE)[0]
+    env.set_view("unseen_left")
+    b = env.render_geometry(state, SIZE)[0]
+    Pa, Pb = a.world_points(), b.world_points().reshape(-1, 3)
+    xy = a.camera.project(Pb) - 0.5                       # pixel-centre coordinates of the original image
+    inside = (xy >= 0).all(1) & (xy < SIZE - 1).all(1)
+    xy, Pb = xy[inside], Pb[inside]
+    x0, y0 = np.floor(xy).astype(int).T
+    wx, wy = (xy - np.floor(xy)).T
+    cam = np.linalg.inv(a.camera.world_from_camera)
+    z = (Pb @ cam[:3, :3].T + cam[:3, 3])[:, 2]
+    corners = [(y0, x0, (1 - wy) * (1 - wx)), (y0, x0 + 1, (1 - wy) * wx), (y0 + 1, x0, wy * (1 - wx)),
+               (y0 + 1, x0 + 1, wy * wx)]
+    visible = np.all([np.abs(a.depth[r, c] - z) < 0.01 for r, c, _ in corners], axis=0)
+    assert visible.sum() > 3000, visible.sum()
+    sampled = sum(w[:, None] * Pa[r, c] for r, c, w in corners)
+    err = np.linalg.norm(sampled - Pb, axis=1)[visible]
+    assert np.median(err) < 0.001 and np.quantile(err, 0.95) < 0.005, (np.median(err), np.quantile(err, 0.95))
+    assert np.abs(a.depth - b.depth).mean() > 0.05   # the camera did move
+
+
+def test_tokens_layout_and_channels():
+    """[V, 1, P, C] with P = 9 x 9 patches at 126 px, C = the 17 documented channels; u, v span the image;
+    role fractions sum to 1 per patch."""
+    from policy.backbones.oracle import CHANNELS, OracleBackbone, oracle_tokens
+    from sims.geometry import Geometry
+    from sims.views import CameraInfo
+    cam = CameraInfo("c", SIZE, SIZE, 45.0, np.array([0.0, 0, 1]), np.array([1.0, 0, 0, 0]))  # looks down -z
+    roles = np.zeros((SIZE, SIZE), np.uint8)
+    roles[:14, :14] = 2                          # the top-left patch is all target
+    g = Geometry(np.full((SIZE, SIZE), 0.5, np.float32), roles, cam)
+    t = oracle_tokens([g, g])
+    assert t.shape == (2, 1, 81, 17) and len(CHANNELS) == 17 == OracleBackbone().out_dim
+    tok = t[0, 0]
+    frac = tok[:, CHANNELS.index("frac_scene"):CHANNELS.index("frac_other") + 1]
+    np.testing.assert_allclose(frac.sum(1), 1.0, atol=1e-6)
+    assert tok[0, CHANNELS.index("frac_target")] == 1.0 and tok[1:, CHANNELS.index("frac_target")].max() == 0
+    np.testing.assert_allclose(tok[[0, 8, 72], CHANNELS.index("u")], [-8 / 9, 8 / 9, -8 / 9], atol=1e-6)
+    np.testing.assert_allclose(tok[:, CHANNELS.index("depth")], 0.5)
+    np.testing.assert_allclose(tok[:, CHANNELS.index("world_z")], 5.0, atol=1e-5)   # 1 m - 0.5 m = 5 dm
+    np.testing.assert_allclose(tok[0, [CHANNELS.index(f"target_{a}") for a in "xyz"]][2], 5.0, atol=1e-5)
+    bad = Geometry(np.zeros((128, 128), np.float32), np.zeros((128, 128), np.uint8), replace(cam, width=128, height=128))
+    with pytest.raises(ValueError, match="multiple of the patch size 14"):
+        oracle_tokens([bad])
+
+
+@pytest.fixture(scope="module")
+def oracle_store(cache_demo_dir, tmp_path_factory):
+    from pipeline.features import FeaturesConfig, run
+    out = tmp_path_factory.mktemp("oracle") / "oracle.zarr"
+    return run(FeaturesConfig(suite="object", data=str(cache_demo_dir), backbone="oracle", out=str(out)),
+               progress=False).path
+
+
+@pytest.fixture(scope="module")
+def oracle_ckpt(oracle_store, tmp_path_factory):
+    return train_run(oracle_store, tmp_path_factory.mktemp("runs") / "oracle", steps=2, batch=4, val_every=100,
+                     ckpt_every=100)
+
+
+def test_stored_tokens_equal_the_live_path_exactly(oracle_store, oracle_ckpt, cache_demo_dir):
+    """make features BACKBONE=oracle (states re-rendered) and the rollout policy's live tokens (an
+    environment built with eval's options, render_state's observation) agree to the bit."""
+    import torch
+    from cache.reader import TokenReader
+    from cache.store import FeatureStore
+    from policy.checkpoint import load_checkpoint
+    from policy.rollout import RolloutPolicy
+    from sims.demos import DemoFile
+    from sims.env import LiberoEnv
+    store = FeatureStore(oracle_store)
+    fp = store.fingerprint
+    assert fp["backbone"]["weights"] == "oracle:v1" and (store.V, store.L, store.P, store.C) == (2, 1, 81, 17)
+    assert oracle_store.name == "oracle.zarr" and fp["tokens_per_view"] == 81
+    policy = RolloutPolicy(load_checkpoint(oracle_ckpt), torch.device("cpu"))
+    assert policy.oracle and policy.env_options() == (("geometry", 126), ("rgb", False))
+    ref = store.demos[2]
+    with DemoFile(Path(cache_demo_dir) / ref.file) as df:
+        states = df.demo(ref.key).states
+    raw, _ = TokenReader(store, threads=1).read(np.array([2, 2]), np.array([0, ref.length - 1]))
+    with LiberoEnv("object", 0, image_size=128, **dict(policy.env_options())) as env:
+        env.reset(0)
+        for j, t in enumerate((0, ref.length - 1)):
+            obs = env.render_state(states[t])
+            assert "agentview" not in obs and len(obs["geometry"]) == 2
+            live = policy.observe([obs], [env.task.name])["tokens"][0].numpy()
+            np.testing.assert_array_equal(live, raw[j].astype(np.float32))
+
+
+def test_oracle_refusals(oracle_ckpt, tiny_ckpt, tiny_store, cache_demo_dir):
+    """BACKBONE=oracle on another backbone's checkpoint or store, a real backbone on an oracle checkpoint,
+    a layer the oracle does not have, demos without states, an observation without geometry: one line each."""
+    import torch
+    from policy.backbones import load_backbone
+    from policy.checkpoint import load_checkpoint
+    from policy.rollout import RolloutPolicy
+    with pytest.raises(ValueError, match=r"BACKBONE=oracle: these features were made by vggt-tiny"):
+        RolloutPolicy(load_checkpoint(tiny_ckpt), torch.device("cpu"), backbone_source="oracle")
+    with pytest.raises(ValueError, match=r"made by the oracle backbone .*drop BACKBONE="):
+        RolloutPolicy(load_checkpoint(oracle_ckpt), torch.device("cpu"), backbone_source="/x/model.pt")
+    with pytest.raises(ValueError, match=r"the oracle backbone has one layer \(0\)"):
+        load_backbone("oracle", "4,11,17,23")
+    policy = RolloutPolicy(load_checkpoint(oracle_ckpt), torch.device("cpu"))
+    with pytest.raises(ValueError, match="observation has no `geometry`"):
+        policy.observe([{"proprio": np.zeros(8, np.float32), "agentview": np.zeros((128, 128, 3), np.uint8)}],
+                       ["x"])
+    with pytest.raises(ValueError, match="reads the simulator's geometry .* not images"):
+        load_backbone("oracle")(torch.zeros(1, 2, 3, 126, 126))
+    from pipeline.features_verify import VerifyConfig, verify
+    with pytest.raises(ValueError, match="BACKBONE=oracle: these features were made by vggt-tiny"):
+        verify(Path(tiny_store), VerifyConfig(store=str(tiny_store), data=str(cache_demo_dir), backbone="oracle", sample=2))
+
+
+def test_features_refuse_demos_without_states(demo_file, tmp_path):
+    import h5py
+    from pipeline.features import FeaturesConfig, run
+    with h5py.File(demo_file, "a") as f:
+        key = sorted(f["data"].keys())[0]
+        f[f"data/{key}/states"][0, 3] = np.nan
+    with pytest.raises(ValueError, match=r"states is not finite .*oracle backbone re-renders"):
+        run(FeaturesConfig(suite="object", data=str(demo_file.parent), backbone="oracle", out=str(tmp_path / "o.zarr")),
+            progress=False)
+
+
+def test_a_suite_whose_simulator_renders_no_geometry_is_refused(tmp_path):
+    from pipeline.features import OracleRenderer
+
+    class NoGeometry:
+        def reset(self, *a):
+            pass
+
+        def close(self):
+            pass
+    r = OracleRenderer("object", SIZE, 128, factory=lambda *a, **k: NoGeometry())
+    with pytest.raises(ValueError, match="renders no geometry"):
+        r.tokens({"suite_index": 0}, np.zeros((1, 10)))
+
+
+def test_features_verify_recomputes_an_oracle_store(oracle_store, cache_demo_dir):
+    """make features-verify on an oracle store re-renders the sampled states: equal up to fp16 storage."""
+    from pipeline.features_verify import VerifyConfig, verify
+    rep = verify(Path(oracle_store), VerifyConfig(store=str(oracle_store), data=str(cache_demo_dir), sample=3))
+    assert rep["demos_done"] == 6 and rep["cosine_vs_fp32"] > 0.999999 and rep["rel_l2_vs_fp32"] < 1e-3
+
+
+@pytest.fixture(scope="module")
+def aiming_demos(object_env, tmp_path_factory):
+    """24 short demos from `wide` placements (seeds 0-23) of LIBERO-Object task 0: the hand holds still at
+    its start and every label aims it at the soup can, xyz = 3 x (can - hand): the right action is a
+    function of where the can is, which only an observation can tell (the hand's start is the same in all)."""
+    from sims.demos import DemoWriter, demo_path
+    from sims.placement import initial_state
+    from sims.record import Recorder
+    env = object_env
+    env.set_view("original")
+    m = env.sim.model._model
+    folder = tmp_path_factory.mktemp("aiming")
+    hold = np.r_[np.zeros(6), -1.0]
+    with DemoWriter(demo_path(folder, env.task.name), env.task, image_size=128) as w:
+        for seed in range(24):
+            obs = env.reset(initial_state(env, "wide", seed), settle_steps=2)
+            rec = Recorder(env)
+            rec.start(obs)
+            for _ in range(4):
+                can = env.sim.data.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "alphabet_soup_1_main")]
+                rec.add(obs, np.r_[np.clip(3 * (can - obs["proprio"][:3]), -1, 1), 0, 0, 0, -1.0])
+                obs, _, _ = env.step(hold)
+            w.add(rec.demo())
+    return folder
+
+
+def test_a_policy_on_oracle_tokens_fits_what_the_blind_control_cannot(aiming_demos, tmp_path):
+    """On the same tiny data and budget (600 steps at lr 1e-3, batch 32, 6 of 24 demos held out), the GeoAware policy on
+    oracle tokens reaches a lower validation loss than the blind control, by a margin: its tokens say where
+    the can is. A token path that dropped or scrambled them (zeroed tokens, a misaligned view) would tie."""
+    from pipeline.features import FeaturesConfig, run
+    from conftest import metrics_rows
+    store = run(FeaturesConfig(suite="object", data=str(aiming_demos), backbone="oracle", out=str(tmp_path / "o.zarr")),
+                progress=False).path
+    losses = {}
+    for policy in ("geoaware", "blind"):
+        run_dir = tmp_path / policy
+        train_run(store, run_dir, policy=policy, steps=600, batch=32, val_every=200, ckpt_every=600, log_every=100,
+                  val_frac=0.25, val_batches=4, head_options="loss=l1", lr=1e-3)
+        losses[policy] = [r["val_loss"] for r in metrics_rows(run_dir) if r.get("val_loss") is not None]
+    assert losses["geoaware"][-1] < 0.7 * losses["blind"][-1], losses
