@@ -76,7 +76,7 @@ CODEC ?=
 PROJ_NORM ?=
 opt = $(if $(strip $(2)),--$(1) $(2))
 
-.PHONY: setup sysdeps test demo learn-check demos import-calvin coverage features features-verify train eval render views analyze report experiment ablation bench bench-sim bench-backbone bench-cache bench-train bench-heads bench-datasets bench-analyze import export download clean-venv help
+.PHONY: setup sysdeps test test-fast demo learn-check demos import-calvin coverage features features-verify train eval render views analyze report experiment ablation bench bench-sim bench-backbone bench-cache bench-train bench-heads bench-datasets bench-analyze import export download clean-venv help
 
 demo: setup
 	$(PY) -m pipeline demo
@@ -90,6 +90,7 @@ help:
 	@echo "make learn-check [SUITE=object|calvin] [PROTOCOL=wide|fixed|seeded] [N=..] [NOISE=..] [POLICY=state,blind,geoaware[,oracle][,baku][,evo0]] [STEPS=8000: every policy] [STATE_STEPS=..] [PROJ_NORM=none|layernorm] [LOSS=l1|mse] [AUG=none|shift] [BAKU_STEPS=..] [BAKU_LR=..] [SCHEDULE=constant|cosine] [WARMUP=500] [BAKU_SIZE=64] [BAKU_BATCH=..] [SEED=0] [RW_EPISODES=..] [FIT=20: also the demos' own placements]   does the loop learn, does it see? (~2 h on 2 cores)"
 	@echo "make setup                       create .venv and install everything (idempotent)"
 	@echo "make test                        run the test suite (sets up first if needed)"
+	@echo "make test-fast                   the fast tier: no simulator, no subprocess, nothing slow (-m, tests/conftest.py)"
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
 	@echo "make views                       contact sheet of every named view (docs/views.png)"
 	@echo "make bench                       benchmarks (simulator wrapper overhead, backbone speed)"
@@ -143,6 +144,10 @@ $(STAMP): requirements.txt pyproject.toml
 
 test: setup
 	$(PY) -m pytest -q tests
+
+# the fast tier: pure logic, no simulator, no child process, nothing of tens of seconds (markers: tests/conftest.py)
+test-fast: setup
+	$(PY) -m pytest -q -m "not sim and not slow and not subprocess" tests
 
 # ---- pipeline stages -------------------------------------------------------------------------
 render: setup

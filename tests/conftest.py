@@ -135,3 +135,145 @@ def calvin_or_skip() -> None:
                     "`python -m sims.calvin_install --src <calvin_env checkout>`", allow_module_level=True)
     calvin_install.require()    # raises with a one-line fix when anything is missing
     import calvin_env  # noqa: F401
+
+
+# ---- test tiers: markers assigned here, in one place --------------------------------------------------
+# `make test` runs everything (CI); `make test-fast` runs `-m "not sim and not slow and not subprocess"`.
+#   sim        builds a LIBERO or CALVIN simulator (itself, or through a fixture: seconds per scene)
+#   subprocess starts other processes (SimPool workers, `python -m pipeline`, `python -c`, torchrun, run_alone)
+#   slow       trains, renders or evaluates for tens of seconds or more
+# A test gets a marker from (1) its fixtures, transitively (every fixture it uses, directly or through
+# other fixtures), and (2) the per-test table MARKS for what its body does. Tests in neither are pure logic
+# and belong to the fast tier. A new test that builds a simulator or starts a process in its body needs
+# an entry in MARKS; a renamed or removed test's entry is reported as a warning at collection.
+
+# Fixtures that build a simulator (conftest's; each one below object_env is built on it).
+SIM_FIXTURES = {"object_env", "env", "recorded_demo", "demo_file", "cache_demo_dir", "tiny_store", "tiny_ckpt"}
+
+# Module fixtures: {module: {fixture: markers}} (names such as `env`, `demos` mean other things elsewhere).
+MODULE_FIXTURES = {
+    "test_calvin": {"env": "sim", "headless": "sim"},                # CalvinEnv, rendering / not rendering
+    "test_calvin_stages": {"demos": "sim", "ckpt": "sim"},           # the demos stage's expert; features + train on them
+    "test_expert": {"two_demos": "sim subprocess slow"},             # the demos stage with 2 worker processes
+    "test_placement": {"env": "sim"},                                # a non-rendering LiberoEnv
+}
+
+# What test bodies do: {module: {test function (parameters ignored): markers}}. Tests whose fixtures are
+# already `sim` appear here only for `slow` / `subprocess` (eval() runs its episodes in SimPool worker
+# processes, even with workers=1; `make features` builds a non-rendering LiberoEnv for the object-state layout).
+MARKS = {
+    "test_analysis": {
+        "test_analyze_gives_cosine_one_at_the_training_view_and_less_at_a_moved_view": "slow",   # renders, t-SNE
+        "test_analyze_embeds_baku_and_evo0_with_cosine_one_at_the_training_view": "slow",        # store + 2 trainings
+    },
+    "test_baselines": {
+        "test_baku_evaluates_and_an_unfeedable_checkpoint_is_refused": "subprocess",
+    },
+    "test_cache": {
+        "test_sigkill_then_rerun_gives_the_uninterrupted_store": "subprocess slow",
+        "test_two_shards_written_concurrently_verify": "subprocess slow",
+        "test_missing_data_and_missing_weights_give_clear_errors": "subprocess",
+        "test_rerun_on_a_finished_store_stops_early_without_torch": "subprocess",
+    },
+    "test_calvin": {
+        "test_default_image_size_and_pool_constructor": "sim",
+        "test_expert_solves_and_zero_actions_do_not": "slow",            # whole episodes
+        "test_wide_placement_spreads_the_tasks_own_fixture_and_keeps_the_rest": "slow",
+        "test_installer_cli_skips_a_missing_source": "subprocess",
+    },
+    "test_calvin_stages": {
+        "test_coverage_stage_runs_the_calvin_expert": "sim",
+        "test_train_and_eval_on_calvin_original_and_unseen": "subprocess slow",
+        "test_learn_check_runs_on_calvin": "sim subprocess slow",
+        "test_oracle_backbone_on_calvin_stored_equals_live_and_evaluates": "subprocess slow",
+    },
+    "test_cli": {
+        "test_render_writes_views_next_to_the_demos_and_is_resumable": "slow",
+        "test_bad_input_gives_one_line_error_and_nonzero_exit": "subprocess",   # python -m pipeline
+    },
+    "test_env": {
+        "test_soft_reset_forgets_the_previous_episodes_grip": "sim",
+    },
+    "test_eval": {
+        "test_rollout_loop_schema_resume_and_failures": "subprocess slow",
+        "test_video_records_the_runs_first_episode_whatever_its_index": "subprocess",
+        "test_rerun_of_a_finished_evaluation_builds_nothing": "subprocess",
+    },
+    "test_experiment": {
+        "test_one_ablation_run_end_to_end_then_resumes_as_done": "subprocess slow",
+    },
+    "test_expert": {
+        "test_expert_solves_object_task_without_rendering": "sim slow",
+        "test_noisy_demos_execute_the_noise_and_record_the_expert_label": "slow",
+        "test_placing_on_a_fixture_region_aims_at_its_top_and_centre": "sim",
+        "test_mug_goes_into_the_microwave_by_its_handle_and_the_door_is_pushed_shut": "sim slow",
+        "test_a_carry_out_of_reach_sets_the_object_back_and_regrasps_from_another_side": "sim slow",
+        "test_an_object_already_in_the_basket_is_not_a_roof_over_it": "sim slow",
+    },
+    "test_images": {
+        "test_rerun_on_a_finished_image_store_is_quick_and_imports_no_torch": "subprocess",
+    },
+    "test_learn_check": {
+        "test_state_policy_trains_without_tokens_and_normalises_its_input": "slow",
+        "test_learn_check_end_to_end_small": "subprocess slow",             # run_alone trainings, eval
+        "test_learn_check_trains_baku_and_evo0_on_their_own_stores": "subprocess slow",
+        "test_make_demo_smoke_run_end_to_end_small": "subprocess slow",
+    },
+    "test_lerobot": {
+        "test_features_stage_reads_imported_demos": "sim",                # make features: the object-state layout
+        "test_download_links_files_where_features_look": "sim",          # ditto (suite long, one task)
+    },
+    "test_oracle": {
+        "test_a_policy_on_oracle_tokens_fits_what_the_blind_control_cannot": "slow",   # 2 x 600 training steps
+    },
+    "test_pool": {name: "subprocess" for name in (
+        "test_a_dead_worker_is_an_error_naming_it_not_a_hang", "test_wait_any_wakes_on_a_dead_worker",
+        "test_ready_returns_the_workers_that_replied_without_waiting_for_the_slowest",
+        "test_the_cli_reports_a_dead_worker_in_one_line")},
+    "test_protocol": {
+        "test_blind_control_has_no_observation_and_is_evaluated_once": "subprocess",
+    },
+    "test_report": {
+        "test_eval_views_levels_records_every_level_view_and_the_report_draws_them": "subprocess slow",
+        "test_weights_ids_parse_without_torch_and_name_backbones": "subprocess",   # python -c import
+    },
+    "test_threads": {name: "subprocess" for name in (
+        "test_run_alone_child_spins_parent_stays_passive", "test_run_alone_errors_reach_the_caller",
+        "test_run_alone_interrupted_while_it_waits_passes_a_sigterm_on")},
+    "test_train": {
+        "test_policy_overfits_a_handful_of_demos": "slow",
+        "test_torchrun_two_ranks_train_with_ddp": "subprocess slow",
+        "test_peek_reads_a_checkpoint_without_torch_as_load_does": "subprocess",
+        "test_rerun_on_a_finished_run_stops_before_building_anything": "subprocess",
+        "test_sigterm_to_the_cli_or_to_one_ddp_rank_stops_every_rank_at_one_checkpointed_step": "subprocess slow",
+    },
+    "test_vqbet_train": {
+        "test_eval_runs_a_vqbet_checkpoint_unchanged": "subprocess",
+    },
+}
+
+
+def tier_markers(module: str, function: str, fixtures) -> set[str]:
+    """The tier markers of test `function` of `module` that uses `fixtures` (its whole fixture closure)."""
+    local = MODULE_FIXTURES.get(module, {})
+    marks = {"sim"} if SIM_FIXTURES & set(fixtures) else set()
+    for f in fixtures:
+        marks.update(local.get(f, "").split())
+    marks.update(MARKS.get(module, {}).get(function, "").split())
+    return marks
+
+
+@pytest.hookimpl(tryfirst=True)     # before `-m` deselects by these markers
+def pytest_collection_modifyitems(config, items):
+    seen = {}
+    for item in items:
+        module = Path(str(item.fspath)).stem
+        seen.setdefault(module, getattr(item, "module", None))
+        for name in sorted(tier_markers(module, getattr(item, "originalname", item.name), item.fixturenames)):
+            item.add_marker(getattr(pytest.mark, name))
+    for module, mod in seen.items():    # entries naming no test (renamed, removed) would mark nothing
+        stale = [n for n in {**MARKS.get(module, {}), **MODULE_FIXTURES.get(module, {})}
+                 if mod is not None and not hasattr(mod, n)]
+        if stale:
+            import warnings
+            warnings.warn(f"tests/conftest.py: {module} has no test or fixture named {', '.join(sorted(stale))}")
