@@ -38,7 +38,7 @@ from sims.threads import torch_threads
 from sims.views import View, resolve_views
 
 from .config import parse
-from .paths import eval_dir, find_ckpt
+from .paths import eval_dir, find_ckpt, relative
 from .results import success_summary, write_reports
 
 TIMING_PARTS = ("sim", "render", "reset", "backbone", "policy")   # reset: env build + reset + settle
@@ -147,7 +147,7 @@ def finished(cfg: EvalConfig, ckpt_path: Path, out: Path) -> dict | None:
         request = lambda config: {k: v for k, v in config.items() if k not in RERUN_FREE}  # noqa: E731
         # an option added after the file was written counts at its default (older evaluations stay complete)
         recorded = {**asdict(EvalConfig()), **meta["config"]}
-        same = (meta.get("complete") is True and meta["ckpt"] == str(ckpt_path)
+        same = (meta.get("complete") is True and meta["ckpt"] in (str(ckpt_path), relative(ckpt_path, cfg.artifacts))
                 and meta["ckpt_stats"] == file_stats(ckpt_path) and request(recorded) == request(asdict(cfg)))
         planned = [episode_key(t, v, e) for t in meta["tasks"] for v in meta["views"] for e in episode_indices(cfg)]
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
@@ -327,12 +327,14 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
     print(f"eval: {ckpt_path} -> {out}\n  {len(tasks)} tasks x {len(views)} views x {cfg.episodes} episodes, "
           f"{len(results)} already done, {len(todo)} to run, {cfg.workers} worker(s), model on {device}")
     pcfg = PolicyConfig.from_dict(ckpt["policy_config"])
-    meta = {"suite": suite.name, "run": ckpt_path.parent.name, "ckpt": str(ckpt_path), "step": ckpt["step"],
+    # paths relative to the data root (ARTIFACTS) where they lie under it: eval.json moves with the root
+    config = {**asdict(cfg), "ckpt": relative(ckpt_path, cfg.artifacts)}
+    meta = {"suite": suite.name, "run": ckpt_path.parent.name, "ckpt": relative(ckpt_path, cfg.artifacts), "step": ckpt["step"],
             "exec": cfg.exec, "episodes": cfg.episodes, "max_steps": max_steps, "views": [v.name for v in views],
             "random_weights": uses_random_backbone(ckpt), "policy": pcfg.name,
             "head": pcfg.head, "inputs": ckpt["inputs"], "placement": cfg.placement,
             "first": first_index(cfg), "starts": starts, "held_out": cfg.held_out, "view_independent": view_independent,
-            "ablate": cfg.ablate or None, "config": asdict(cfg),
+            "ablate": cfg.ablate or None, "config": config,
             "layers": list(ckpt["layers"]) if "tokens" in ckpt["inputs"] else None,
             "backbone": ckpt["backbone"]["weights"] if "tokens" in ckpt["inputs"] else None,
             "tasks": [t.name for t in tasks], "ckpt_stats": file_stats(ckpt_path)}

@@ -122,6 +122,7 @@ class LearnCheckConfig:
     workers: int = field(default=2, metadata={"help": "simulator processes (demos and evaluation)"})
     seed: int = field(default=0, metadata={"help": "training seed"})
     backbone: str = field(default="vggt-tiny", metadata={"help": "backbone of the vision policy's features"})
+    controls_from: Optional[str] = field(default=None, metadata={"help": "reuse the state and blind controls of an earlier check on the SAME demos instead of training them again: its folder (a learn-check protocol folder, or a committed copy such as docs/learn-check/wide_n50 with summary.json and eval_<policy>.json); refused unless its demo digests, seed, steps, batch, loss, views and episodes equal this run's; the report names the folder"})
     artifacts: Optional[str] = field(default=None, metadata={"help": "data root (the check uses <root>/learn-check/<protocol>)"})
 
 
@@ -316,6 +317,7 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     print(f"learn-check: {BANNER}\nlearn-check: {cfg.suite}, protocol {cfg.protocol}, everything under {root}")
     stages = Stages("learn-check", root, cfg.protocol, cfg.suite)
     stages.demos(cfg.tasks, cfg.n, cfg.noise, cfg.workers)
+    reused = reused_controls(cfg, policies, root) if cfg.controls_from else {}   # checked before anything is built
     store = stages.features(cfg.tasks, cfg.backbone, progress)
     stores = {p: store for p in policies}
     if "baku" in policies:
@@ -326,6 +328,9 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
         stores["oracle"] = stages.oracle(cfg.tasks, progress)
     runs, evals, fits = {}, {}, {}
     for policy in policies:
+        if policy in reused:   # an earlier check's control on the same demos (checked): not trained again
+            runs[policy], evals[policy] = reused[policy]
+            continue
         steps, batch = budget(cfg, policy)
         recipe = train_recipe(cfg, policy)
         norm = cfg.proj_norm if policy in TOKEN_POLICIES else "none"
@@ -348,14 +353,61 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
             fc = dataclasses.replace(ec, views=cfg.views.split(",")[0].strip(), episodes=cfg.fit_episodes, first=0,
                                      held_out=False, name=f"learncheck_{cfg.protocol}_{cfg.fit_episodes}ep_fit")
             fits[policy] = stages.eval(f"fit {policy}", fc, progress)
-    plot_losses({p: d / "metrics.jsonl" for p, d in runs.items()}, root / "curves.png", "learn-check training curves")
+    plot_losses({p: d / "metrics.jsonl" for p, d in runs.items() if (d / "metrics.jsonl").is_file()}, root / "curves.png",
+                "learn-check training curves")
     return write_report(cfg, root, store, runs, evals, stages.times, argv, fits)
 
 
+REUSE_MUST_MATCH = ("seed", "loss", "lr", "batch", "views", "episodes", "max_steps", "suite", "protocol", "tasks", "n", "noise")
+
+
+def reused_controls(cfg: LearnCheckConfig, policies: list[str], root: Path) -> dict:
+    """{control: (folder standing for its run, its eval.json)} from --controls-from, after checking that the
+    earlier check trained on the same demos (digests) with the same recipe and evaluated the same episodes."""
+    src = Path(cfg.controls_from)
+    summary_path = src / "summary.json"
+    if not summary_path.is_file():
+        raise FileNotFoundError(f"--controls-from {src}: no summary.json there (a learn-check folder or a committed copy)")
+    theirs = json.loads(summary_path.read_text())
+    from sims.suites import parse_tasks
+    tasks = [t.name for t in parse_tasks(cfg.suite, cfg.tasks)]
+    from .paths import demos_dir
+    from sims.demos import demo_path, trajectory_digest
+    mine = {t: trajectory_digest(demo_path(demos_dir(cfg.suite, root), t)) for t in tasks}
+    if theirs.get("digests", {}).get("demos") != mine:
+        raise ValueError(f"--controls-from {src}: its demos {theirs.get('digests', {}).get('demos')} are not this run's "
+                         f"{mine}; the controls must have trained on the same demos")
+    old = theirs["config"]
+    for key in REUSE_MUST_MATCH:
+        if key in old and old[key] != getattr(cfg, key):
+            raise ValueError(f"--controls-from {src}: its {key} {old[key]!r} differs from this run's {getattr(cfg, key)!r}")
+    out = {}
+    for policy in (p for p in policies if p in CONTROLS):
+        steps = old.get("state_steps") or old.get("steps")
+        if steps != budget(cfg, policy)[0]:
+            raise ValueError(f"--controls-from {src}: its {policy} control trained {steps} steps, this run's budget is "
+                             f"{budget(cfg, policy)[0]}")
+        entry = theirs.get("policies", {}).get(policy)
+        ev = next((q for q in (src / f"eval_{policy}.json", src / entry["eval"] / "eval.json") if q.is_file()),
+                  None) if entry else None
+        if ev is None:
+            raise FileNotFoundError(f"--controls-from {src}: no evaluation of the {policy} control there "
+                                    f"(eval_{policy}.json)")
+        run = src / entry["run"]
+        # a live check's run folder, else (a committed copy) a stand-in whose summary.json describes the run
+        out[policy] = (run if (run / "metrics.jsonl").is_file() else src / "runs" / policy, ev)
+    return out
+
+
 # ---- the report ---------------------------------------------------------------------------------
+def eval_json(path: Path) -> Path:
+    """An evaluation's eval.json: `path` itself (a copied file) or the file in that folder."""
+    return path if path.is_file() else path / "eval.json"
+
+
 def outcomes(eval_dir: Path, views: list[str]) -> dict[str, dict[tuple[str, int], bool]]:
     """{view: {(task, episode): success}}; a view-independent evaluation stands for every view."""
-    data = json.loads((eval_dir / "eval.json").read_text())
+    data = json.loads(eval_json(eval_dir).read_text())
     eps = data["episodes"].values()
     if data["meta"].get("view_independent"):
         one = {(r["task"], r["episode"]): bool(r["success"]) for r in eps}
@@ -431,7 +483,7 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     tasks = [t.name for t in parse_tasks(cfg.suite, cfg.tasks)]
     views = [v.strip() for v in cfg.views.split(",")]
     res = {p: outcomes(out, views) for p, out in evals.items()}
-    meta = {p: json.loads((out / "eval.json").read_text())["meta"] for p, out in evals.items()}
+    meta = {p: json.loads(eval_json(out).read_text())["meta"] for p, out in evals.items()}
     starts = next(iter(meta.values()))["starts"]
     lines = [f"# Learning check (protocol `{cfg.protocol}`): does the loop learn, and does the policy see?", "",
              f"**{BANNER}** The state control is a DIAGNOSTIC on privileged simulator state and the blind control "
@@ -443,6 +495,10 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
              f"Seed {cfg.seed}; {cfg.n} scripted demos per task ({cfg.protocol} placements) for {SUITE_DEFAULTS[cfg.suite]['title']} tasks "
              f"{cfg.tasks}; evaluation: {episodes_line(cfg, list(evals))}, {starts}; features "
              f"`{relative(store, root)}`. Cells: success (successes/episodes, Wilson 95% interval).", ""]
+    if cfg.controls_from:
+        lines += [f"**Controls reused** (`--controls-from {cfg.controls_from}`): the state and blind rows are the episodes of "
+                  "that earlier check, on the same demos (equal digests, checked), the same recipe and the same held-out "
+                  "seeds; they were not retrained in this run, so their stage times are not listed here.", ""]
     head = ["policy", "task", *views]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     summary = {"config": asdict(cfg), "store": relative(store, root), "starts": starts,
@@ -533,6 +589,12 @@ def digests(suite: str, tasks: list[str], root: Path, store: Path) -> dict:
 
 
 def policy_summary(policy: str, res: dict, views: list[str], run: Path, out: Path, root: Path) -> dict:
+    if not (run / "metrics.jsonl").is_file() and (run.parent.parent / "summary.json").is_file():   # --controls-from
+        earlier = json.loads((run.parent.parent / "summary.json").read_text())["policies"][policy]
+        return {**earlier, "success": {v: cell(res[v])[1] for v in views}, "episodes": {v: cell(res[v])[2] for v in views},
+                "ci": {v: list(wilson(sum(res[v].values()), len(res[v]))) for v in views if res[v]},
+                "run": f"{run.parent.parent} (an earlier check on the same demos: --controls-from)",
+                "eval": str(out)}
     metrics = _rows(run / "metrics.jsonl")
     val = [m["val_loss"] for m in metrics if m.get("val_loss") is not None]
     success = {v: cell(res[v])[1] for v in views}

@@ -1,6 +1,6 @@
 """The policy at rollout time: a checkpoint turned into actions, one batched call for many environments.
 
-    policy = RolloutPolicy.from_checkpoint(load_checkpoint(path), device)
+    policy = RolloutPolicy(load_checkpoint(path), device)
     chunks = policy.act(observations, task_names)        # [N, K, 7]
     actor = EpisodeActor(policy.chunk, "aggregate")      # per episode: which action to execute now
     action = actor.action(t, chunks[i]) ...

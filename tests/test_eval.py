@@ -209,3 +209,18 @@ def test_rerun_of_a_finished_evaluation_builds_nothing(tiny_ckpt, monkeypatch):
     assert r.returncode == 0, r.stderr[-2000:]
     assert "is complete for this request and checkpoint; nothing to do" in r.stdout and "early exit ok" in r.stdout
     print(f"eval rerun on a finished evaluation: {took:.2f} s wall (fresh interpreter)")
+
+
+def test_eval_json_names_the_checkpoint_relative_to_the_data_root(tiny_ckpt, monkeypatch):
+    """Under ARTIFACTS, eval.json records the checkpoint as a path relative to it (the folder can move), and
+    a rerun from the same root still finds the evaluation complete."""
+    root = tiny_ckpt.parent.parent
+    monkeypatch.setenv("ARTIFACTS", str(root))
+    cfg = EvalConfig(suite="object", ckpt=str(tiny_ckpt), views="original", episodes=1, max_steps=1, workers=1,
+                     name="relative")
+    out = evaluate(cfg, progress=False)
+    meta = json.loads((out / "eval.json").read_text())["meta"]
+    assert meta["ckpt"] == f"{tiny_ckpt.parent.name}/last.pt" == meta["config"]["ckpt"]
+    assert str(root) not in json.dumps(meta)
+    from pipeline.eval import finished, resolved
+    assert finished(resolved(cfg), tiny_ckpt, out) is not None

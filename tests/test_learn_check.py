@@ -1,4 +1,5 @@
 """The privileged-state control and the learn-check path (one task, a handful of steps)."""
+import dataclasses
 import json
 import shutil
 
@@ -147,6 +148,22 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     store = FeatureStore(root / summary["store"], mode="r+")
     store.root["actions"][0, 0, 0] += 1e-3
     assert FeatureStore(root / summary["store"]).inputs_digest() != digests["store"]
+    # --controls-from: a second check on the same demos reuses the state and blind episodes (nothing trained),
+    # and is refused once its demos differ from those the controls trained on
+    other = tmp_path / "other"
+    shutil.copytree(cache_demo_dir, other / "learn-check" / "fixed" / "demos" / "object")
+    reuse = dataclasses.replace(cfg, artifacts=str(other), policies="state,blind", controls_from=str(root))
+    text2 = run_check(reuse, [], progress=False).read_text()
+    assert "**Controls reused**" in text2 and not (other / "learn-check" / "fixed" / "runs").exists()
+    s2 = json.loads((other / "learn-check" / "fixed" / "summary.json").read_text())
+    assert s2["policies"]["state"]["success"] == summary["policies"]["state"]["success"]
+    assert s2["policies"]["blind"]["train_loss_last"] == summary["policies"]["blind"]["train_loss_last"]
+    with pytest.raises(ValueError, match=r"its state control trained 3 steps, this run's budget is 5"):
+        run_check(dataclasses.replace(reuse, state_steps=5), [], progress=False)
+    with h5py.File(demo_path(other / "learn-check" / "fixed" / "demos" / "object", task), "r+") as h:
+        h["data/demo_0/actions"][0, 0] += 1e-3
+    with pytest.raises(ValueError, match="the controls must have trained on the same demos"):
+        run_check(reuse, [], progress=False)
 
 
 def test_learn_check_refuses_an_unknown_loss_and_names_runs_by_it():
