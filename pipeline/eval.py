@@ -85,7 +85,7 @@ class Episode:
 class Running:
     """An episode in progress on a worker."""
     episode: Episode
-    actor: EpisodeActor
+    policy: "EpisodePolicy"
     t0: float
     frames: list | None
     t: int = 0
@@ -243,9 +243,9 @@ class Rollouts:
         self.steps = 0          # policy-chosen environment steps
 
     def start(self, pool: SimPool, w: int, ep: Episode, running: dict) -> None:
-        from policy.rollout import EpisodeActor
+        from policy.rollout import EpisodePolicy
         frames = [] if self.cfg.video and ep.index == first_index(self.cfg) else None   # the run's first episode
-        running[w] = Running(ep, EpisodeActor(self.policy.chunk, self.cfg.exec), time.perf_counter(), frames)
+        running[w] = Running(ep, EpisodePolicy(self.policy, self.cfg.exec), time.perf_counter(), frames)
         pool.send(w, reset_episode, self.spec_of(ep.task), ep.view, ep.index, self.cfg.placement)
 
     def run(self, todo: list[Episode], workers: int) -> None:
@@ -283,17 +283,14 @@ class Rollouts:
                 continue
             if r.frames is not None:
                 r.frames.append(obs["agentview"])
-            if not r.actor.needs_query():              # EXEC=chunk: keep executing the open-loop chunk
-                pool.send(w, step_episode, r.actor.planned())
-                r.t += 1
-                continue
             # One query per episode, sent as soon as it is computed: an episode's actions never depend on
             # which others happened to be ready with it (batch composition changes float rounding), so a
             # rerun reproduces every episode whatever the timing, and its worker starts the step at once.
-            chunk, = self.policy.act([obs], [r.episode.task.name], [r.t], [r.episode.index])
-            pool.send(w, step_episode, r.actor.action(r.t, chunk))
+            # The episode's EpisodePolicy (policy/rollout.py) is the library's select_action.
+            queries = r.policy.queries
+            pool.send(w, step_episode, r.policy.act(obs, r.episode.task.name, r.episode.index))
             r.t += 1
-            self.steps += 1
+            self.steps += r.policy.queries - queries
         return finished
 
 

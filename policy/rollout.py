@@ -246,17 +246,44 @@ class RolloutPolicy:
 
     @torch.inference_mode()
     def act(self, obs: list[dict], task_names: list[str], steps: list[int] | None = None,
-            episodes: list[int] | None = None) -> np.ndarray:
-        """Chunks [N, K, 7] for N observations of the named tasks."""
+            episodes: list[int] | None = None, lang: torch.Tensor | None = None) -> np.ndarray:
+        """Chunks [N, K, 7] for N observations of the named tasks (`lang` [N, 384]: instruction embeddings
+        in place of the tasks' own)."""
         t0 = time.perf_counter()
         batch = {k: v.to(self.device) for k, v in self.observe(obs, task_names, steps, episodes).items()}
         t1 = time.perf_counter()
-        batch["lang"] = torch.stack([self.lang[n] for n in task_names]).to(self.device)
+        batch["lang"] = (torch.stack([self.lang[n] for n in task_names]) if lang is None else lang).to(self.device)
         batch["proprio"] = torch.from_numpy(np.stack([o["proprio"] for o in obs])).float().to(self.device)
         chunks = self.model.predict(batch).float().cpu().numpy()
         self.timings["backbone"] += t1 - t0
         self.timings["policy"] += time.perf_counter() - t1
         return chunks
+
+
+class EpisodePolicy:
+    """One episode's action selection on a RolloutPolicy, the one used by `make eval` and by the library's
+    `select_action` (policy/pretrained.py): query the policy (or follow an open-loop chunk), then the
+    EpisodeActor's choice (temporal aggregate, chunk or first), clipped to [-1, 1]."""
+
+    def __init__(self, rollout: RolloutPolicy, mode: str = "aggregate"):
+        self.rollout, self.mode = rollout, mode
+        self.reset()
+
+    def reset(self) -> None:
+        self.actor = EpisodeActor(self.rollout.chunk, self.mode)
+        self.t = 0
+        self.queries = 0
+
+    def act(self, obs: dict, task: str, episode: int = 0, lang: torch.Tensor | None = None) -> np.ndarray:
+        """The action (7,) to execute now for `obs` of `task` (episode index: for ablations)."""
+        if not self.actor.needs_query():              # EXEC=chunk: keep executing the open-loop chunk
+            action = self.actor.planned()
+        else:
+            chunk, = self.rollout.act([obs], [task], [self.t], [episode], lang=lang)
+            action = self.actor.action(self.t, chunk)
+            self.queries += 1
+        self.t += 1
+        return action
 
 
 class BackboneEmbedder:

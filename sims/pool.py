@@ -250,12 +250,19 @@ def reset_episode(spec: EnvSpec, view, init, placement: str = "fixed") -> tuple[
     import time
     t0 = time.perf_counter()
     e = env(spec)
-    e.set_view(view)
-    if placement != "fixed":   # a seed: the suite's simulator draws the scene (sims/placement.py, sims/calvin.py)
-        init = _suites.scenes(spec.suite).initial_state(e, placement, int(init))
-    obs = e.reset(init)
+    obs = start_episode(e, view, init, placement)
     e.timings = {"sim": 0.0, "render": 0.0, "reset": time.perf_counter() - t0}
     return obs, False, False, dict(e.timings)
+
+
+def start_episode(e, view, init, placement: str = "fixed") -> dict:
+    """Set the view and reset `e` to `init` (a fixed init-state index or flat state; with placement sampled /
+    wide / seeded, the placement seed): how every episode starts, in `make eval` and in the gymnasium
+    environments (sims/gym_env.py). Returns the first observation."""
+    e.set_view(view)
+    if placement != "fixed":   # a seed: the suite's simulator draws the scene (sims/placement.py, sims/calvin.py)
+        init = _suites.scenes(e.suite if isinstance(e.suite, str) else e.suite.name).initial_state(e, placement, int(init))
+    return e.reset(init)
 
 
 def step_episode(action) -> tuple[dict, bool, bool, dict]:

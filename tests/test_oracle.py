@@ -264,18 +264,37 @@ def aiming_demos(object_env, tmp_path_factory):
     return folder
 
 
-def test_a_policy_on_oracle_tokens_fits_what_the_blind_control_cannot(aiming_demos, tmp_path):
-    """On the same tiny data and budget (600 steps at lr 1e-3, batch 32, 6 of 24 demos held out), the GeoAware policy on
-    oracle tokens reaches a lower validation loss than the blind control, by a margin: its tokens say where
-    the can is. A token path that dropped or scrambled them (zeroed tokens, a misaligned view) would tie."""
+def test_the_projector_reads_where_the_can_is_from_oracle_tokens(aiming_demos, tmp_path):
+    """The paper's projector (per-layer conv + ReLU, average pooling, MLP) with a linear read-out, trained on
+    18 of the 24 placements' oracle tokens to say where the soup can is, places it on the 6 held-out ones
+    at less than half the error of the training mean (measured: 0.25 vs 0.71 units of 5 cm); on zeroed
+    tokens (a token path that dropped them) it cannot beat the mean."""
+    import torch
+    import zarr
+    from cache.reader import TokenReader
+    from cache.store import FeatureStore
     from pipeline.features import FeaturesConfig, run
-    from conftest import metrics_rows
-    store = run(FeaturesConfig(suite="object", data=str(aiming_demos), backbone="oracle", out=str(tmp_path / "o.zarr")),
-                progress=False).path
-    losses = {}
-    for policy in ("geoaware", "blind"):
-        run_dir = tmp_path / policy
-        train_run(store, run_dir, policy=policy, steps=600, batch=32, val_every=200, ckpt_every=600, log_every=100,
-                  val_frac=0.25, val_batches=4, head_options="loss=l1", lr=1e-3)
-        losses[policy] = [r["val_loss"] for r in metrics_rows(run_dir) if r.get("val_loss") is not None]
-    assert losses["geoaware"][-1] < 0.7 * losses["blind"][-1], losses
+    from policy.projector import Projector, ProjectorConfig
+    store = FeatureStore(run(FeaturesConfig(suite="object", data=str(aiming_demos), backbone="oracle",
+                                            out=str(tmp_path / "o.zarr")), progress=False).path)
+    n = len(store.lengths)
+    raw, _ = TokenReader(store, threads=1).read(np.arange(n), np.zeros(n, int))
+    can = np.asarray(zarr.open(str(store.path), mode="r")["object_state"][:, 0, :2])   # the target's x, y (first object)
+    y = torch.from_numpy((can - can[:18].mean(0)) / 0.05).float()
+    errors = {}
+    for name, tokens in (("oracle", raw.astype(np.float32)), ("zeroed", np.zeros_like(raw, dtype=np.float32))):
+        X = torch.from_numpy(tokens)
+        torch.manual_seed(0)
+        proj = Projector(ProjectorConfig(in_dim=store.C, num_layers=store.L), store.V)
+        head = torch.nn.Linear(store.V * proj.cfg.d_repr, 2)
+        opt = torch.optim.AdamW([*proj.parameters(), *head.parameters()], lr=1e-3)
+        for _ in range(300):
+            loss = (head(proj(X[:18]).flatten(1)) - y[:18]).abs().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            errors[name] = float((head(proj(X[18:]).flatten(1)) - y[18:]).abs().mean())
+    mean_error = float(y[18:].abs().mean())
+    assert errors["oracle"] < 0.5 * mean_error, (errors, mean_error)
+    assert errors["zeroed"] > 0.8 * mean_error, (errors, mean_error)
