@@ -154,6 +154,7 @@ SIM_FIXTURES = {"object_env", "env", "recorded_demo", "demo_file", "cache_demo_d
 MODULE_FIXTURES = {
     "test_calvin": {"env": "sim", "headless": "sim"},                # CalvinEnv, rendering / not rendering
     "test_calvin_stages": {"demos": "sim", "ckpt": "sim"},           # the demos stage's expert; features + train on them
+    "test_library": {"gym_env": "sim"},                              # a LIBERO scene behind gymnasium
     "test_expert": {"two_demos": "sim subprocess slow"},             # the demos stage with 2 worker processes
     "test_placement": {"env": "sim"},                                # a non-rendering LiberoEnv
 }
@@ -186,6 +187,7 @@ MARKS = {
         "test_train_and_eval_on_calvin_original_and_unseen": "subprocess slow",
         "test_learn_check_runs_on_calvin": "sim subprocess slow",
         "test_oracle_backbone_on_calvin_stored_equals_live_and_evaluates": "subprocess slow",
+        "test_calvin_gymnasium_environment_spaces_and_seeded_resets": "sim",
     },
     "test_cli": {
         "test_render_writes_views_next_to_the_demos_and_is_resumable": "slow",
@@ -195,6 +197,7 @@ MARKS = {
         "test_soft_reset_forgets_the_previous_episodes_grip": "sim",
     },
     "test_eval": {
+        "test_eval_json_names_the_checkpoint_relative_to_the_data_root": "subprocess",
         "test_rollout_loop_schema_resume_and_failures": "subprocess slow",
         "test_video_records_the_runs_first_episode_whatever_its_index": "subprocess",
         "test_rerun_of_a_finished_evaluation_builds_nothing": "subprocess",
@@ -224,7 +227,11 @@ MARKS = {
         "test_download_links_files_where_features_look": "sim",          # ditto (suite long, one task)
     },
     "test_oracle": {
-        "test_a_policy_on_oracle_tokens_fits_what_the_blind_control_cannot": "slow",   # 2 x 600 training steps
+        "test_the_projector_reads_where_the_can_is_from_oracle_tokens": "slow",   # 24 placements, features, 2 fits
+    },
+    "test_library": {
+        "test_select_action_replays_make_evals_rollout_exactly": "subprocess slow",   # make eval + a gym episode
+        "test_bad_library_input_is_refused_in_one_line": "sim",                       # gymnasium.make builds a scene
     },
     "test_pool": {name: "subprocess" for name in (
         "test_a_dead_worker_is_an_error_naming_it_not_a_hang", "test_wait_any_wakes_on_a_dead_worker",
