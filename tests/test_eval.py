@@ -91,13 +91,15 @@ def test_the_loop_acts_on_each_ready_worker_alone_and_never_waits_for_the_slowes
     class Policy:
         chunk, calls = 3, []
 
-        def act(self, obs, tasks, steps, episodes):
+        def act(self, obs, tasks, steps, episodes, lang=None):
             self.calls.append(len(obs))
             return np.full((len(obs), 3, 7), 0.01 * episodes[0])
 
+    from policy.rollout import EpisodePolicy
     task, view = get_task("object", 0), resolve_views("original")[0]
-    running = {w: Running(Episode(task, view, 10 + w), EpisodeActor(3), 0.0, None) for w in (0, 1)}
-    loop = Rollouts(SimpleNamespace(exec="aggregate"), Policy(), None, None, progress=False)
+    policy = Policy()
+    running = {w: Running(Episode(task, view, 10 + w), EpisodePolicy(policy, "aggregate"), 0.0, None) for w in (0, 1)}
+    loop = Rollouts(SimpleNamespace(exec="aggregate"), policy, None, None, progress=False)
     pool = Pool()
     assert loop.round(pool, running) == {}
     assert [(w, fn) for w, fn, _ in pool.sent] == [(0, "step_episode")] and np.allclose(pool.sent[0][2], 0.10)
