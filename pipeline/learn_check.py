@@ -589,18 +589,15 @@ def digests(suite: str, tasks: list[str], root: Path, store: Path) -> dict:
 
 
 def policy_summary(policy: str, res: dict, views: list[str], run: Path, out: Path, root: Path) -> dict:
+    rates = {"success": {v: cell(res[v])[1] for v in views}, "episodes": {v: cell(res[v])[2] for v in views},
+             "ci": {v: list(wilson(sum(res[v].values()), len(res[v]))) for v in views if res[v]}}
     if not (run / "metrics.jsonl").is_file() and (run.parent.parent / "summary.json").is_file():   # --controls-from
         earlier = json.loads((run.parent.parent / "summary.json").read_text())["policies"][policy]
-        return {**earlier, "success": {v: cell(res[v])[1] for v in views}, "episodes": {v: cell(res[v])[2] for v in views},
-                "ci": {v: list(wilson(sum(res[v].values()), len(res[v]))) for v in views if res[v]},
-                "run": f"{run.parent.parent} (an earlier check on the same demos: --controls-from)",
+        return {**earlier, **rates, "run": f"{run.parent.parent} (an earlier check on the same demos: --controls-from)",
                 "eval": str(out)}
     metrics = _rows(run / "metrics.jsonl")
     val = [m["val_loss"] for m in metrics if m.get("val_loss") is not None]
-    success = {v: cell(res[v])[1] for v in views}
-    return {"success": success, "episodes": {v: cell(res[v])[2] for v in views},
-            "ci": {v: list(wilson(sum(res[v].values()), len(res[v]))) for v in views if res[v]},
-            "train_loss_first": metrics[0]["train_loss"], "train_loss_last": metrics[-1]["train_loss"],
+    return {**rates, "train_loss_first": metrics[0]["train_loss"], "train_loss_last": metrics[-1]["train_loss"],
             "val_loss_last": val[-1] if val else None, "steps": metrics[-1]["step"],
             "run": relative(run, root), "eval": relative(out, root)}
 

@@ -523,13 +523,18 @@ class CalvinEnv:
                                flags=p.ER_NO_SEGMENTATION_MASK, renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid)
         return np.ascontiguousarray(np.reshape(img[2], (s, s, 4))[:, :, :3], dtype=np.uint8)
 
-    def _render_wrist(self, cam_pose: tuple) -> np.ndarray:
-        # calvin_env's GripperCamera.render (its view and projection), without depth and segmentation
+    def _wrist_matrices(self, cam_pose: tuple) -> tuple:
+        """calvin_env's GripperCamera view and projection matrices at the camera link pose `cam_pose`."""
         p, cam = self._p, self._gripper_cam
         pos, orn = cam_pose
         rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
         view = p.computeViewMatrix(pos, np.array(pos) + rot[:, 1], -rot[:, 2])
-        proj = p.computeProjectionMatrixFOV(fov=cam.fov, aspect=cam.aspect, nearVal=cam.nearval, farVal=cam.farval)
+        return view, p.computeProjectionMatrixFOV(fov=cam.fov, aspect=cam.aspect, nearVal=cam.nearval, farVal=cam.farval)
+
+    def _render_wrist(self, cam_pose: tuple) -> np.ndarray:
+        # calvin_env's GripperCamera.render (its view and projection), without depth and segmentation
+        p = self._p
+        view, proj = self._wrist_matrices(cam_pose)
         s = self.wrist_render_size
         img = p.getCameraImage(s, s, viewMatrix=view, projectionMatrix=proj, flags=p.ER_NO_SEGMENTATION_MASK,
                                renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid)
@@ -718,20 +723,16 @@ class CalvinEnv:
         from .geometry import Geometry, finish_depth, gl_depth_to_metric
         p, flags = self._p, self._p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX
         d, cam = self._static_default, self._gripper_cam
-        pos, orn = cam_pose
-        rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
-        wrist_view = p.computeViewMatrix(pos, np.array(pos) + rot[:, 1], -rot[:, 2])
-        wrist_proj = p.computeProjectionMatrixFOV(fov=cam.fov, aspect=cam.aspect, nearVal=cam.nearval, farVal=cam.farval)
+        wrist_view, wrist_proj = self._wrist_matrices(cam_pose)
+        wrist_pos, wrist_R = self._gripper_pose(cam_pose)
         out = []
         for name, view, proj, near, far in (("agentview", self._static_view_matrix, self._static_proj, d.near, d.far),
                                             ("wrist", wrist_view, wrist_proj, cam.nearval, cam.farval)):
             img = p.getCameraImage(size, size, viewMatrix=view, projectionMatrix=proj, flags=flags,
                                    renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid)
             z = np.reshape(img[3], (size, size))
-            info = self.camera(name)
-            if name == "wrist":
-                info = dataclasses.replace(info, pos=np.array(pos, dtype=np.float64),
-                                           quat=mat_to_quat(self._gripper_pose(cam_pose)[1]))
+            info = (self.camera(name) if name == "agentview" else
+                    CameraInfo("gripper", size, size, float(cam.fov), wrist_pos, mat_to_quat(wrist_R)))
             info = dataclasses.replace(info, width=size, height=size)
             out.append(Geometry(finish_depth(gl_depth_to_metric(z, near, far)), self._roles(np.reshape(img[4], (size, size))),
                                 info))

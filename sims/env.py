@@ -267,6 +267,8 @@ class LiberoEnv:
     def _geometry(self, size: int) -> list:
         """Depth (metres) and roles of both cameras at `size` px, one segmentation pass each (its depth
         buffer is the scene's: segmentation only changes the colours)."""
+        import dataclasses
+
         import mujoco
         from .geometry import Geometry, finish_depth, gl_depth_to_metric
         model = self.sim.model
@@ -280,10 +282,7 @@ class LiberoEnv:
             seg, z = upright(seg), upright(z[..., None])[..., 0]     # upright, as every image
             kind, ids = seg[..., 0], seg[..., 1]
             roles = np.where(kind == int(mujoco.mjtObj.mjOBJ_GEOM), roles_of[np.clip(ids, 0, None)], 0).astype(np.uint8)
-            cid = model.camera_name2id(cam)
-            info = CameraInfo(name=cam, width=size, height=size, fovy=float(model.cam_fovy[cid]),
-                              pos=np.array(self.sim.data.cam_xpos[cid]),
-                              quat=mat_to_quat(np.array(self.sim.data.cam_xmat[cid]).reshape(3, 3)))
+            info = dataclasses.replace(self.camera(cam), width=size, height=size)
             out.append(Geometry(finish_depth(gl_depth_to_metric(z, near, far)), np.ascontiguousarray(roles), info))
         return out
 
