@@ -133,7 +133,7 @@ def store_name(backbone_fp: dict | None, layers: tuple[int, ...] | None, image_s
         return f"images_{frames}px.zarr"
     from policy.backbones import weights_tag
     img = f"_img{frames}px" if frames else ""
-    if backbone_fp["config"] == "oracle":   # one layer, no weights: `oracle-v1_126px_fp16.zarr`
+    if backbone_fp["config"] == "oracle":   # one layer, no weights: `oracle-v2_126px_fp16.zarr`
         return f"oracle-{weights_tag(backbone_fp['weights'])}_{image_size}px_{dtype}{img}.zarr"
     presets = {(4, 11, 17, 23): "even4", (20, 21, 22, 23): "last4", (23,): "last1", tuple(range(24)): "all"}
     ltag = presets.get(tuple(layers), "L" + "-".join(map(str, layers)))

@@ -84,6 +84,13 @@ def test_moving_an_object_moves_its_oracle_points_by_the_same_amount(env):
     np.testing.assert_allclose(shift, [0.3, -0.2, 0.0], atol=0.03)
     basket = role_centroid(after, 0, "container") - role_centroid(before, 0, "container")
     assert np.abs(basket).max() < 0.01, basket
+    # version 2: the average pool of the view channels IS the centroid (what a linear read-out of the
+    # projector's pooled vector can use); it moves with the can and agrees with the ratio above
+    from policy.backbones.oracle import CHANNELS
+    view = [CHANNELS.index(f"view_target_{a}") for a in "xyz"]
+    pooled = after[0, 0].mean(0)[view] - before[0, 0].mean(0)[view]
+    np.testing.assert_allclose(pooled, [0.3, -0.2, 0.0], atol=0.03)
+    np.testing.assert_allclose(after[0, 0].mean(0)[view], role_centroid(after, 0, "target"), atol=0.02)
     env.render_geometry(state, SIZE)
 
 
@@ -115,8 +122,9 @@ def test_moving_the_camera_leaves_world_points_of_a_surface_unchanged(env):
 
 
 def test_tokens_layout_and_channels():
-    """[V, 1, P, C] with P = 9 x 9 patches at 126 px, C = the 17 documented channels; u, v span the image;
-    role fractions sum to 1 per patch."""
+    """[V, 1, P, C] with P = 9 x 9 patches at 126 px, C = the 25 documented channels; u, v span the image;
+    role fractions sum to 1 per patch; the view channels hold the role's centroid and area in every token
+    (0 for a role the view does not show)."""
     from policy.backbones.oracle import CHANNELS, OracleBackbone, oracle_tokens
     from sims.geometry import Geometry
     from sims.views import CameraInfo
@@ -125,7 +133,7 @@ def test_tokens_layout_and_channels():
     roles[:14, :14] = 2                          # the top-left patch is all target
     g = Geometry(np.full((SIZE, SIZE), 0.5, np.float32), roles, cam)
     t = oracle_tokens([g, g])
-    assert t.shape == (2, 1, 81, 17) and len(CHANNELS) == 17 == OracleBackbone().out_dim
+    assert t.shape == (2, 1, 81, 25) and len(CHANNELS) == 25 == OracleBackbone().out_dim
     tok = t[0, 0]
     frac = tok[:, CHANNELS.index("frac_scene"):CHANNELS.index("frac_other") + 1]
     np.testing.assert_allclose(frac.sum(1), 1.0, atol=1e-6)
@@ -134,6 +142,11 @@ def test_tokens_layout_and_channels():
     np.testing.assert_allclose(tok[:, CHANNELS.index("depth")], 0.5)
     np.testing.assert_allclose(tok[:, CHANNELS.index("world_z")], 5.0, atol=1e-5)   # 1 m - 0.5 m = 5 dm
     np.testing.assert_allclose(tok[0, [CHANNELS.index(f"target_{a}") for a in "xyz"]][2], 5.0, atol=1e-5)
+    view_t = tok[:, [CHANNELS.index(f"view_target_{a}") for a in ("x", "y", "z", "area")]]
+    np.testing.assert_allclose(view_t[:, 2], 5.0, atol=1e-5)                       # every token: z of the target
+    np.testing.assert_allclose(view_t[:, 3], 1 / 81, atol=1e-7)                    # one patch of 81
+    np.testing.assert_allclose(view_t[:, :2], view_t[0, :2][None].repeat(81, 0))   # broadcast
+    assert tok[:, CHANNELS.index("view_container_x"):].max() == 0 == tok[:, CHANNELS.index("view_container_x"):].min()
     bad = Geometry(np.zeros((128, 128), np.float32), np.zeros((128, 128), np.uint8), replace(cam, width=128, height=128))
     with pytest.raises(ValueError, match="multiple of the patch size 14"):
         oracle_tokens([bad])
@@ -165,7 +178,7 @@ def test_stored_tokens_equal_the_live_path_exactly(oracle_store, oracle_ckpt, ca
     from sims.env import LiberoEnv
     store = FeatureStore(oracle_store)
     fp = store.fingerprint
-    assert fp["backbone"]["weights"] == "oracle:v1" and (store.V, store.L, store.P, store.C) == (2, 1, 81, 17)
+    assert fp["backbone"]["weights"] == "oracle:v2" and (store.V, store.L, store.P, store.C) == (2, 1, 81, 25)
     assert oracle_store.name == "oracle.zarr" and fp["tokens_per_view"] == 81
     policy = RolloutPolicy(load_checkpoint(oracle_ckpt), torch.device("cpu"))
     assert policy.oracle and policy.env_options() == (("geometry", 126), ("rgb", False))

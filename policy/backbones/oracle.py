@@ -5,7 +5,7 @@ render and the camera (sims/geometry.py: `Geometry`, from the same simulator sta
 emits one token per 14 x 14 patch of the policy's view (LIBERO 126 px: 9 x 9 = 81 tokens; CALVIN
 196 px: 14 x 14), one layer, no camera or register tokens (patch_start_idx 0), so the store, the
 sampler, the projector (per-layer conv over tokens, pooling, MLP) and the live evaluation are the
-ones the VGGT tokens go through. Channels of each token (`CHANNELS`, C = 17):
+ones the VGGT tokens go through. Channels of each token (`CHANNELS`, C = 25):
 
   0-2   world_x/y/z     the world point (decimetres, clipped to +-WORLD_CLIP_DM) under the patch's
                         centre pixel: its depth lifted through the intrinsics, then the camera pose;
@@ -14,14 +14,22 @@ ones the VGGT tokens go through. Channels of each token (`CHANNELS`, C = 17):
   6-10  frac_<role>     the fraction of the patch's pixels that belong to each role (sims/geometry.ROLES:
                         scene, robot, target, container, other), from the segmentation render;
   11-13 target_x/y/z    frac_target x the mean world point (dm) of the patch's target pixels;
-  14-16 container_x/y/z the same for the container.
+  14-16 container_x/y/z the same for the container;
+  17-20 view_target_x/y/z, view_target_area   (version 2) the target's centroid over the whole view (dm:
+                        sum of frac x point / sum of frac) and its visible area (fraction of the view's
+                        pixels), the same in every token of the view; 0 where the target is not visible;
+  21-24 view_container_x/y/z, view_container_area   the same for the container.
 
 Why these: world coordinates do not depend on the camera, so a policy on them has a perfect 3-D
 prior (the **geometry ceiling**): what is left of its unseen-view drop is occlusion, the framing of
 the moved camera and the wrist view. The roles say what a point belongs to (the target against the
 distractors, as a semantic backbone would); the role-weighted points survive the projector's average
 pooling as (visible target area) x (target centroid), so a pooled vector still says where the target
-is. Depth and (u, v) keep what the camera sees, as VGGT's tokens would.
+is, but only up to that area (the can covers ~0.6% of the agentview): nothing after the projector's
+ReLU conv and average pool divides by it. Version 1 (channels 0-16) stopped there and its policy placed
+the target to ~1 cm (docs/learn-check/wide_oracle_n50/notes.md); version 2 adds each view's centroids
+and areas, broadcast to every token so that the average pool returns them unchanged (VGGT's camera
+token plays that view-level role). Depth and (u, v) keep what the camera sees, as VGGT's tokens would.
 
 It is privileged simulator information, like the state control: every report labels it so.
 """
@@ -34,14 +42,15 @@ import numpy as np
 from sims.geometry import ROLE_CODE, ROLES, Geometry
 
 ORACLE = "oracle"
-VERSION = 1
+VERSION = 2
 WEIGHTS_ID = f"oracle:v{VERSION}"      # what a store or a checkpoint records as the backbone's weights
 PATCH = 14
 UNIT_M = 0.1                           # world coordinates in decimetres
 WORLD_CLIP_DM = 20.0                   # +-2 m: far walls and the floor beyond the workspace saturate
 WEIGHTED_ROLES = ("target", "container")
 CHANNELS = ("world_x", "world_y", "world_z", "depth", "u", "v", *(f"frac_{r}" for r in ROLES),
-            *(f"{r}_{a}" for r in WEIGHTED_ROLES for a in "xyz"))
+            *(f"{r}_{a}" for r in WEIGHTED_ROLES for a in "xyz"),
+            *(f"view_{r}_{a}" for r in WEIGHTED_ROLES for a in ("x", "y", "z", "area")))
 LAYER_NAMES = ("even4", "last4", "last1", "all", "0")   # the oracle has one layer: every preset is layer 0
 
 
@@ -75,7 +84,13 @@ def oracle_tokens(views: Sequence[Geometry]) -> np.ndarray:
         frac = onehot.reshape(h, PATCH, h, PATCH, -1).mean(axis=(1, 3))                 # [h, h, R]
         weighted = [(pts * onehot[..., ROLE_CODE[r], None]).reshape(h, PATCH, h, PATCH, 3).mean(axis=(1, 3))
                     for r in WEIGHTED_ROLES]
-        tok = np.concatenate([centre, depth, uv, frac, *weighted], axis=-1)             # [h, h, C]
+        view = []
+        for r in WEIGHTED_ROLES:                       # per view: the centroid (the division pooling cannot do)
+            mask = onehot[..., ROLE_CODE[r]]
+            area = mask.mean()
+            centroid = (pts * mask[..., None]).sum(axis=(0, 1)) / mask.sum() if area > 0 else np.zeros(3)
+            view.append(np.broadcast_to(np.append(centroid, area), (h, h, 4)))
+        tok = np.concatenate([centre, depth, uv, frac, *weighted, *view], axis=-1)      # [h, h, C]
         out.append(tok.reshape(1, h * h, len(CHANNELS)))
     return np.stack(out).astype(np.float32)
 
