@@ -264,9 +264,9 @@ class LiberoEnv:
         self._roles = (m, roles)
         return roles
 
-    def _geometry(self, size: int) -> list:
-        """Depth (metres) and roles of both cameras at `size` px, one segmentation pass each (its depth
-        buffer is the scene's: segmentation only changes the colours)."""
+    def _geometry(self, size: int, cameras: tuple[str, ...] = CAMERA_NAMES, geoms: bool = False) -> list:
+        """Depth (metres) and roles of `cameras` (default both) at `size` px, one segmentation pass each (its
+        depth buffer is the scene's: segmentation only changes the colours); `geoms`: keep the geom ids too."""
         import dataclasses
 
         import mujoco
@@ -277,13 +277,15 @@ class LiberoEnv:
         roles_of = self._geom_roles()
         self._make_current()
         out = []
-        for cam in CAMERA_NAMES:
+        for cam in cameras:
             seg, z = self.sim.render(width=size, height=size, camera_name=cam, depth=True, segmentation=True)
             seg, z = upright(seg), upright(z[..., None])[..., 0]     # upright, as every image
             kind, ids = seg[..., 0], seg[..., 1]
             roles = np.where(kind == int(mujoco.mjtObj.mjOBJ_GEOM), roles_of[np.clip(ids, 0, None)], 0).astype(np.uint8)
             info = dataclasses.replace(self.camera(cam), width=size, height=size)
-            out.append(Geometry(finish_depth(gl_depth_to_metric(z, near, far)), np.ascontiguousarray(roles), info))
+            ids = np.where(kind == int(mujoco.mjtObj.mjOBJ_GEOM), ids, -1).astype(np.int32) if geoms else None
+            out.append(Geometry(finish_depth(gl_depth_to_metric(z, near, far)), np.ascontiguousarray(roles), info,
+                                None if ids is None else np.ascontiguousarray(ids)))
         return out
 
     def close(self) -> None:

@@ -30,10 +30,13 @@ MAX_DEPTH_M = 8.0   # farther pixels (sky, far walls) are clipped here (CALVIN's
 class Geometry:
     """One camera's geometry at one moment: `depth` [S, S] float32, metres along the optical axis (the
     camera-frame z, OpenCV convention), clipped to MAX_DEPTH_M; `roles` [S, S] uint8 codes of ROLES;
-    `camera`: its intrinsics and pose at this size (CameraInfo: upright pixels, K, world_from_camera)."""
+    `camera`: its intrinsics and pose at this size (CameraInfo: upright pixels, K, world_from_camera);
+    `geoms` [S, S] int32 (LIBERO, when asked for: the multi-view pretraining sets of sims/multiview.py):
+    the MuJoCo geom id under each pixel, -1 where none."""
     depth: np.ndarray
     roles: np.ndarray
     camera: CameraInfo
+    geoms: np.ndarray | None = None
 
     def __post_init__(self):
         s = self.depth.shape

@@ -1,0 +1,215 @@
+"""`make pretrain-data` and `make pretrain-backbone [CONFIG=vggt-s] [STEPS=..] [NAME=..]`: a small VGGT
+trained here on multi-view LIBERO renders with VGGT's own objectives.
+
+    make pretrain-data       multi-view sets (sims/multiview.py) of LIBERO scenes of every suite but the
+                             held-out tasks, into $ARTIFACTS/pretrain/sets/<suite>/<task>_e<k>.npz (one
+                             shard per episode, written atomically; a rerun makes only missing shards)
+    make pretrain-backbone   the data (as above, when missing), then the training
+                             (policy/backbones/pretrain_run.py) into $ARTIFACTS/backbones/<NAME>/;
+                             a rerun resumes the training where it stopped
+
+The learning check's two tasks (object 0 and 1) are held out of the data (`--held-out`), and no drawn
+camera comes within 10 degrees of an evaluation view (sims/multiview.py); `make backbone-eval` measures
+on exactly those.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sims.files import atomic_path, write_json
+
+from .config import parse
+from .paths import artifacts_root
+
+SUITES = ("spatial", "object", "goal", "long")
+HELD_OUT = "object:0,1"      # the learning check's default tasks (pipeline/learn_check.SUITE_DEFAULTS)
+
+
+@dataclass
+class PretrainDataConfig:
+    """Multi-view sets of LIBERO scenes for pretraining (sims/multiview.py)."""
+    suites: str = field(default=",".join(SUITES), metadata={"help": "LIBERO suites, comma-separated"})
+    held_out: str = field(default=HELD_OUT, metadata={"help": "tasks kept out, suite:i,j[;suite:k]"})
+    episodes: int = field(default=4, metadata={"help": "episodes (wide placements) per task"})
+    states: int = field(default=6, metadata={"help": "sets per episode: the placement, then every STRIDE expert steps"})
+    stride: int = field(default=20, metadata={"help": "expert steps between two sets of an episode"})
+    views: int = field(default=4, metadata={"help": "views per set: agentview, wrist, then drawn cameras"})
+    size: int = field(default=126, metadata={"help": "image size (px), a multiple of 14"})
+    seed: int = field(default=0, metadata={"help": "seed of the placements and cameras"})
+    tasks: int = field(default=0, metadata={"help": "first N tasks of each suite only (0 = all)"})
+    workers: int = field(default=2, metadata={"help": "simulator processes"})
+    data: str | None = field(default=None, metadata={"help": "output folder (default $ARTIFACTS/pretrain/sets)"})
+    artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
+    progress: bool = field(default=True, metadata={"help": "progress bar"})
+
+
+def parse_held_out(spec: str) -> dict[str, set[int]]:
+    out: dict[str, set[int]] = {}
+    for part in filter(None, (p.strip() for p in spec.replace(";", " ").split())):
+        suite, _, idx = part.partition(":")
+        try:
+            out.setdefault(suite, set()).update(int(i) for i in idx.split(",") if i.strip())
+        except ValueError:
+            raise ValueError(f"held-out {spec!r}: expected suite:i,j (e.g. object:0,1)") from None
+    return out
+
+
+def data_dir(cfg: PretrainDataConfig) -> Path:
+    return Path(cfg.data).expanduser().resolve() if cfg.data else artifacts_root(cfg.artifacts) / "pretrain" / "sets"
+
+
+def jobs_of(cfg: PretrainDataConfig) -> list[tuple]:
+    from sims.suites import list_tasks
+    held = parse_held_out(cfg.held_out)
+    if cfg.size % 14 or cfg.size <= 0:
+        raise ValueError(f"size {cfg.size}: must be a positive multiple of the patch size 14 (e.g. 126)")
+    if cfg.views < 2:
+        raise ValueError(f"views {cfg.views}: at least 2 (the agentview and wrist cameras)")
+    jobs = []
+    for suite in filter(None, (s.strip() for s in cfg.suites.split(","))):
+        if suite not in SUITES and suite != "90":
+            raise ValueError(f"suite {suite!r}: pretraining sets come from LIBERO; valid: {', '.join(SUITES)}, 90")
+        tasks = list_tasks(suite)
+        n = len(tasks) if not cfg.tasks else min(cfg.tasks, len(tasks))
+        for t in range(n):
+            if t in held.get(suite, set()):
+                continue
+            for e in range(cfg.episodes):
+                jobs.append((suite, t, tasks[t].name, e, cfg.seed))
+    return jobs
+
+
+def shard_path(folder: Path, suite: str, task_name: str, episode: int) -> Path:
+    return folder / suite / f"{task_name}_e{episode}.npz"
+
+
+def make_shard(item: tuple) -> dict:
+    """One episode's sets into its shard (a pool worker; the env is cached per task): item = (job, cfg, folder)."""
+    job, cfg, folder = item
+    from sims import multiview as mv
+    from sims.pool import EnvSpec
+    from sims.pool import env as pool_env
+    suite, task, name, episode, seed = job
+    t0 = time.perf_counter()
+    env = pool_env(EnvSpec(suite, task, image_size=cfg["size"], hard_reset=False, options=(("rgb", False),)))
+    if env._camera_default is None:
+        env.reset(0)
+    ep_seed = _stable_seed(seed, name, episode)
+    sets = mv.episode_sets(env, ep_seed, cfg["states"], cfg["stride"], cfg["views"], cfg["size"])
+    path = shard_path(Path(folder), suite, name, episode)
+    arrays = {k: np.stack([getattr(s, k) for s in sets]) for k in ("rgb", "depth", "seg", "K", "T")}
+    arrays["views"] = np.array([s.views for s in sets])
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays, placement_seed=np.array(ep_seed))
+    return {"sets": len(sets), "seconds": time.perf_counter() - t0, "path": str(path)}
+
+
+def _stable_seed(seed: int, name: str, episode: int) -> int:
+    import hashlib
+    h = int.from_bytes(hashlib.sha256(f"{seed}/{name}/{episode}".encode()).digest()[:4], "little")
+    return h % (2 ** 31)
+
+
+def make_data(cfg: PretrainDataConfig) -> Path:
+    from tqdm import tqdm
+
+    from sims import multiview as mv
+    from sims.pool import SimPool
+    folder = data_dir(cfg)
+    jobs = jobs_of(cfg)
+    todo = [j for j in jobs if not shard_path(folder, j[0], j[2], j[3]).exists()]
+    folder.mkdir(parents=True, exist_ok=True)
+    meta = {"suites": cfg.suites, "held_out": cfg.held_out, "episodes": cfg.episodes, "states": cfg.states,
+            "stride": cfg.stride, "views": cfg.views, "size": cfg.size, "seed": cfg.seed, "tasks": cfg.tasks,
+            "categories": list(mv.categories()), "min_angle_deg": mv.MIN_ANGLE_DEG}
+    old = folder / "data.json"
+    if old.exists():
+        prev = json.loads(old.read_text())
+        diff = [k for k in meta if k not in ("tasks", "episodes", "suites") and prev.get(k) != meta[k]]
+        if diff:
+            raise ValueError(f"{folder}: its sets were made with other options ({', '.join(f'{k}={prev.get(k)}' for k in diff)}); "
+                             f"pass DATA=<another folder> or the same options")
+    write_json(old, meta)
+    if not todo:
+        print(f"pretrain-data: {len(jobs)} shards complete in {folder}")
+        return folder
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(todo), desc="pretrain-data", unit="episode", disable=not cfg.progress, dynamic_ncols=True)
+    n_sets = 0
+    job_cfg = {k: meta[k] for k in ("states", "stride", "views", "size")}
+    with SimPool(cfg.workers, inline=cfg.workers <= 1) as pool:
+        for job, kind, r in pool.map_unordered(make_shard, [(j, job_cfg, str(folder)) for j in todo]):
+            if kind == "error":
+                raise RuntimeError(f"pretrain-data {job[0][0]} task {job[0][1]} episode {job[0][3]}: {r}")
+            n_sets += r["sets"]
+            bar.update(1)
+            bar.set_postfix(sets=n_sets)
+    bar.close()
+    print(f"pretrain-data: {len(todo)} episodes, {n_sets} sets in {time.perf_counter() - t0:.0f} s -> {folder}")
+    return folder
+
+
+# ---- training ------------------------------------------------------------------------------------------
+@dataclass
+class PretrainConfig(PretrainDataConfig):
+    """Pretrain a small VGGT aggregator on multi-view simulator sets (data made first when missing)."""
+    name: str | None = field(default=None, metadata={"help": "run name (default <config>-sim); folder $ARTIFACTS/backbones/<name>"})
+    config: str = field(default="vggt-s", metadata={"help": "aggregator config: vggt-s (CPU default), vggt-m (GPU-sized), vggt-tiny (tests)"})
+    steps: int = field(default=3000, metadata={"help": "optimiser steps"})
+    batch: int = field(default=4, metadata={"help": "sets per step"})
+    lr: float = field(default=3e-4, metadata={"help": "peak learning rate (AdamW; warm-up then cosine to 10%)"})
+    seg_weight: float = field(default=1.0, metadata={"help": "weight of the segmentation loss (0: without the head's objective)"})
+    precision: str = field(default="fp32", metadata={"help": "fp32 or bf16 (autocast; `make bench-pretrain` measures both)"})
+    freeze_aggregator: bool = field(default=False, metadata={"help": "train the heads only on the frozen random init (the baseline of make backbone-eval)"})
+    threads: int = field(default=0, metadata={"help": "torch threads (0 = torch's default)"})
+    save_every: int = field(default=100, metadata={"help": "steps between two saved training states"})
+    val_every: int = field(default=250, metadata={"help": "steps between two validations"})
+
+
+def run_dir(cfg: PretrainConfig) -> Path:
+    return artifacts_root(cfg.artifacts) / "backbones" / (cfg.name or f"{cfg.config}-sim")
+
+
+def pretrain(cfg: PretrainConfig) -> Path:
+    import torch
+
+    from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, load_sets
+    from policy.backbones.vggt import CONFIGS
+    if cfg.config not in CONFIGS:
+        raise ValueError(f"config {cfg.config!r}: unknown; valid: {', '.join(CONFIGS)}")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    times = {}
+    t0 = time.perf_counter()
+    folder = make_data(cfg)
+    times["data_s"] = time.perf_counter() - t0
+    sets = load_sets(folder, cfg.views)
+    spec = PretrainSpec(config=cfg.config, steps=cfg.steps, batch=cfg.batch, views=cfg.views, lr=cfg.lr,
+                        seg_weight=cfg.seg_weight, seed=cfg.seed, precision=cfg.precision,
+                        freeze_aggregator=cfg.freeze_aggregator, save_every=cfg.save_every, val_every=cfg.val_every)
+    out = run_dir(cfg)
+    print(f"pretrain-backbone: {cfg.config}, {len(sets)} sets of {cfg.views} views from {folder}, {cfg.steps} steps "
+          f"at batch {cfg.batch} -> {out}")
+    t1 = time.perf_counter()
+    weights = Pretrainer(spec, sets, out, progress=cfg.progress).run()
+    times["train_s_this_call"] = time.perf_counter() - t1
+    write_json(out / "times.json", times)
+    print(f"pretrain-backbone: {weights} (load it with BACKBONE={weights})")
+    return weights
+
+
+def main(argv=None, stage: str = "pretrain-backbone") -> None:
+    if stage == "pretrain-data":
+        make_data(parse(PretrainDataConfig, argv, prog="python -m pipeline pretrain-data"))
+    else:
+        pretrain(parse(PretrainConfig, argv, prog="python -m pipeline pretrain-backbone"))
+
+
+def main_data(argv=None) -> None:
+    main(argv, "pretrain-data")

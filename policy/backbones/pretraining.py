@@ -1,0 +1,280 @@
+"""Pretraining the project's VGGT aggregator on multi-view simulator sets, with VGGT's own objectives.
+
+Facts: ../shared/docs/pretraining.md (VGGT paper and release). What is kept and what is simpler:
+
+* **The aggregator** is `vggt.Aggregator`, unchanged, at a registered config (`vggt-s` by default); it
+  is saved with VGGT-1B's key names (`aggregator.*`), so `load_backbone(<file>)` loads it like VGGT-1B.
+* **Ground truth normalisation** (as VGGT): extrinsics made relative to the first frame, the scene
+  scaled so that the mean distance of the valid points (in the first camera's frame) to its origin is 1;
+  depths and translations scaled with it.
+* **Camera head** (simpler than VGGT's, said in the README): each frame's camera token of the last
+  layer (frame ++ global half), LayerNorm, a linear map, `CAMERA_BLOCKS` self-attention blocks across
+  the frames, then `CAMERA_ITERS` refinement steps, each adding an MLP's correction given the current
+  estimate (VGGT: 4 adaLN blocks, 4 iterations); every iteration supervised, iteration i of n weighed
+  0.6 ** (n - 1 - i). Output: the 9-d `absT_quaR_FoV` encoding (t, quaternion x y z w, fov_h, fov_w).
+* **Depth head** (lighter than VGGT's DPT): the patch tokens of the 4 stored layers concatenated, an
+  MLP to a 14 x 14 x 2 patch of (log depth, confidence), pixel-shuffled to full size, then a residual
+  3 x 3 conv pair that also sees the image; depth = exp, confidence = 1 + exp (as VGGT).
+* **Segmentation head** (the stand-in for DINOv2's semantics): a linear map of each last-layer patch
+  token to the class fractions of its 14 x 14 pixels (sims/multiview.categories), soft cross-entropy.
+* **Losses**: total = 5 x camera + depth + seg_weight x segmentation. Camera: L1 on T, R and
+  0.5 x FoV (the release's weights). Depth: |d - d_gt| c - 0.2 log c over valid pixels, plus the
+  confidence-weighted gradient of the depth error at 3 scales.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .vggt import Aggregator, Block, VGGTConfig
+
+POSE_DIM = 9
+CAMERA_BLOCKS = 2
+CAMERA_ITERS = 3
+VALID_MAX_M = 7.99          # depth is clipped at 8 m (sims/geometry.MAX_DEPTH_M): farther pixels are not supervised
+CONF_REG = 0.2
+GRAD_SCALES = (1, 2, 4)
+CAMERA_WEIGHT = 5.0
+
+
+# ---- geometry of the ground truth ------------------------------------------------------------------
+def mat_to_quat_xyzw(R: torch.Tensor) -> torch.Tensor:
+    """[..., 3, 3] rotation -> [..., 4] unit quaternion (x, y, z, w), w >= 0."""
+    m = R
+    t = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    q = torch.stack([
+        torch.sqrt(torch.clamp(1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], min=0)) / 2,
+        torch.sqrt(torch.clamp(1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], min=0)) / 2,
+        torch.sqrt(torch.clamp(1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2], min=0)) / 2,
+        torch.sqrt(torch.clamp(1 + t, min=0)) / 2], dim=-1)
+    # signs from the off-diagonal terms, relative to w (copysign); w >= 0
+    q[..., 0] = torch.copysign(q[..., 0], m[..., 2, 1] - m[..., 1, 2])
+    q[..., 1] = torch.copysign(q[..., 1], m[..., 0, 2] - m[..., 2, 0])
+    q[..., 2] = torch.copysign(q[..., 2], m[..., 1, 0] - m[..., 0, 1])
+    return F.normalize(q, dim=-1)
+
+
+def quat_xyzw_to_mat(q: torch.Tensor) -> torch.Tensor:
+    q = F.normalize(q, dim=-1)
+    x, y, z, w = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], dim=-1).reshape(*q.shape[:-1], 3, 3)
+
+
+def lift_points(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """depth [..., H, W] (camera z), K [..., 3, 3] -> camera-frame points [..., H, W, 3] (pixel centres +0.5)."""
+    H, W = depth.shape[-2:]
+    u = torch.arange(W, dtype=depth.dtype, device=depth.device) + 0.5
+    v = torch.arange(H, dtype=depth.dtype, device=depth.device) + 0.5
+    fx, fy = K[..., 0, 0, None, None], K[..., 1, 1, None, None]
+    cx, cy = K[..., 0, 2, None, None], K[..., 1, 2, None, None]
+    x = (u[None, :] - cx) / fx * depth
+    y = (v[:, None] - cy) / fy * depth
+    return torch.stack([x, y, depth], dim=-1)
+
+
+@dataclass
+class Target:
+    """The normalised ground truth of a batch of sets (B sets of S views)."""
+    pose: torch.Tensor      # [B, S, 9]
+    depth: torch.Tensor     # [B, S, H, W] in scene units
+    valid: torch.Tensor     # [B, S, H, W] bool
+    seg: torch.Tensor       # [B, S, h*w, n_classes] class fractions per patch
+    scale: torch.Tensor     # [B] metres -> scene units
+    rel: torch.Tensor       # [B, S, 4, 4] camera_i from camera_0 (metres)
+
+
+def normalise(depth_m: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor, seg: torch.Tensor, n_classes: int,
+              patch: int) -> Target:
+    """VGGT's normalisation of one batch: depth_m [B, S, H, W] metres, K [B, S, 3, 3], T_wc [B, S, 4, 4]
+    (world_from_camera, OpenCV), seg [B, S, H, W] class ids -> Target."""
+    B, S, H, W = depth_m.shape
+    valid = (depth_m > 0) & (depth_m < VALID_MAX_M)
+    E = torch.linalg.inv(T_wc)                                   # camera_from_world
+    rel = E @ T_wc[:, :1]                                        # camera_i from camera_0
+    cam0_from_cam = torch.linalg.inv(rel)                        # camera_0 from camera_i
+    pts = lift_points(depth_m, K)                                # [B, S, H, W, 3] in camera i
+    p0 = torch.einsum("bsij,bshwj->bshwi", cam0_from_cam[..., :3, :3], pts) + cam0_from_cam[..., None, None, :3, 3]
+    dist = p0.norm(dim=-1)
+    mean = (dist * valid).sum(dim=(1, 2, 3)) / valid.sum(dim=(1, 2, 3)).clamp(min=1)
+    scale = 1.0 / mean.clamp(min=1e-6)
+    t = rel[..., :3, 3] * scale[:, None, None]
+    quat = mat_to_quat_xyzw(rel[..., :3, :3])
+    fov_h = 2 * torch.atan((H / 2) / K[..., 1, 1])
+    fov_w = 2 * torch.atan((W / 2) / K[..., 0, 0])
+    pose = torch.cat([t, quat, fov_h[..., None], fov_w[..., None]], dim=-1)
+    h, w = H // patch, W // patch
+    onehot = F.one_hot(seg.long(), n_classes).float()           # [B, S, H, W, n]
+    frac = onehot.reshape(B, S, h, patch, w, patch, n_classes).mean(dim=(3, 5)).reshape(B, S, h * w, n_classes)
+    return Target(pose, depth_m * scale[:, None, None, None], valid, frac, scale, rel)
+
+
+# ---- heads ---------------------------------------------------------------------------------------------
+class CameraHead(nn.Module):
+    def __init__(self, cfg: VGGTConfig):
+        super().__init__()
+        C = cfg.embed_dim
+        self.norm = nn.LayerNorm(2 * C)
+        self.proj = nn.Linear(2 * C, C)
+        self.blocks = nn.ModuleList(Block(C, cfg.num_heads, cfg.mlp_ratio, norm_eps=1e-5, qk_norm=True)
+                                    for _ in range(CAMERA_BLOCKS))
+        self.embed_pose = nn.Linear(POSE_DIM, C)
+        self.refine = nn.Sequential(nn.LayerNorm(C), nn.Linear(C, C), nn.GELU(), nn.Linear(C, POSE_DIM))
+        nn.init.zeros_(self.embed_pose.weight)
+        nn.init.zeros_(self.embed_pose.bias)
+
+    def forward(self, camera_tokens: torch.Tensor) -> list[torch.Tensor]:
+        """camera_tokens [B, S, 2C] -> CAMERA_ITERS estimates [B, S, 9], the last the best."""
+        x = self.proj(self.norm(camera_tokens))
+        for blk in self.blocks:
+            x = blk(x)
+        pose = torch.zeros(*x.shape[:-1], POSE_DIM, device=x.device, dtype=x.dtype)
+        out = []
+        for _ in range(CAMERA_ITERS):
+            pose = pose + self.refine(x + self.embed_pose(pose.detach()))
+            out.append(pose)
+        return out
+
+
+class DepthHead(nn.Module):
+    def __init__(self, cfg: VGGTConfig, n_layers: int, hidden: int = 256, refine: int = 32):
+        super().__init__()
+        self.p = cfg.patch_size
+        d = n_layers * 2 * cfg.embed_dim
+        self.mlp = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, hidden), nn.GELU(), nn.Linear(hidden, 2 * self.p * self.p))
+        self.refine = nn.Sequential(nn.Conv2d(5, refine, 3, padding=1), nn.ReLU(), nn.Conv2d(refine, 2, 3, padding=1))
+        nn.init.zeros_(self.refine[-1].weight)
+        nn.init.zeros_(self.refine[-1].bias)
+
+    def forward(self, patch_tokens: torch.Tensor, images: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """patch_tokens [B, S, L, h*w, 2C], images [B, S, 3, H, W] -> depth, confidence [B, S, H, W]."""
+        B, S = patch_tokens.shape[:2]
+        x = patch_tokens.permute(0, 1, 3, 2, 4).reshape(B * S, h * w, -1)
+        y = self.mlp(x).reshape(B * S, h, w, 2, self.p, self.p)
+        y = y.permute(0, 3, 1, 4, 2, 5).reshape(B * S, 2, h * self.p, w * self.p)
+        y = y + self.refine(torch.cat([y, images.reshape(B * S, 3, *images.shape[-2:]) - 0.5], dim=1))
+        y = y.reshape(B, S, 2, h * self.p, w * self.p)
+        return torch.exp(y[:, :, 0].clamp(max=10.0)), 1 + torch.exp(y[:, :, 1].clamp(max=10.0))
+
+
+class SegHead(nn.Module):
+    def __init__(self, cfg: VGGTConfig, n_classes: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.LayerNorm(2 * cfg.embed_dim), nn.Linear(2 * cfg.embed_dim, n_classes))
+
+    def forward(self, patch_tokens: torch.Tensor) -> torch.Tensor:
+        return self.net(patch_tokens)             # [B, S, h*w, n_classes] logits
+
+
+class PretrainModel(nn.Module):
+    """The aggregator (trainable) and the pretraining-only heads (dropped when the backbone is frozen).
+    `freeze_aggregator`: train the heads only (the random-init baseline of `make backbone-eval`)."""
+
+    def __init__(self, cfg: VGGTConfig, n_classes: int, freeze_aggregator: bool = False):
+        super().__init__()
+        self.cfg = cfg
+        self.aggregator = Aggregator(cfg)
+        self.layers = tuple(sorted(set(cfg.even4) | {cfg.depth - 1}))
+        self.camera_head = CameraHead(cfg)
+        self.depth_head = DepthHead(cfg, len(cfg.even4))
+        self.seg_head = SegHead(cfg, n_classes)
+        self.n_classes = n_classes
+        self.freeze_aggregator = freeze_aggregator
+        if freeze_aggregator:
+            self.aggregator.requires_grad_(False)
+
+    def aggregator_state(self) -> dict[str, torch.Tensor]:
+        """The aggregator's tensors under VGGT-1B's names (`aggregator.*`)."""
+        return {f"aggregator.{k}": v.detach().clone().contiguous() for k, v in self.aggregator.state_dict().items()}
+
+    def load_aggregator(self, state: dict[str, torch.Tensor]) -> None:
+        self.aggregator.load_state_dict({k[len("aggregator."):]: v for k, v in state.items()}, strict=True)
+
+    def forward(self, images: torch.Tensor) -> dict:
+        """images [B, S, 3, H, W] in [0, 1] -> {"tokens": [B, S, L, P, 2C], "pose": [..], "depth", "conf", "seg"}."""
+        cfg = self.cfg
+        B, S, _, H, W = images.shape
+        h, w = H // cfg.patch_size, W // cfg.patch_size
+        ctx = torch.no_grad() if self.freeze_aggregator else torch.enable_grad()
+        with ctx:
+            tokens = self.aggregator(images, self.layers)
+        last = tokens[:, :, self.layers.index(cfg.depth - 1)]
+        ps = cfg.patch_start_idx
+        dense = tokens[:, :, [self.layers.index(i) for i in cfg.even4], ps:]
+        depth, conf = self.depth_head(dense, images, h, w)
+        return {"tokens": tokens, "pose": self.camera_head(last[:, :, 0]), "depth": depth, "conf": conf,
+                "seg": self.seg_head(last[:, :, ps:])}
+
+
+# ---- losses ---------------------------------------------------------------------------------------------
+def camera_loss(preds: list[torch.Tensor], gt: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    n = len(preds)
+    total, parts = 0.0, {}
+    for i, p in enumerate(preds):
+        lt = (p[..., :3] - gt[..., :3]).abs().mean()
+        lr = (p[..., 3:7] - gt[..., 3:7]).abs().mean()
+        lf = (p[..., 7:] - gt[..., 7:]).abs().mean()
+        total = total + 0.6 ** (n - 1 - i) * (lt + lr + 0.5 * lf)
+        if i == n - 1:
+            parts = {"cam_T": float(lt), "cam_R": float(lr), "cam_FoV": float(lf)}
+    return total, parts
+
+
+def depth_loss(depth: torch.Tensor, conf: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    v = valid.float()
+    n = v.sum().clamp(min=1)
+    err = (depth - gt) * v
+    reg = ((err.abs() * conf - CONF_REG * torch.log(conf)) * v).sum() / n
+    grad = 0.0
+    for s in GRAD_SCALES:
+        e, c, m = err[..., ::s, ::s], conf[..., ::s, ::s], v[..., ::s, ::s]
+        mx = m[..., :, 1:] * m[..., :, :-1]
+        my = m[..., 1:, :] * m[..., :-1, :]
+        gx = ((e[..., :, 1:] - e[..., :, :-1]).abs() * c[..., :, 1:] * mx).sum() / mx.sum().clamp(min=1)
+        gy = ((e[..., 1:, :] - e[..., :-1, :]).abs() * c[..., 1:, :] * my).sum() / my.sum().clamp(min=1)
+        grad = grad + (gx + gy) / len(GRAD_SCALES)
+    return reg + grad, {"depth_reg": float(reg), "depth_grad": float(grad)}
+
+
+def seg_loss(logits: torch.Tensor, frac: torch.Tensor) -> torch.Tensor:
+    return -(frac * F.log_softmax(logits.float(), dim=-1)).sum(-1).mean()
+
+
+def total_loss(out: dict, target: Target, seg_weight: float) -> tuple[torch.Tensor, dict]:
+    cam, parts = camera_loss(out["pose"], target.pose)
+    dep, dparts = depth_loss(out["depth"], out["conf"], target.depth, target.valid)
+    seg = seg_loss(out["seg"], target.seg)
+    loss = CAMERA_WEIGHT * cam + dep + seg_weight * seg
+    return loss, {"loss": float(loss), "camera": float(cam), "depth": float(dep), "seg": float(seg), **parts, **dparts}
+
+
+# ---- metrics ----------------------------------------------------------------------------------------------
+def depth_metrics(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> dict:
+    """AbsRel and delta < 1.25 over the valid pixels (both in scene units, no per-frame alignment)."""
+    p, g = pred[valid].double().clamp(min=1e-6), gt[valid].double()
+    return {"depth_absrel": float(((p - g).abs() / g).mean()), "depth_delta1": float((torch.maximum(p / g, g / p) < 1.25).double().mean())}
+
+
+def camera_metrics(pose: torch.Tensor, gt: torch.Tensor) -> dict:
+    """Frames 1.. (frame 0 is the identity by construction): rotation error (deg, geodesic) and
+    translation error (scene units, L2), means."""
+    Rp, Rg = quat_xyzw_to_mat(pose[:, 1:, 3:7].double()), quat_xyzw_to_mat(gt[:, 1:, 3:7].double())
+    cos = ((Rp.transpose(-1, -2) @ Rg).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    rot = torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
+    trans = (pose[:, 1:, :3].double() - gt[:, 1:, :3].double()).norm(dim=-1)
+    return {"rot_err_deg": float(rot.mean()), "trans_err": float(trans.mean())}
+
+
+def seg_metrics(logits: torch.Tensor, frac: torch.Tensor) -> dict:
+    """Patch accuracy against the majority class, over all patches and over patches whose majority is an
+    object (class >= 2: not the scene, not the robot)."""
+    pred, true = logits.argmax(-1), frac.argmax(-1)
+    obj = true >= 2
+    return {"seg_acc": float((pred == true).double().mean()),
+            "seg_acc_objects": float((pred[obj] == true[obj]).double().mean()) if obj.any() else math.nan}
