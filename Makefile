@@ -76,7 +76,7 @@ CODEC ?=
 PROJ_NORM ?=
 opt = $(if $(strip $(2)),--$(1) $(2))
 
-.PHONY: setup sysdeps test test-fast demo learn-check demos import-calvin coverage features features-verify train eval render views analyze report experiment ablation bench bench-sim bench-backbone bench-cache bench-train bench-heads bench-datasets bench-analyze import export download clean-venv help
+.PHONY: setup sysdeps test test-fast demo learn-check demos import-calvin coverage features features-verify train eval render views analyze report experiment ablation bench bench-sim bench-backbone bench-cache bench-train bench-heads bench-datasets bench-analyze gpu-check import export download clean-venv help
 
 demo: setup
 	$(PY) -m pipeline demo
@@ -94,6 +94,7 @@ help:
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
 	@echo "make views                       contact sheet of every named view (docs/views.png)"
 	@echo "make bench                       benchmarks (simulator wrapper overhead, backbone speed)"
+	@echo "make gpu-check [OUT=dir] [BUDGET_S=480]   the one prepared GPU check (backbone, features, train, eval; GPU_CHECK_DRY=1: on the CPU, tiny, < 5 min)"
 	@echo "make demos SUITE=object [TASKS=0,3] [N=50] [SEED=0] [WORKERS=2] [NOISE=0.0] [PLACEMENT=fixed|sampled|wide]   scripted-expert demos"
 	@echo "make import-calvin SRC=<task_D_D> [TASKS=..] [N=50]   official CALVIN dataset -> demo files of SUITE=calvin"
 	@echo "make import SRC=<LeRobot v3.0 folder | hub repo id> [SUITE=..] [TASKS=..] [DATA=dir]   a LeRobot dataset -> demo files (LIBERO layout)"
@@ -231,6 +232,10 @@ bench-analyze: setup
 
 bench-datasets: setup
 	$(PY) -m benchmarks.bench_datasets
+
+# the one prepared GPU check, run whole on a GPU machine (README: GPU check); GPU_CHECK_DRY=1: the CPU rehearsal
+gpu-check: setup
+	$(PY) -m benchmarks.gpu_check $(call opt,out,$(OUT)) $(call opt,budget-s,$(BUDGET_S))
 
 clean-venv:
 	rm -rf $(VENV)

@@ -213,6 +213,9 @@ MARKS = {
         "test_a_carry_out_of_reach_sets_the_object_back_and_regrasps_from_another_side": "sim slow",
         "test_an_object_already_in_the_basket_is_not_a_roof_over_it": "sim slow",
     },
+    "test_gpu_check": {
+        "test_dry_run_measures_every_part_with_finite_positive_numbers": "sim subprocess slow",   # the whole dry run
+    },
     "test_images": {
         "test_rerun_on_a_finished_image_store_is_quick_and_imports_no_torch": "subprocess",
     },
