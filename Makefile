@@ -74,9 +74,16 @@ OUT ?=
 FORMAT ?=
 CODEC ?=
 PROJ_NORM ?=
+SUITES ?=
+CONFIG ?=
+NAME ?=
+SEG_WEIGHT ?=
+FREEZE_AGGREGATOR ?=
+PRECISION ?=
+BUDGET_S ?=
 opt = $(if $(strip $(2)),--$(1) $(2))
 
-.PHONY: setup sysdeps test test-fast demo learn-check demos import-calvin coverage features features-verify train eval render views analyze report experiment ablation bench bench-sim bench-backbone bench-cache bench-train bench-heads bench-datasets bench-analyze gpu-check import export download clean-venv help
+.PHONY: setup sysdeps test test-fast demo learn-check demos import-calvin coverage features features-verify train eval render views analyze report experiment ablation bench bench-sim bench-backbone bench-cache bench-train bench-heads bench-datasets bench-analyze gpu-check pretrain-data pretrain-backbone backbone-eval bench-pretrain import export download clean-venv help
 
 demo: setup
 	$(PY) -m pipeline demo
@@ -94,6 +101,9 @@ help:
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
 	@echo "make views                       contact sheet of every named view (docs/views.png)"
 	@echo "make bench                       benchmarks (simulator wrapper overhead, backbone speed)"
+	@echo "make pretrain-data [SUITES=spatial,object,goal,long] [EPISODES=4] [WORKERS=2] [DATA=dir]   multi-view LIBERO sets (RGB, depth, segmentation, cameras); the learning check's tasks held out"
+	@echo "make pretrain-backbone [CONFIG=vggt-s|vggt-m|vggt-tiny] [STEPS=3000] [BATCH=4] [NAME=..] [SEG_WEIGHT=1] [FREEZE_AGGREGATOR=1] [PRECISION=fp32|bf16] [BUDGET_S=..]   pretrain a small VGGT on them (data first when missing; resumes)"
+	@echo "make backbone-eval BACKBONE=<run folder> [VIEWS=unseen_left,unseen_right,unseen_high] [N=40]   depth, camera, segmentation and probe errors on held-out scenes and cameras"
 	@echo "make gpu-check [OUT=dir] [BUDGET_S=480]   the one prepared GPU check (backbone, features, train, eval; GPU_CHECK_DRY=1: on the CPU, tiny, < 5 min)"
 	@echo "make demos SUITE=object [TASKS=0,3] [N=50] [SEED=0] [WORKERS=2] [NOISE=0.0] [PLACEMENT=fixed|sampled|wide]   scripted-expert demos"
 	@echo "make import-calvin SRC=<task_D_D> [TASKS=..] [N=50]   official CALVIN dataset -> demo files of SUITE=calvin"
@@ -234,6 +244,16 @@ bench-datasets: setup
 	$(PY) -m benchmarks.bench_datasets
 
 # the one prepared GPU check, run whole on a GPU machine (README: GPU check); GPU_CHECK_DRY=1: the CPU rehearsal
+PRETRAIN_DATA_ARGS = $(call opt,suites,$(SUITES)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,data,$(DATA)) $(call opt,seed,$(SEED))
+pretrain-data: setup
+	$(PY) -m pipeline pretrain-data $(PRETRAIN_DATA_ARGS)
+
+pretrain-backbone: setup
+	$(PY) -m pipeline pretrain-backbone $(PRETRAIN_DATA_ARGS) $(call opt,config,$(CONFIG)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,name,$(NAME)) $(call opt,seg-weight,$(SEG_WEIGHT)) $(call opt,freeze-aggregator,$(FREEZE_AGGREGATOR)) $(call opt,precision,$(PRECISION)) $(call opt,budget-s,$(BUDGET_S))
+
+backbone-eval: setup
+	$(PY) -m pipeline backbone-eval $(call opt,backbone,$(BACKBONE)) $(call opt,views,$(VIEWS)) $(call opt,n,$(N)) $(call opt,data,$(DATA)) $(call opt,workers,$(WORKERS)) $(call opt,out,$(OUT))
+
 gpu-check: setup
 	$(PY) -m benchmarks.gpu_check $(call opt,out,$(OUT)) $(call opt,budget-s,$(BUDGET_S))
 

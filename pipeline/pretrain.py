@@ -59,8 +59,9 @@ def parse_held_out(spec: str) -> dict[str, set[int]]:
     return out
 
 
-def data_dir(cfg: PretrainDataConfig) -> Path:
-    return Path(cfg.data).expanduser().resolve() if cfg.data else artifacts_root(cfg.artifacts) / "pretrain" / "sets"
+def data_dir(data: str | None, artifacts: str | None = None) -> Path:
+    """DATA= if given, else $ARTIFACTS/pretrain/sets."""
+    return Path(data).expanduser().resolve() if data else artifacts_root(artifacts) / "pretrain" / "sets"
 
 
 def jobs_of(cfg: PretrainDataConfig) -> list[tuple]:
@@ -121,7 +122,7 @@ def make_data(cfg: PretrainDataConfig) -> Path:
 
     from sims import multiview as mv
     from sims.pool import SimPool
-    folder = data_dir(cfg)
+    folder = data_dir(cfg.data, cfg.artifacts)
     jobs = jobs_of(cfg)
     todo = [j for j in jobs if not shard_path(folder, j[0], j[2], j[3]).exists()]
     folder.mkdir(parents=True, exist_ok=True)
@@ -131,7 +132,7 @@ def make_data(cfg: PretrainDataConfig) -> Path:
     old = folder / "data.json"
     if old.exists():
         prev = json.loads(old.read_text())
-        diff = [k for k in meta if k not in ("tasks", "episodes", "suites") and prev.get(k) != meta[k]]
+        diff = [k for k in meta if k not in ("tasks", "episodes", "suites", "failed") and prev.get(k) != meta[k]]
         if diff:
             raise ValueError(f"{folder}: its sets were made with other options ({', '.join(f'{k}={prev.get(k)}' for k in diff)}); "
                              f"pass DATA=<another folder> or the same options")
@@ -141,17 +142,24 @@ def make_data(cfg: PretrainDataConfig) -> Path:
         return folder
     t0 = time.perf_counter()
     bar = tqdm(total=len(todo), desc="pretrain-data", unit="episode", disable=not cfg.progress, dynamic_ncols=True)
-    n_sets = 0
+    n_sets, failed = 0, []
     job_cfg = {k: meta[k] for k in ("states", "stride", "views", "size")}
     with SimPool(cfg.workers, inline=cfg.workers <= 1) as pool:
         for job, kind, r in pool.map_unordered(make_shard, [(j, job_cfg, str(folder)) for j in todo]):
-            if kind == "error":
-                raise RuntimeError(f"pretrain-data {job[0][0]} task {job[0][1]} episode {job[0][3]}: {r}")
+            if kind == "error":          # one episode's failure (a scene with no layout) skips it, noted
+                failed.append(f"{job[0][0]} task {job[0][1]} episode {job[0][3]}: {str(r).splitlines()[0][:300]}")
+                bar.write(f"pretrain-data: skipped {failed[-1]}")
+                continue
             n_sets += r["sets"]
             bar.update(1)
             bar.set_postfix(sets=n_sets)
     bar.close()
-    print(f"pretrain-data: {len(todo)} episodes, {n_sets} sets in {time.perf_counter() - t0:.0f} s -> {folder}")
+    meta["failed"] = failed
+    write_json(old, meta)
+    if len(failed) == len(todo):
+        raise RuntimeError(f"pretrain-data: every episode failed; the first: {failed[0]}")
+    print(f"pretrain-data: {len(todo) - len(failed)} episodes, {n_sets} sets in {time.perf_counter() - t0:.0f} s -> {folder}"
+          + (f"; {len(failed)} skipped (data.json lists them)" if failed else ""))
     return folder
 
 
@@ -169,6 +177,7 @@ class PretrainConfig(PretrainDataConfig):
     freeze_aggregator: bool = field(default=False, metadata={"help": "train the heads only on the frozen random init (the baseline of make backbone-eval)"})
     threads: int = field(default=0, metadata={"help": "torch threads (0 = torch's default)"})
     save_every: int = field(default=100, metadata={"help": "steps between two saved training states"})
+    budget_s: float = field(default=0.0, metadata={"help": "stop after this many seconds of training, state saved (0 = no limit); a rerun continues"})
     val_every: int = field(default=250, metadata={"help": "steps between two validations"})
 
 
@@ -197,18 +206,24 @@ def pretrain(cfg: PretrainConfig) -> Path:
     print(f"pretrain-backbone: {cfg.config}, {len(sets)} sets of {cfg.views} views from {folder}, {cfg.steps} steps "
           f"at batch {cfg.batch} -> {out}")
     t1 = time.perf_counter()
-    weights = Pretrainer(spec, sets, out, progress=cfg.progress).run()
+    weights = Pretrainer(spec, sets, out, progress=cfg.progress).run(budget_s=cfg.budget_s)
     times["train_s_this_call"] = time.perf_counter() - t1
+    prev = json.loads((out / "times.json").read_text()) if (out / "times.json").exists() else {}
+    times["train_s_total"] = prev.get("train_s_total", 0.0) + times["train_s_this_call"]
+    times["data_s_total"] = prev.get("data_s_total", 0.0) + times["data_s"]
     write_json(out / "times.json", times)
+    if weights is None:
+        print(f"pretrain-backbone: stopped after BUDGET_S={cfg.budget_s:g} s, state saved in {out}; rerun to continue")
+        return out / "state.pt"
     print(f"pretrain-backbone: {weights} (load it with BACKBONE={weights})")
     return weights
 
 
 def main(argv=None, stage: str = "pretrain-backbone") -> None:
     if stage == "pretrain-data":
-        make_data(parse(PretrainDataConfig, argv, prog="python -m pipeline pretrain-data"))
+        make_data(parse(PretrainDataConfig, argv, prog="make pretrain-data"))
     else:
-        pretrain(parse(PretrainConfig, argv, prog="python -m pipeline pretrain-backbone"))
+        pretrain(parse(PretrainConfig, argv, prog="make pretrain-backbone"))
 
 
 def main_data(argv=None) -> None:

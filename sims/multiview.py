@@ -39,6 +39,7 @@ DRAW_YAW = (-75.0, 75.0)
 DRAW_ELEV = (-15.0, 35.0)
 DRAW_DIST = (0.8, 1.3)
 DRAW_TURN = 5.0
+PLACEMENT_TRIES = 10
 
 
 def categories() -> tuple[str, ...]:
@@ -179,9 +180,15 @@ def episode_states(env, seed: int, n_states: int, stride: int, max_steps: int = 
     """Flat states of one episode: the wide-placement scene of `seed`, then the scripted expert's
     episode from it every `stride` steps (fewer when it ends early), `n_states` in all at most."""
     from .expert import Expert, reset_env
-    from .placement import sample_placement
-    p = sample_placement(env, "wide", seed)
-    obs = reset_env(env, p.state, seed)
+    from .placement import PlacementError, sample_placement
+    for k in range(PLACEMENT_TRIES):      # a crowded scene may have no wide layout for a seed: the next seed
+        try:
+            p = sample_placement(env, "wide", seed + k)
+            break
+        except PlacementError:
+            if k == PLACEMENT_TRIES - 1:
+                raise
+    obs = reset_env(env, p.state, p.seed)
     expert = Expert(env)
     expert.reset()
     states = [env.sim_state().copy()]

@@ -157,6 +157,7 @@ MODULE_FIXTURES = {
     "test_library": {"gym_env": "sim"},                              # a LIBERO scene behind gymnasium
     "test_expert": {"two_demos": "sim subprocess slow"},             # the demos stage with 2 worker processes
     "test_placement": {"env": "sim"},                                # a non-rendering LiberoEnv
+    "test_pretrain": {"mv_env": "sim", "sets_dir": "sim slow"},      # a LIBERO scene; the pretrain-data stage
 }
 
 # What test bodies do: {module: {test function (parameters ignored): markers}}. Tests whose fixtures are

@@ -177,7 +177,10 @@ class Pretrainer:
                 raise ValueError(f"{self.out / STATE}: {key} {theirs.get(key)!r} of the run there differs from "
                                  f"{mine[key]!r}; pass the same options, or another NAME=")
 
-    def run(self) -> Path:
+    def run(self, budget_s: float = 0.0, stop_at: int | None = None) -> Path | None:
+        """Train to spec.steps (resuming from state.pt); returns the saved aggregator's path. With
+        `budget_s` > 0 (seconds) or `stop_at` (a step), stop there instead, state saved, and return None:
+        the next call continues (training in several stretches)."""
         from policy.training import StopSignal, TrainingStopped, keep_rows_until, plot_losses
         from tqdm import tqdm
         spec = self.spec
@@ -198,8 +201,13 @@ class Pretrainer:
         bar = tqdm(total=spec.steps, initial=start, desc=f"pretrain {self.out.name}", unit="step",
                    disable=not self.progress, dynamic_ncols=True)
         step, t_last, n_last = start, time.perf_counter(), start
+        t_start = t_last
         with StopSignal() as stop:
             while step < spec.steps:
+                if (stop_at is not None and step >= stop_at) or (budget_s > 0 and time.perf_counter() - t_start > budget_s):
+                    self.save_state(model, opt, step)
+                    bar.close()
+                    return None
                 rng = np.random.default_rng([spec.seed, step])
                 idx = rng.choice(self.train_idx, size=spec.batch, replace=len(self.train_idx) < spec.batch)
                 images, target = batch_tensors(self.sets, idx, spec.n_classes, self.cfg.patch_size)

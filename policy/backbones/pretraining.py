@@ -43,7 +43,10 @@ CAMERA_WEIGHT = 5.0
 
 # ---- geometry of the ground truth ------------------------------------------------------------------
 def mat_to_quat_xyzw(R: torch.Tensor) -> torch.Tensor:
-    """[..., 3, 3] rotation -> [..., 4] unit quaternion (x, y, z, w), w >= 0."""
+    """[..., 3, 3] rotation -> [..., 4] unit quaternion (x, y, z, w), the sign making its largest-magnitude
+    component positive. (w >= 0, the usual choice, flips sign at random for the wrist camera, whose rotation
+    from the agentview is near 180 degrees, so w is near 0: an L1 target that jumps. Largest-positive is w >= 0
+    for small rotations and stable near 180 degrees about a fixed axis.)"""
     m = R
     t = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
     q = torch.stack([
@@ -55,7 +58,9 @@ def mat_to_quat_xyzw(R: torch.Tensor) -> torch.Tensor:
     q[..., 0] = torch.copysign(q[..., 0], m[..., 2, 1] - m[..., 1, 2])
     q[..., 1] = torch.copysign(q[..., 1], m[..., 0, 2] - m[..., 2, 0])
     q[..., 2] = torch.copysign(q[..., 2], m[..., 1, 0] - m[..., 0, 1])
-    return F.normalize(q, dim=-1)
+    q = F.normalize(q, dim=-1)
+    big = q.gather(-1, q.abs().argmax(-1, keepdim=True))
+    return q * torch.where(big < 0, -1.0, 1.0)
 
 
 def quat_xyzw_to_mat(q: torch.Tensor) -> torch.Tensor:
@@ -96,23 +101,32 @@ def normalise(depth_m: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor, seg: t
     (world_from_camera, OpenCV), seg [B, S, H, W] class ids -> Target."""
     B, S, H, W = depth_m.shape
     valid = (depth_m > 0) & (depth_m < VALID_MAX_M)
-    E = torch.linalg.inv(T_wc)                                   # camera_from_world
-    rel = E @ T_wc[:, :1]                                        # camera_i from camera_0
-    cam0_from_cam = torch.linalg.inv(rel)                        # camera_0 from camera_i
+    T64 = T_wc.double()                                          # rotations in float64: quaternions near 180 deg
+    rel = torch.linalg.inv(T64) @ T64[:, :1]                     # camera_i from camera_0
+    cam0_from_cam = torch.linalg.inv(rel).float()                # camera_0 from camera_i
     pts = lift_points(depth_m, K)                                # [B, S, H, W, 3] in camera i
     p0 = torch.einsum("bsij,bshwj->bshwi", cam0_from_cam[..., :3, :3], pts) + cam0_from_cam[..., None, None, :3, 3]
     dist = p0.norm(dim=-1)
     mean = (dist * valid).sum(dim=(1, 2, 3)) / valid.sum(dim=(1, 2, 3)).clamp(min=1)
     scale = 1.0 / mean.clamp(min=1e-6)
-    t = rel[..., :3, 3] * scale[:, None, None]
-    quat = mat_to_quat_xyzw(rel[..., :3, :3])
+    t = rel[..., :3, 3].float() * scale[:, None, None]
+    quat = mat_to_quat_xyzw(rel[..., :3, :3]).float()
+    rel = rel.float()
     fov_h = 2 * torch.atan((H / 2) / K[..., 1, 1])
     fov_w = 2 * torch.atan((W / 2) / K[..., 0, 0])
     pose = torch.cat([t, quat, fov_h[..., None], fov_w[..., None]], dim=-1)
+    return Target(pose, depth_m * scale[:, None, None, None], valid, patch_fractions(seg, n_classes, patch), scale, rel)
+
+
+def patch_fractions(seg: torch.Tensor, n_classes: int, patch: int) -> torch.Tensor:
+    """seg [B, S, H, W] class ids -> [B, S, h*w, n_classes]: the fraction of each patch's pixels per class."""
+    B, S, H, W = seg.shape
     h, w = H // patch, W // patch
-    onehot = F.one_hot(seg.long(), n_classes).float()           # [B, S, H, W, n]
-    frac = onehot.reshape(B, S, h, patch, w, patch, n_classes).mean(dim=(3, 5)).reshape(B, S, h * w, n_classes)
-    return Target(pose, depth_m * scale[:, None, None, None], valid, frac, scale, rel)
+    cls = seg.long().reshape(B * S, h, patch, w, patch).permute(0, 1, 3, 2, 4).reshape(B * S, h * w, patch * patch)
+    if int(cls.max()) >= n_classes:
+        raise ValueError(f"segmentation class {int(cls.max())} outside the {n_classes} classes of the heads")
+    counts = torch.zeros(B * S, h * w, n_classes).scatter_add_(2, cls, torch.ones(cls.shape))
+    return (counts / (patch * patch)).reshape(B, S, h * w, n_classes)
 
 
 # ---- heads ---------------------------------------------------------------------------------------------
@@ -124,6 +138,9 @@ class CameraHead(nn.Module):
         self.proj = nn.Linear(2 * C, C)
         self.blocks = nn.ModuleList(Block(C, cfg.num_heads, cfg.mlp_ratio, norm_eps=1e-5, qk_norm=True)
                                     for _ in range(CAMERA_BLOCKS))
+        for blk in self.blocks:                   # vggt.LayerScale is allocated empty (its loaders fill it)
+            nn.init.constant_(blk.ls1.gamma, 0.1)
+            nn.init.constant_(blk.ls2.gamma, 0.1)
         self.embed_pose = nn.Linear(POSE_DIM, C)
         self.refine = nn.Sequential(nn.LayerNorm(C), nn.Linear(C, C), nn.GELU(), nn.Linear(C, POSE_DIM))
         nn.init.zeros_(self.embed_pose.weight)
@@ -222,7 +239,7 @@ def camera_loss(preds: list[torch.Tensor], gt: torch.Tensor) -> tuple[torch.Tens
         lf = (p[..., 7:] - gt[..., 7:]).abs().mean()
         total = total + 0.6 ** (n - 1 - i) * (lt + lr + 0.5 * lf)
         if i == n - 1:
-            parts = {"cam_T": float(lt), "cam_R": float(lr), "cam_FoV": float(lf)}
+            parts = {"cam_T": float(lt.detach()), "cam_R": float(lr.detach()), "cam_FoV": float(lf.detach())}
     return total, parts
 
 
@@ -239,7 +256,7 @@ def depth_loss(depth: torch.Tensor, conf: torch.Tensor, gt: torch.Tensor, valid:
         gx = ((e[..., :, 1:] - e[..., :, :-1]).abs() * c[..., :, 1:] * mx).sum() / mx.sum().clamp(min=1)
         gy = ((e[..., 1:, :] - e[..., :-1, :]).abs() * c[..., 1:, :] * my).sum() / my.sum().clamp(min=1)
         grad = grad + (gx + gy) / len(GRAD_SCALES)
-    return reg + grad, {"depth_reg": float(reg), "depth_grad": float(grad)}
+    return reg + grad, {"depth_reg": float(reg.detach()), "depth_grad": float(grad.detach())}
 
 
 def seg_loss(logits: torch.Tensor, frac: torch.Tensor) -> torch.Tensor:
@@ -251,7 +268,8 @@ def total_loss(out: dict, target: Target, seg_weight: float) -> tuple[torch.Tens
     dep, dparts = depth_loss(out["depth"], out["conf"], target.depth, target.valid)
     seg = seg_loss(out["seg"], target.seg)
     loss = CAMERA_WEIGHT * cam + dep + seg_weight * seg
-    return loss, {"loss": float(loss), "camera": float(cam), "depth": float(dep), "seg": float(seg), **parts, **dparts}
+    return loss, {"loss": float(loss.detach()), "camera": float(cam.detach()), "depth": float(dep.detach()),
+                  "seg": float(seg.detach()), **parts, **dparts}
 
 
 # ---- metrics ----------------------------------------------------------------------------------------------

@@ -1,0 +1,292 @@
+"""`make backbone-eval BACKBONE=<run folder or aggregator file> [VIEWS=..] [N=..]`: what a pretrained backbone
+knows of geometry, on scenes and cameras it never saw.
+
+Held-out data (rendered once into $ARTIFACTS/pretrain/eval_sets/, atomic per scene): the learning check's
+two tasks (object 0 and 1, kept out of the pretraining sets) at N wide placements each; each scene a set
+of 4 views: the agentview at `original`, the wrist camera, and two of the named evaluation views VIEWS
+(default unseen_left, unseen_right, unseen_high, in turn), which no pretraining camera comes within 10
+degrees of. Measured, beside (a) the same architecture at random init (its heads trained on the frozen
+random aggregator: `make pretrain-backbone FREEZE_AGGREGATOR=1 NAME=<name>-random-init`; without that
+run the untrained heads are reported, and say so) and (b) the trivial predictor (the training sets'
+mean depth map per view slot, mean relative camera, the commonest class per patch):
+
+    depth_absrel, depth_delta1     frames of every view, scene units (VGGT's normalisation of the truth)
+    rot_err_deg, trans_err         cameras 1..3 relative to the first
+    seg_acc, seg_acc_objects       patch class (majority) accuracy; over object patches
+    probe_err_cm                   the projector-shaped probe (policy/backbones/probe.py) on the frozen
+                                   tokens of the policy's two views, regressing the target's table (x, y),
+                                   trained on 2/3 of the scenes, error on the rest; also for the oracle
+writes backbone_eval.json and backbone_eval.png (input / true depth / predicted depth) in the run folder
+(or OUT=).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sims.files import atomic_path, write_json
+
+from .config import parse
+from .paths import artifacts_root
+from .pretrain import HELD_OUT, data_dir, parse_held_out
+
+DEFAULT_VIEWS = "unseen_left,unseen_right,unseen_high"
+
+
+@dataclass
+class BackboneEvalConfig:
+    """Depth, camera, segmentation and probe errors of a pretrained backbone on held-out scenes and views."""
+    backbone: str = field(default="", metadata={"help": "a make pretrain-backbone folder, or its aggregator.safetensors"})
+    views: str = field(default=DEFAULT_VIEWS, metadata={"help": "held-out named views, used two per scene in turn"})
+    held_out: str = field(default=HELD_OUT, metadata={"help": "held-out tasks, suite:i,j"})
+    n: int = field(default=40, metadata={"help": "wide placements per held-out task"})
+    first: int = field(default=100000, metadata={"help": "first placement seed"})
+    random_init: str | None = field(default=None, metadata={"help": "heads-only run on the frozen random init (default <folder>-random-init beside it)"})
+    data: str | None = field(default=None, metadata={"help": "the pretraining sets (for the trivial predictor; default $ARTIFACTS/pretrain/sets)"})
+    out: str | None = field(default=None, metadata={"help": "output folder (default: the run folder)"})
+    workers: int = field(default=2, metadata={"help": "simulator processes for the held-out scenes"})
+    artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
+    progress: bool = field(default=True, metadata={"help": "progress bar"})
+
+
+# ---- held-out scenes -------------------------------------------------------------------------------------
+def eval_scene(item: tuple) -> dict:
+    """One held-out scene (pool worker): its set, the target's (x, y), the oracle's tokens."""
+    (suite, task, name, seed, pair), folder = item
+    from policy.backbones.oracle import oracle_tokens
+    from sims import multiview as mv
+    from sims.placement import reset
+    from sims.pool import EnvSpec
+    from sims.pool import env as pool_env
+    env = pool_env(EnvSpec(suite, task, image_size=126, hard_reset=False, options=(("rgb", False),)))
+    reset(env, "wide", seed)
+    state = env.sim_state().copy()
+    s = mv.render_set(env, state, ["original", mv.WRIST, *pair], 126)
+    oracle = oracle_tokens(env.render_geometry(state, 126))
+    inner = env._env.env                   # the target's table position: its body's (x, y)
+    name0 = env.objects_of_interest[0]
+    from sims.geometry import owner_of
+    owner = owner_of(name0, list(inner.objects_dict) + list(inner.fixtures_dict))
+    xy = np.array(env.sim.data.body_xpos[inner.obj_body_id[owner]][:2], dtype=np.float32)
+    path = Path(folder) / suite / f"{name}_{seed}.npz"
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, rgb=s.rgb, depth=s.depth, seg=s.seg, K=s.K, T=s.T, views=np.array(s.views), xy=xy,
+                     oracle=oracle)
+    return {"path": str(path)}
+
+
+def parse_views(spec: str) -> list[str]:
+    from sims.views import get_view
+    views = [v.strip() for v in spec.split(",") if v.strip()]
+    if len(views) < 2:
+        raise ValueError(f"views {spec!r}: at least two held-out named views")
+    for v in views:
+        if v == "original" or "=" in v:
+            raise ValueError(f"view {v!r}: backbone-eval measures on named evaluation views other than original")
+        get_view(v)   # one-line error for an unknown view
+    return views
+
+
+def held_out_scenes(cfg: BackboneEvalConfig) -> list[Path]:
+    from tqdm import tqdm
+
+    from sims.pool import SimPool
+    from sims.suites import list_tasks
+    views = parse_views(cfg.views)
+    pairs = [(views[i % len(views)], views[(i + 1) % len(views)]) for i in range(len(views))]
+    folder = artifacts_root(cfg.artifacts) / "pretrain" / "eval_sets"
+    jobs = []
+    for suite, tasks in parse_held_out(cfg.held_out).items():
+        names = list_tasks(suite)
+        for t in sorted(tasks):
+            for i in range(cfg.n):
+                seed = cfg.first + i
+                jobs.append(((suite, t, names[t].name, seed, pairs[i % len(pairs)]), str(folder)))
+    paths = [folder / j[0][0] / f"{j[0][2]}_{j[0][3]}.npz" for j in jobs]
+    todo = [j for j, p in zip(jobs, paths) if not p.exists()]
+    if todo:
+        bar = tqdm(total=len(todo), desc="held-out scenes", unit="scene", disable=not cfg.progress, dynamic_ncols=True)
+        with SimPool(cfg.workers, inline=cfg.workers <= 1) as pool:
+            for job, kind, r in pool.map_unordered(eval_scene, todo):
+                if kind == "error":
+                    raise RuntimeError(f"backbone-eval scene {job[0][:4]}: {r}")
+                bar.update(1)
+        bar.close()
+    return paths
+
+
+def load_scenes(paths: list[Path]) -> dict:
+    keys = ("rgb", "depth", "seg", "K", "T", "views", "xy", "oracle")
+    out = {k: [] for k in keys}
+    for p in paths:
+        with np.load(p) as z:
+            for k in keys:
+                out[k].append(z[k])
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+# ---- the measurements -----------------------------------------------------------------------------------
+def resolve_run(spec: str) -> Path:
+    if not spec:
+        raise ValueError("BACKBONE=: pass a make pretrain-backbone folder ($ARTIFACTS/backbones/<name>) or its aggregator.safetensors")
+    p = Path(spec).expanduser()
+    if p.is_file():
+        p = p.parent
+    if not p.is_dir():
+        raise FileNotFoundError(f"backbone {spec}: no such run folder or file")
+    return p
+
+
+def predict(model, scenes: dict, n_classes: int, batch: int = 4) -> dict:
+    """The model's outputs and the normalised truth over every held-out scene (numpy)."""
+    import torch
+
+    from policy.backbones.pretrain_run import Sets, batch_tensors
+    sets = Sets(scenes["rgb"], scenes["depth"], scenes["seg"], scenes["K"], scenes["T"], np.arange(len(scenes["rgb"])),
+                scenes["views"], "", ())
+    keep = {k: [] for k in ("pose", "depth", "seg", "gt_pose", "gt_depth", "valid", "gt_seg", "tokens")}
+    layers = [model.layers.index(i) for i in model.cfg.even4]
+    with torch.no_grad():
+        for i in range(0, len(sets), batch):
+            idx = np.arange(i, min(i + batch, len(sets)))
+            images, target = batch_tensors(sets, idx, n_classes, model.cfg.patch_size)
+            out = model(images)
+            keep["pose"].append(out["pose"][-1])
+            keep["depth"].append(out["depth"])
+            keep["seg"].append(out["seg"])
+            keep["gt_pose"].append(target.pose)
+            keep["gt_depth"].append(target.depth)
+            keep["valid"].append(target.valid)
+            keep["gt_seg"].append(target.seg)
+            keep["tokens"].append(out["tokens"][:, :2][:, :, layers].numpy())   # the policy's two views, even4
+    return {k: (np.concatenate(v) if k == "tokens" else torch.cat(v)) for k, v in keep.items()}
+
+
+def measure(pred: dict, view_names: np.ndarray) -> dict:
+    from policy.backbones.pretraining import camera_metrics, depth_metrics, seg_metrics
+    m = {**depth_metrics(pred["depth"], pred["gt_depth"], pred["valid"]), **camera_metrics(pred["pose"], pred["gt_pose"]),
+         **seg_metrics(pred["seg"], pred["gt_seg"])}
+    per_view = {}
+    for name in sorted(set(view_names.reshape(-1)) - {"wrist"}):
+        sel = view_names == name                           # [N, S]
+        per_view[name] = round(depth_metrics(pred["depth"][sel], pred["gt_depth"][sel], pred["valid"][sel])["depth_absrel"], 4)
+    m["depth_absrel_by_view"] = per_view
+    return m
+
+
+def trivial(train_data: str | Path, scenes: dict, n_classes: int, patch: int) -> dict:
+    """The trivial predictor's outputs on the held-out scenes, from the pretraining sets' statistics."""
+    import torch
+
+    from policy.backbones.pretrain_run import batch_tensors, load_sets
+    sets = load_sets(train_data, scenes["rgb"].shape[1])
+    depth_sum, valid_sum, pose_sum, seg_sum, n = 0.0, 0.0, 0.0, 0.0, 0
+    for i in range(0, len(sets), 64):
+        idx = np.arange(i, min(i + 64, len(sets)))
+        _, t = batch_tensors(sets, idx, n_classes, patch)
+        depth_sum = depth_sum + (t.depth * t.valid).sum(0)
+        valid_sum = valid_sum + t.valid.sum(0)
+        pose_sum = pose_sum + t.pose.sum(0)
+        seg_sum = seg_sum + t.seg.sum(0)
+        n += len(idx)
+    N = len(scenes["rgb"])
+    mean_depth = (depth_sum / valid_sum.clamp(min=1)).clamp(min=1e-3)
+    pose = pose_sum / n
+    pose[..., 3:7] = torch.nn.functional.normalize(pose[..., 3:7], dim=-1)
+    seg = torch.log((seg_sum / n).clamp(min=1e-6))
+    return {"pose": pose.expand(N, *pose.shape), "depth": mean_depth.expand(N, *mean_depth.shape),
+            "seg": seg.expand(N, *seg.shape)}
+
+
+def plot(path: Path, scenes: dict, preds: dict, k: int = 4) -> None:
+    from sims.files import pyplot, save_figure
+    plt = pyplot()
+    idx = np.linspace(0, len(scenes["rgb"]) - 1, k).astype(int)
+    cols = 2 + len(preds)
+    fig, axes = plt.subplots(k, cols, figsize=(2.2 * cols, 2.2 * k))
+    for r, i in enumerate(idx):
+        f = 2 + r % 2                                       # a held-out named view
+        gt = preds["_truth"][i, f]
+        vmax = float(gt.max())
+        axes[r, 0].imshow(scenes["rgb"][i, f])
+        axes[r, 0].set_title(str(scenes["views"][i, f]), fontsize=7)
+        axes[r, 1].imshow(gt, vmin=0, vmax=vmax, cmap="viridis")
+        axes[r, 1].set_title("true depth", fontsize=7)
+        for c, (label, d) in enumerate((l, d) for l, d in preds.items() if l != "_truth"):
+            axes[r, 2 + c].imshow(d[i, f], vmin=0, vmax=vmax, cmap="viridis")
+            axes[r, 2 + c].set_title(label, fontsize=7)
+    for ax in axes.flat:
+        ax.axis("off")
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+
+
+def run(cfg: BackboneEvalConfig) -> Path:
+    import torch
+
+    from policy.backbones.pretrain_run import build_model, load_pretrained
+    from policy.backbones.probe import probe_error
+    t0 = time.perf_counter()
+    parse_views(cfg.views)
+    folder = resolve_run(cfg.backbone)
+    model, spec = load_pretrained(folder)
+    paths = held_out_scenes(cfg)
+    scenes = load_scenes(paths)
+    N = len(paths)
+    rng = np.random.default_rng(0)
+    order = rng.permutation(N)
+    train_idx, test_idx = np.sort(order[: 2 * N // 3]), np.sort(order[2 * N // 3:])
+    result = {"model": {}, "random_init": {}, "trivial": {}, "oracle": {}}
+    pred = predict(model, scenes, spec.n_classes)
+    result["model"] = {**measure(pred, scenes["views"]), **probe_error(pred["tokens"], scenes["xy"], train_idx, test_idx)}
+    truth = pred["gt_depth"].numpy()
+    depths = {"pretrained": pred["depth"].numpy()}
+    ri_dir = Path(cfg.random_init).expanduser() if cfg.random_init else folder.parent / f"{folder.name}-random-init"
+    if (ri_dir / "heads.pt").exists():
+        ri, _ = load_pretrained(ri_dir)
+        note = f"heads trained on the frozen random aggregator ({ri_dir.name})"
+    else:
+        ri = build_model(spec).eval()
+        note = "untrained: random aggregator and random heads (no heads-only run found at " + str(ri_dir) + ")"
+    ri.freeze_aggregator = True
+    rpred = predict(ri, scenes, spec.n_classes)
+    result["random_init"] = {**measure(rpred, scenes["views"]), **probe_error(rpred["tokens"], scenes["xy"], train_idx, test_idx),
+                             "note": note}
+    depths["random init"] = rpred["depth"].numpy()
+    data = data_dir(cfg.data, cfg.artifacts)
+    triv = trivial(data, scenes, spec.n_classes, model.cfg.patch_size)
+    tpred = {**{k: pred[k] for k in ("gt_pose", "gt_depth", "valid", "gt_seg")}, **triv}
+    result["trivial"] = {**measure(tpred, scenes["views"]), "probe_err_cm": result["model"]["probe_mean_cm"],
+                         "note": "mean depth map and mean relative camera per view slot, commonest class per patch, "
+                                 "of the pretraining sets; its probe_err_cm is the mean target position's"}
+    depths["trivial"] = triv["depth"].numpy()
+    result["oracle"] = {**probe_error(scenes["oracle"], scenes["xy"], train_idx, test_idx),
+                        "note": "the oracle backbone's tokens (simulator geometry, privileged) through the same probe"}
+    result["meta"] = {"backbone": str(folder), "config": spec.config, "steps": spec.steps, "data_digest": spec.data_digest,
+                      "scenes": N, "probe_train": len(train_idx), "probe_test": len(test_idx), "views": cfg.views,
+                      "held_out": cfg.held_out, "seconds": round(time.perf_counter() - t0, 1),
+                      "units": "depth and translation in scene units (mean point distance 1, as VGGT), probe in cm"}
+    out = Path(cfg.out).expanduser() if cfg.out else folder
+    write_json(out / "backbone_eval.json", result)
+    plot(out / "backbone_eval.png", scenes, {"_truth": truth, **depths})
+    print(summary(result))
+    print(f"backbone-eval: {out / 'backbone_eval.json'}, {out / 'backbone_eval.png'}")
+    return out / "backbone_eval.json"
+
+
+def summary(result: dict) -> str:
+    keys = ("depth_absrel", "depth_delta1", "rot_err_deg", "trans_err", "seg_acc", "seg_acc_objects", "probe_err_cm")
+    lines = ["| | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+    for row in ("model", "random_init", "trivial", "oracle"):
+        r = result[row]
+        lines.append(f"| {row} | " + " | ".join(f"{r[k]:.3f}" if isinstance(r.get(k), float) else "-" for k in keys) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    run(parse(BackboneEvalConfig, argv, prog="make backbone-eval"))

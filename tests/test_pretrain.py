@@ -1,0 +1,229 @@
+"""Pretraining a small VGGT here (sims/multiview.py, policy/backbones/pretraining.py, pretrain_run.py,
+pipeline/pretrain.py, backbone_eval.py): the ground-truth conventions, the held-out cameras and scenes,
+the normalisation, that the loss falls and beats the trivial predictor, exact resume, that the saved
+aggregator loads as a backbone with the same tokens, and the one-line refusals."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+SIZE = 126
+REPO = Path(__file__).resolve().parent.parent
+VISUAL = np.array([0, 1, 0, 0, 0, 0], dtype=np.uint8)   # robosuite: visual geoms in group 1, collision geoms in 0
+
+
+@pytest.fixture(scope="module")
+def mv_env():
+    """LIBERO-Object task 2 (not a held-out task), 126 px, no RGB on steps."""
+    from sims.env import LiberoEnv
+    env = LiberoEnv("object", 2, image_size=SIZE, rgb=False, hard_reset=False)
+    env.reset(0)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def sets_dir(tmp_path_factory):
+    """Two episodes of pretraining sets (3 sets of 4 views each) made by the real stage, in-process."""
+    from pipeline.pretrain import PretrainDataConfig, make_data
+    out = tmp_path_factory.mktemp("pretrain") / "sets"
+    make_data(PretrainDataConfig(suites="object", tasks=3, episodes=2, states=3, stride=20, workers=1,
+                                 data=str(out), progress=False))
+    return out
+
+
+def test_lifted_pixels_of_a_drawn_camera_land_on_the_surface_mujoco_reports(mv_env):
+    """A set's depth + K + world_from_camera, for the agentview, the wrist and two drawn cameras: pixels lifted
+    with their depth lie on the point mj_ray hits through the pixel centre (an independent distance):
+    95% within 5 mm, median within 1 mm (measured: median 0.1-0.2 mm)."""
+    from sims import multiview as mv
+    rng = np.random.default_rng(3)
+    state = mv_env.sim_state().copy()
+    s = mv.render_set(mv_env, state, ["original", mv.WRIST, *mv.draw_views(mv_env, rng, 2)], SIZE)
+    mv_env.sim.set_state_from_flattened(state)
+    mujoco.mj_forward(mv_env.sim.model._model, mv_env.sim.data._data)
+    m, d = mv_env.sim.model._model, mv_env.sim.data._data
+    for i in range(4):
+        depth, K, T = s.depth[i].astype(np.float64), s.K[i], s.T[i].astype(np.float64)
+        errors = []
+        for v in range(8, SIZE - 8, 13):
+            for u in range(8, SIZE - 8, 13):
+                if (abs(depth[v, u - 1] + depth[v, u + 1] - 2 * depth[v, u]) > 0.003 or depth[v, u] > 7.9
+                        or abs(depth[v - 1, u] + depth[v + 1, u] - 2 * depth[v, u]) > 0.003):   # off depth edges
+                    continue
+                ray = T[:3, :3] @ np.array([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], 1.0])
+                point = T[:3, :3] @ (np.array([(u + 0.5 - K[0, 2]) / K[0, 0], (v + 0.5 - K[1, 2]) / K[1, 1], 1.0])
+                                     * depth[v, u]) + T[:3, 3]
+                ray /= np.linalg.norm(ray)
+                dist = mujoco.mj_ray(m, d, T[:3, 3], ray, VISUAL, 1, -1, np.zeros(1, dtype=np.int32))
+                if dist > 0:
+                    errors.append(np.linalg.norm(T[:3, 3] + dist * ray - point))
+        assert len(errors) > 20, (s.views[i], len(errors))
+        # depth is stored as float16 (0.5 mm resolution at 1 m): 95% within 5 mm, median within 1 mm
+        q95, med = np.quantile(errors, 0.95), np.median(errors)
+        assert q95 < 0.005 and med < 0.001, (s.views[i], q95, med)
+    assert len(set(map(str, s.views))) == 4
+
+
+def test_no_drawn_camera_comes_within_10_degrees_of_an_evaluation_view(mv_env):
+    """500 drawn cameras, their angles measured from the camera poses: none within 10 deg in azimuth and
+    elevation of unseen_left/right/high or an Adapt3R view; and the check does refuse a camera next to one."""
+    from sims import multiview as mv
+    from sims.views import View
+    ref = mv.reference_angles(mv_env)
+    assert set(ref) == {"unseen_left", "unseen_right", "unseen_high", "adapt3r_small", "adapt3r_medium", "adapt3r_large"}
+    views = mv.draw_views(mv_env, np.random.default_rng(0), 500, ref, tries=5000)
+    nearest = min(max(mv.angular_distance(mv.camera_angles(mv_env, v), r)) for v in views for r in ref.values())
+    assert nearest >= mv.MIN_ANGLE_DEG, nearest
+    assert mv.check_camera_held_out(mv_env, View("near", yaw=27.0, elev=3.0), ref) == "unseen_left"
+    spread = np.array([mv.camera_angles(mv_env, v) for v in views])
+    assert spread[:, 0].ptp() > 100 and spread[:, 1].ptp() > 30      # the family is wide
+    mv_env.set_view("original")
+
+
+def test_held_out_tasks_are_absent_from_the_data(sets_dir):
+    """The learning check's tasks (object 0 and 1) make no job and no shard; every set's first two views are
+    the agentview at original and the wrist camera, the others drawn (parametric) views."""
+    from pipeline.learn_check import SUITE_DEFAULTS
+    from pipeline.pretrain import HELD_OUT, PretrainDataConfig, jobs_of, parse_held_out
+    from policy.backbones.pretrain_run import load_sets
+    from sims.suites import list_tasks
+    assert parse_held_out(HELD_OUT) == {"object": {int(t) for t in SUITE_DEFAULTS["object"]["tasks"].split(",")}}
+    jobs = jobs_of(PretrainDataConfig())
+    held = {list_tasks("object")[i].name for i in (0, 1)}
+    assert jobs and not held & {j[2] for j in jobs}
+    assert {j[0] for j in jobs} == {"spatial", "object", "goal", "long"}
+    sets = load_sets(sets_dir, 4)
+    assert len(sets) == 6 and not any(h in str(f) for f in sets_dir.rglob("*.npz") for h in held)
+    assert (sets.views[:, 0] == "original").all() and (sets.views[:, 1] == "wrist").all()
+    assert all("yaw=" in v for v in sets.views[:, 2:].reshape(-1))
+    assert sets.seg.max() < len(sets.categories) and len(sets.categories) == 87
+
+
+def test_normalisation_makes_frame_0_the_identity_and_the_mean_distance_one(sets_dir):
+    from policy.backbones.pretrain_run import batch_tensors, load_sets
+    from policy.backbones.pretraining import lift_points, mat_to_quat_xyzw, quat_xyzw_to_mat
+    sets = load_sets(sets_dir, 4)
+    _, t = batch_tensors(sets, np.arange(len(sets)), 87, 14)
+    np.testing.assert_allclose(t.pose[:, 0, :7].numpy(), np.tile([0, 0, 0, 0, 0, 0, 1.0], (len(sets), 1)), atol=1e-5)
+    # the mean distance of the valid points, in the first camera's frame, is 1 after scaling
+    pts = lift_points(t.depth, torch.from_numpy(sets.K).float())
+    R, tr = torch.linalg.inv(t.rel)[..., :3, :3], torch.linalg.inv(t.rel)[..., :3, 3] * t.scale[:, None, None]
+    p0 = torch.einsum("bsij,bshwj->bshwi", R, pts) + tr[..., None, None, :]
+    mean = (p0.norm(dim=-1) * t.valid).sum(dim=(1, 2, 3)) / t.valid.sum(dim=(1, 2, 3))
+    np.testing.assert_allclose(mean.numpy(), 1.0, atol=1e-4)
+    # quaternions round-trip, fields of view match the intrinsics (LIBERO: 45 deg agentview)
+    q = t.pose[..., 3:7]
+    np.testing.assert_allclose(mat_to_quat_xyzw(quat_xyzw_to_mat(q)).numpy(), q.numpy(), atol=5e-4)
+    big = q.gather(-1, q.abs().argmax(-1, keepdim=True))
+    assert (big > 0).all()                                       # the sign convention (a continuous target)
+    np.testing.assert_allclose(quat_xyzw_to_mat(q).numpy(), t.rel[..., :3, :3].numpy(), atol=1e-4)
+    assert abs(float(t.pose[0, 0, 7]) - np.deg2rad(45.0)) < 1e-4
+    # patch fractions sum to one
+    np.testing.assert_allclose(t.seg.sum(-1).numpy(), 1.0, atol=1e-5)
+
+
+def test_loss_falls_and_beats_the_trivial_predictor_on_a_tiny_set(sets_dir, tmp_path):
+    """vggt-tiny, 120 steps at batch 2 on 6 sets: the training loss falls by half, and on the drawn cameras
+    (frames 2-3) its depth error (L1, scene units) beats the sets' own mean depth map. (The mean map is
+    hard to beat on the fixed agentview and wrist cameras of a tiny set; backbone-eval measures held-out
+    scenes and cameras.)"""
+    import json
+
+    from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, batch_tensors, load_pretrained, load_sets
+    sets = load_sets(sets_dir, 4)
+    a = tmp_path / "a"
+    Pretrainer(PretrainSpec(config="vggt-tiny", steps=120, batch=2, lr=2e-3, warmup=5, val_sets=0, save_every=1000,
+                            log_every=10), sets, a, progress=False).run()
+    rows = [json.loads(ln) for ln in (a / "metrics.jsonl").read_text().splitlines()]
+    first, last = rows[0]["train_loss"], np.mean([r["train_loss"] for r in rows[-3:]])
+    assert last < 0.5 * first, (first, last)
+    model, _ = load_pretrained(a)
+    images, t = batch_tensors(sets, np.arange(len(sets)), model.n_classes, 14)
+    with torch.no_grad():
+        out = model(images)
+    mean_map = (t.depth * t.valid).sum(0) / t.valid.sum(0).clamp(min=1)
+    v = t.valid[:, 2:]
+    mine = float((out["depth"][:, 2:] - t.depth[:, 2:]).abs()[v].mean())
+    trivial = float((mean_map[2:].expand_as(t.depth[:, 2:]) - t.depth[:, 2:]).abs()[v].mean())
+    assert mine < trivial, (mine, trivial)
+
+
+def test_resume_is_exact_and_the_saved_aggregator_loads_as_a_backbone(sets_dir, tmp_path):
+    """6 steps + a stop + 6 more == 12 straight, weight for weight (batches are seeded by step). The saved
+    aggregator loads through load_backbone (VGGT-1B's key names) and gives the pretraining model's tokens
+    exactly; loading it as another config is refused with the layout's differences."""
+    from policy.backbones import load_backbone
+    from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, batch_tensors, load_pretrained, load_sets
+    sets = load_sets(sets_dir, 4)
+    spec = lambda: PretrainSpec(config="vggt-tiny", steps=12, batch=2, lr=1e-3, warmup=2, val_sets=3, val_every=4,
+                                save_every=1000, log_every=2)
+    a, b = tmp_path / "a", tmp_path / "b"
+    Pretrainer(spec(), sets, a, progress=False).run()
+    assert Pretrainer(spec(), sets, b, progress=False).run(stop_at=6) is None
+    assert (b / "state.pt").exists() and not (b / "aggregator.safetensors").exists()
+    Pretrainer(spec(), sets, b, progress=False).run()
+    ma, _ = load_pretrained(a)
+    mb, _ = load_pretrained(b)
+    for (k, va), (_, vb) in zip(ma.state_dict().items(), mb.state_dict().items()):
+        assert torch.equal(va, vb), k
+    assert (a / "metrics.jsonl").read_text() .count("\n") == (b / "metrics.jsonl").read_text().count("\n")
+    images, _ = batch_tensors(sets, np.arange(2), ma.n_classes, 14)
+    bb = load_backbone(a / "aggregator.safetensors", "even4", device="cpu", precision="fp32")
+    assert bb.config.name == "vggt-tiny" and bb.weights_id.startswith("sha256:")
+    with torch.no_grad():
+        assert torch.equal(bb(images), ma.aggregator(images, bb.layers))
+    with pytest.raises(ValueError, match="does not match the vggt-s aggregator layout"):
+        load_backbone(a / "aggregator.safetensors", "even4", device="cpu", config="vggt-s")
+
+
+def test_backbone_eval_writes_every_row_and_key(sets_dir, tmp_path):
+    """The stage end to end on 2 held-out scenes per task: backbone_eval.json has the model, random-init,
+    trivial and oracle rows with the issue's keys, finite; the PNG exists."""
+    import json
+
+    from pipeline.backbone_eval import BackboneEvalConfig, run
+    from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, load_sets
+    run_dir = tmp_path / "backbones" / "tiny"
+    Pretrainer(PretrainSpec(config="vggt-tiny", steps=4, batch=2, val_sets=0, log_every=2), load_sets(sets_dir, 4),
+               run_dir, progress=False).run()
+    out = run(BackboneEvalConfig(backbone=str(run_dir), n=3, workers=1, data=str(sets_dir), artifacts=str(tmp_path),
+                                 progress=False))
+    r = json.loads(out.read_text())
+    keys = ("depth_absrel", "depth_delta1", "rot_err_deg", "trans_err", "seg_acc", "probe_err_cm")
+    for row in ("model", "random_init", "trivial"):
+        assert all(np.isfinite(r[row][k]) for k in keys), (row, r[row])
+    assert np.isfinite(r["oracle"]["probe_err_cm"]) and "untrained" in r["random_init"]["note"]
+    assert set(r["model"]["depth_absrel_by_view"]) == {"original", "unseen_left", "unseen_right", "unseen_high"}
+    assert (run_dir / "backbone_eval.png").stat().st_size > 10_000 and r["meta"]["scenes"] == 6
+
+
+@pytest.mark.parametrize("args, message", [
+    (["pretrain-backbone", "--config", "vggt-xl"], "config 'vggt-xl': unknown; valid: vggt-1b, vggt-tiny, vggt-s, vggt-m"),
+    (["pretrain-data", "--suites", "calvin"], "suite 'calvin': pretraining sets come from LIBERO"),
+    (["pretrain-data", "--size", "128"], "size 128: must be a positive multiple of the patch size 14"),
+    (["backbone-eval", "--backbone", "/nonexistent/run"], "backbone /nonexistent/run: no such run folder or file"),
+    (["backbone-eval", "--backbone", "{tmp}", "--views", "unseen_left,sideways"], "unknown view 'sideways'"),
+    (["backbone-eval", "--backbone", "{tmp}"], "no finished pretraining run"),
+])
+def test_bad_input_is_one_line(args, message, tmp_path):
+    from pipeline.__main__ import main
+    import contextlib
+    import io
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = main(args + ["--artifacts", str(tmp_path)])
+    assert rc == 2 and message in err.getvalue() and len(err.getvalue().strip().splitlines()) == 1, err.getvalue()
+
+
+def test_missing_data_folder_is_one_line(tmp_path):
+    from policy.backbones.pretrain_run import load_sets
+    with pytest.raises(FileNotFoundError, match="no sets .*make pretrain-data"):
+        load_sets(tmp_path / "nothing")
