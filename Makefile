@@ -220,7 +220,7 @@ ablation: setup
 	$(PY) -m pipeline ablation $(EXPERIMENT_ARGS)
 
 # ---- benchmarks ------------------------------------------------------------------------------
-bench: bench-sim bench-backbone bench-cache bench-train bench-heads bench-datasets bench-analyze
+bench: bench-sim bench-backbone bench-cache bench-train bench-heads bench-datasets bench-analyze bench-pretrain
 
 bench-sim: setup
 	$(PY) -m benchmarks.bench_sim $(call opt,suite,$(SUITE))
@@ -236,6 +236,9 @@ bench-train: setup
 
 bench-heads: setup
 	$(PY) -m benchmarks.bench_heads
+
+bench-pretrain: setup
+	$(PY) -m benchmarks.bench_pretrain $(call opt,config,$(CONFIG)) $(call opt,batch,$(BATCH))
 
 bench-analyze: setup
 	$(PY) -m benchmarks.bench_analyze

@@ -67,7 +67,7 @@ VGGT_TINY = VGGTConfig(
     name="vggt-tiny", embed_dim=64, num_heads=4, patch_embed_depth=2, depth=4, even4=(0, 1, 2, 3)
 )
 # Sizes `make pretrain-backbone` trains here (policy/backbones/pretraining.py), position grid at 126 px (9 x 9):
-# vggt-s, the CPU default: 6 heads of 32 dims, 2 patch-embed blocks, 6 frame + 6 global blocks (~6.6 M parameters);
+# vggt-s, the CPU default: 6 heads of 32 dims, 2 patch-embed blocks, 6 frame + 6 global blocks (6.4 M parameters);
 # vggt-m, the GPU-sized one: 384 wide, 12 block pairs.
 VGGT_S = VGGTConfig(name="vggt-s", pos_grid=9, embed_dim=192, num_heads=6, patch_embed_depth=2, depth=6,
                     even4=(1, 3, 4, 5))
