@@ -46,6 +46,7 @@ class PretrainDataConfig:
     data: str | None = field(default=None, metadata={"help": "output folder (default $ARTIFACTS/pretrain/sets)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
     progress: bool = field(default=True, metadata={"help": "progress bar"})
+    retry_failed: bool = field(default=False, metadata={"help": "retry the episodes data.json lists as failed (their seeds are the same)"})
 
 
 def parse_held_out(spec: str) -> dict[str, set[int]]:
@@ -124,18 +125,22 @@ def make_data(cfg: PretrainDataConfig) -> Path:
     from sims.pool import SimPool
     folder = data_dir(cfg.data, cfg.artifacts)
     jobs = jobs_of(cfg)
-    todo = [j for j in jobs if not shard_path(folder, j[0], j[2], j[3]).exists()]
+    old = folder / "data.json"
+    known_failed = json.loads(old.read_text()).get("failed", []) if old.exists() and not cfg.retry_failed else []
+    failed_keys = {f.split(":")[0] for f in known_failed}   # "suite task t episode e" (deterministic: same seeds)
+    todo = [j for j in jobs if not shard_path(folder, j[0], j[2], j[3]).exists()
+            and f"{j[0]} task {j[1]} episode {j[3]}" not in failed_keys]
     folder.mkdir(parents=True, exist_ok=True)
     meta = {"suites": cfg.suites, "held_out": cfg.held_out, "episodes": cfg.episodes, "states": cfg.states,
             "stride": cfg.stride, "views": cfg.views, "size": cfg.size, "seed": cfg.seed, "tasks": cfg.tasks,
             "categories": list(mv.categories()), "min_angle_deg": mv.MIN_ANGLE_DEG}
-    old = folder / "data.json"
     if old.exists():
         prev = json.loads(old.read_text())
         diff = [k for k in meta if k not in ("tasks", "episodes", "suites", "failed") and prev.get(k) != meta[k]]
         if diff:
             raise ValueError(f"{folder}: its sets were made with other options ({', '.join(f'{k}={prev.get(k)}' for k in diff)}); "
                              f"pass DATA=<another folder> or the same options")
+    meta["failed"] = known_failed
     write_json(old, meta)
     if not todo:
         print(f"pretrain-data: {len(jobs)} shards complete in {folder}")
@@ -154,9 +159,9 @@ def make_data(cfg: PretrainDataConfig) -> Path:
             bar.update(1)
             bar.set_postfix(sets=n_sets)
     bar.close()
-    meta["failed"] = failed
+    meta["failed"] = known_failed + failed
     write_json(old, meta)
-    if len(failed) == len(todo):
+    if failed and len(failed) == len(todo):
         raise RuntimeError(f"pretrain-data: every episode failed; the first: {failed[0]}")
     print(f"pretrain-data: {len(todo) - len(failed)} episodes, {n_sets} sets in {time.perf_counter() - t0:.0f} s -> {folder}"
           + (f"; {len(failed)} skipped (data.json lists them)" if failed else ""))
