@@ -181,6 +181,7 @@ class PretrainConfig(PretrainDataConfig):
     precision: str = field(default="fp32", metadata={"help": "fp32 or bf16 (autocast; `make bench-pretrain` measures both)"})
     freeze_aggregator: bool = field(default=False, metadata={"help": "train the heads only on the frozen random init (the baseline of make backbone-eval)"})
     threads: int = field(default=0, metadata={"help": "torch threads (0 = torch's default)"})
+    device: str = field(default="auto", metadata={"help": "auto (CUDA when there is one), cpu, cuda"})
     save_every: int = field(default=100, metadata={"help": "steps between two saved training states"})
     budget_s: float = field(default=0.0, metadata={"help": "stop after this many seconds of training, state saved (0 = no limit); a rerun continues"})
     val_every: int = field(default=250, metadata={"help": "steps between two validations"})
@@ -211,7 +212,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
     print(f"pretrain-backbone: {cfg.config}, {len(sets)} sets of {cfg.views} views from {folder}, {cfg.steps} steps "
           f"at batch {cfg.batch} -> {out}")
     t1 = time.perf_counter()
-    weights = Pretrainer(spec, sets, out, progress=cfg.progress).run(budget_s=cfg.budget_s)
+    weights = Pretrainer(spec, sets, out, progress=cfg.progress, device=cfg.device).run(budget_s=cfg.budget_s)
     times["train_s_this_call"] = time.perf_counter() - t1
     prev = json.loads((out / "times.json").read_text()) if (out / "times.json").exists() else {}
     times["train_s_total"] = prev.get("train_s_total", 0.0) + times["train_s_this_call"]

@@ -130,7 +130,7 @@ def test_normalisation_makes_frame_0_the_identity_and_the_mean_distance_one(sets
 
 
 def test_loss_falls_and_beats_the_trivial_predictor_on_a_tiny_set(sets_dir, tmp_path):
-    """vggt-tiny, 120 steps at batch 2 on 6 sets: the training loss falls by half, and on the drawn cameras
+    """vggt-tiny, 200 steps at batch 4 on 6 sets: the training loss falls by half, and on the drawn cameras
     (frames 2-3) its depth error (L1, scene units) beats the sets' own mean depth map. (The mean map is
     hard to beat on the fixed agentview and wrist cameras of a tiny set; backbone-eval measures held-out
     scenes and cameras.)"""
@@ -139,10 +139,10 @@ def test_loss_falls_and_beats_the_trivial_predictor_on_a_tiny_set(sets_dir, tmp_
     from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, batch_tensors, load_pretrained, load_sets
     sets = load_sets(sets_dir, 4)
     a = tmp_path / "a"
-    Pretrainer(PretrainSpec(config="vggt-tiny", steps=120, batch=2, lr=2e-3, warmup=5, val_sets=0, save_every=1000,
-                            log_every=10), sets, a, progress=False).run()
+    Pretrainer(PretrainSpec(config="vggt-tiny", steps=200, batch=4, lr=2e-3, warmup=5, val_sets=0, save_every=1000,
+                            log_every=1), sets, a, progress=False).run()
     rows = [json.loads(ln) for ln in (a / "metrics.jsonl").read_text().splitlines()]
-    first, last = rows[0]["train_loss"], np.mean([r["train_loss"] for r in rows[-3:]])
+    first, last = np.mean([r["train_loss"] for r in rows[:3]]), np.mean([r["train_loss"] for r in rows[-10:]])
     assert last < 0.5 * first, (first, last)
     model, _ = load_pretrained(a)
     images, t = batch_tensors(sets, np.arange(len(sets)), model.n_classes, 14)

@@ -108,10 +108,12 @@ def load_sets(folder: str | Path, views: int | None = None) -> Sets:
                 np.concatenate(parts["views"]), h.hexdigest()[:16], tuple(meta.get("categories", ())))
 
 
-def batch_tensors(sets: Sets, idx: np.ndarray, n_classes: int, patch: int) -> tuple[torch.Tensor, Target]:
-    images = torch.from_numpy(sets.rgb[idx]).permute(0, 1, 4, 2, 3).float() / 255.0
-    target = normalise(torch.from_numpy(sets.depth[idx].astype(np.float32)), torch.from_numpy(sets.K[idx]).float(),
-                       torch.from_numpy(sets.T[idx]).float(), torch.from_numpy(sets.seg[idx]), n_classes, patch)
+def batch_tensors(sets: Sets, idx: np.ndarray, n_classes: int, patch: int,
+                  device: torch.device | str = "cpu") -> tuple[torch.Tensor, Target]:
+    dev = torch.device(device)
+    images = torch.from_numpy(sets.rgb[idx]).to(dev).permute(0, 1, 4, 2, 3).float() / 255.0
+    target = normalise(torch.from_numpy(sets.depth[idx].astype(np.float32)).to(dev), torch.from_numpy(sets.K[idx]).float().to(dev),
+                       torch.from_numpy(sets.T[idx]).float().to(dev), torch.from_numpy(sets.seg[idx]).to(dev), n_classes, patch)
     return images, target
 
 
@@ -139,9 +141,9 @@ def lr_at(step: int, spec: PretrainSpec) -> float:
     return spec.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
 
 
-def autocast(precision: str):
+def autocast(precision: str, device: torch.device | str = "cpu"):
     if precision == "bf16":
-        return torch.autocast("cpu" if not torch.cuda.is_available() else "cuda", dtype=torch.bfloat16)
+        return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 
@@ -157,7 +159,9 @@ def build_model(spec: PretrainSpec) -> PretrainModel:
 
 
 class Pretrainer:
-    def __init__(self, spec: PretrainSpec, sets: Sets, out: str | Path, progress: bool = True):
+    def __init__(self, spec: PretrainSpec, sets: Sets, out: str | Path, progress: bool = True, device: str = "auto"):
+        from policy.device import select_device
+        self.device = select_device(device)
         if spec.config not in CONFIGS:
             raise ValueError(f"config {spec.config!r}: unknown; valid: {', '.join(CONFIGS)}")
         if spec.precision not in ("fp32", "bf16"):
@@ -185,12 +189,12 @@ class Pretrainer:
         from tqdm import tqdm
         spec = self.spec
         self.out.mkdir(parents=True, exist_ok=True)
-        model = build_model(spec)
+        model = build_model(spec).to(self.device)
         params = [p for p in model.parameters() if p.requires_grad]
         opt = torch.optim.AdamW(params, lr=spec.lr, weight_decay=spec.weight_decay)
         start = 0
         if (self.out / STATE).exists():
-            saved = torch.load(self.out / STATE, map_location="cpu", weights_only=False)
+            saved = torch.load(self.out / STATE, map_location=self.device, weights_only=False)
             self.check_resumable(saved)
             model.load_state_dict(saved["model"])
             opt.load_state_dict(saved["opt"])
@@ -210,11 +214,11 @@ class Pretrainer:
                     return None
                 rng = np.random.default_rng([spec.seed, step])
                 idx = rng.choice(self.train_idx, size=spec.batch, replace=len(self.train_idx) < spec.batch)
-                images, target = batch_tensors(self.sets, idx, spec.n_classes, self.cfg.patch_size)
+                images, target = batch_tensors(self.sets, idx, spec.n_classes, self.cfg.patch_size, self.device)
                 for g in opt.param_groups:
                     g["lr"] = lr_at(step, spec)
                 model.train()
-                with autocast(spec.precision):
+                with autocast(spec.precision, self.device):
                     out = model(images)
                 loss, parts = total_loss(out, target, spec.seg_weight)
                 if not torch.isfinite(loss):
@@ -257,8 +261,8 @@ class Pretrainer:
         sums, n = {}, 0
         for i in range(0, len(self.val_idx), self.spec.batch):
             idx = self.val_idx[i:i + self.spec.batch]
-            images, target = batch_tensors(self.sets, idx, self.spec.n_classes, self.cfg.patch_size)
-            with autocast(self.spec.precision):
+            images, target = batch_tensors(self.sets, idx, self.spec.n_classes, self.cfg.patch_size, self.device)
+            with autocast(self.spec.precision, self.device):
                 out = model(images)
             _, parts = total_loss(out, target, self.spec.seg_weight)
             parts["loss_total"] = parts.pop("loss")
@@ -277,7 +281,7 @@ class Pretrainer:
                 "format": "VGGT aggregator (facebook/VGGT-1B key names), pretrained by geoaware make pretrain-backbone"}
         with atomic_path(self.out / WEIGHTS) as tmp:
             save_file(model.aggregator_state(), str(tmp), metadata=meta)
-        heads = {k: v for k, v in model.state_dict().items() if not k.startswith("aggregator.")}
+        heads = {k: v.cpu() for k, v in model.state_dict().items() if not k.startswith("aggregator.")}
         with atomic_path(self.out / HEADS) as tmp:
             torch.save({"heads": heads, "spec": asdict(self.spec), "step": step}, tmp)
 

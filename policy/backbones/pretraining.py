@@ -125,7 +125,7 @@ def patch_fractions(seg: torch.Tensor, n_classes: int, patch: int) -> torch.Tens
     cls = seg.long().reshape(B * S, h, patch, w, patch).permute(0, 1, 3, 2, 4).reshape(B * S, h * w, patch * patch)
     if int(cls.max()) >= n_classes:
         raise ValueError(f"segmentation class {int(cls.max())} outside the {n_classes} classes of the heads")
-    counts = torch.zeros(B * S, h * w, n_classes).scatter_add_(2, cls, torch.ones(cls.shape))
+    counts = torch.zeros(B * S, h * w, n_classes, device=seg.device).scatter_add_(2, cls, torch.ones(cls.shape, device=seg.device))
     return (counts / (patch * patch)).reshape(B, S, h * w, n_classes)
 
 
@@ -208,7 +208,7 @@ class PretrainModel(nn.Module):
 
     def aggregator_state(self) -> dict[str, torch.Tensor]:
         """The aggregator's tensors under VGGT-1B's names (`aggregator.*`)."""
-        return {f"aggregator.{k}": v.detach().clone().contiguous() for k, v in self.aggregator.state_dict().items()}
+        return {f"aggregator.{k}": v.detach().cpu().clone().contiguous() for k, v in self.aggregator.state_dict().items()}
 
     def load_aggregator(self, state: dict[str, torch.Tensor]) -> None:
         self.aggregator.load_state_dict({k[len("aggregator."):]: v for k, v in state.items()}, strict=True)
