@@ -167,13 +167,13 @@ def policy_config(cfg: TrainConfig, store: FeatureStore) -> PolicyConfig:
     pc.head_options = parse_head_options(cfg.head, cfg.head_options)
     if "images" in POLICIES[cfg.policy].obs_keys:
         pc.baku = {"image_size": store.image_size, "aug": cfg.aug}
+    pc.trunk.dropout = cfg.dropout               # every policy has the trunk (BAKU on an image-only store too)
     if not getattr(store, "has_tokens", True):   # an image-only store: the projector is unused
         return pc
     pc.projector.in_dim, pc.projector.num_layers = store.C, store.L
     pc.projector.d_conv, pc.projector.conv_layers = cfg.d_conv, cfg.conv_layers
     pc.projector.shared = cfg.shared_projector
     pc.projector.norm = cfg.proj_norm
-    pc.trunk.dropout = cfg.dropout
     return pc
 
 

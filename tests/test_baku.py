@@ -170,3 +170,15 @@ def test_wrong_image_size_is_a_clear_error():
     policy = make_policy()
     with pytest.raises(ValueError, match="BakuConfig.image_size"):
         policy.pixels(torch.zeros(1, V, 64, 64, 3, dtype=torch.uint8))
+
+
+def test_dropout_reaches_the_trunk_on_an_image_only_store():
+    """`--dropout` on an image-only store (BAKU's): the trunk gets it (it was once dropped before the
+    projector's settings, which such a store does not use)."""
+    from types import SimpleNamespace
+
+    from policy.train_config import TrainConfig
+    from policy.training import policy_config
+    store = SimpleNamespace(V=2, image_size=64, has_tokens=False, has_images=True, state_dim=0, path="x")
+    pc = policy_config(TrainConfig(policy="baku", dropout=0.25), store)
+    assert pc.trunk.dropout == 0.25 and pc.baku["image_size"] == 64
