@@ -148,7 +148,7 @@ $(STAMP): requirements.txt pyproject.toml
 	@if $(PIP) show -q opencv-python >/dev/null 2>&1; then \
 	  $(PIP) uninstall -q -y opencv-python && \
 	  $(PIP) install -q --force-reinstall --no-deps $$(grep '^opencv-python-headless==' requirements.txt); fi
-	$(PY) -m sims.calvin_install --if-available
+	$(PY) -m sims.calvin.install --if-available
 	$(PIP) install -q --no-deps --no-build-isolation -e .
 	$(PY) -c "import torch, cv2, zarr, h5py, robosuite, mujoco, libero.libero; print('setup: torch', torch.__version__, '| cv2', cv2.__version__, '| zarr', zarr.__version__, '| mujoco', mujoco.__version__)"
 	@touch $(STAMP)

@@ -28,8 +28,8 @@ def main(argv=None) -> None:
     from pipeline.analyze import Rendered, embed_backbone, embed_policy, render_frames, select_frames
     from policy.checkpoint import load_checkpoint
     from policy.rollout import BackboneEmbedder, RolloutPolicy
-    from sims.demos import list_demo_files
-    from sims.env import LiberoEnv
+    from formats.demos import list_demo_files
+    from sims.libero.env import LiberoEnv
     from sims.suites import get_task
     from sims.views import View, get_view
 

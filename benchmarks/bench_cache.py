@@ -33,7 +33,7 @@ from cache.dataset import TimestepBatches
 from cache.reader import ChunkReader, TokenReader
 from cache.store import DemoRef, FeatureStore
 from policy.language import LANG_DIM
-from sims.conventions import ACTION_DIM, PROPRIO_DIM
+from common.conventions import ACTION_DIM, PROPRIO_DIM
 
 SHAPE = (2, 4, 86, 2048)  # views, layers, tokens, channels (VGGT-1B, even4, 126 px)
 FRAMES = (2, 128, 128, 3)  # views, rows, columns, rgb: the stored frames at BAKU's 128 px
@@ -204,7 +204,7 @@ def bench_extraction(root: Path, frames: int, backbone: str) -> dict:
 
     from pipeline.features import FeaturesConfig, run
     from policy.backbones import load_backbone
-    from sims.demos import DemoWriter, demo_path
+    from formats.demos import DemoWriter, demo_path
     from sims.suites import get_task
 
     task = get_task("object", 0)
@@ -212,7 +212,7 @@ def bench_extraction(root: Path, frames: int, backbone: str) -> dict:
     data = root / "demos"
     T = frames
     # A demo with real-looking structure is not needed for timing: random images, correct layout.
-    from sims.demos import Demo
+    from formats.demos import Demo
     demo = Demo(actions=rng.uniform(-1, 1, (T, ACTION_DIM)), states=np.zeros((T, 110)),
                 agentview=rng.integers(0, 255, (T, 128, 128, 3), dtype=np.uint8),
                 wrist=rng.integers(0, 255, (T, 128, 128, 3), dtype=np.uint8),

@@ -1,4 +1,4 @@
-"""LeRobot v3.0 import and export speed (sims/lerobot.py), on synthetic demos written here.
+"""LeRobot v3.0 import and export speed (formats/lerobot.py), on synthetic demos written here.
 
 export:  demo files (128 px, both cameras) -> a LeRobot dataset: frames/s (one frame = both cameras of
          one step), and encoding thread-seconds over the wall time (the two cameras encode on two
@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from policy.preprocess import resize_frames
-from sims.demos import Demo, DemoWriter, demo_path
-from sims.lerobot import ImportOptions, LeRobotDataset, export_demos, import_dataset, plan_import
+from formats.demos import Demo, DemoWriter, demo_path
+from formats.lerobot import ImportOptions, LeRobotDataset, export_demos, import_dataset, plan_import
 from sims.suites import list_tasks
 
 

@@ -28,9 +28,9 @@ ROOT = Path(__file__).resolve().parent.parent
 def _tiny_checkpoint(root: Path) -> Path:
     from pipeline.features import FeaturesConfig, run
     from policy.training import TrainConfig, train
-    from sims.demos import DemoWriter, demo_path
-    from sims.env import LiberoEnv
-    from sims.record import Recorder
+    from formats.demos import DemoWriter, demo_path
+    from sims.libero.env import LiberoEnv
+    from sims.libero.record import Recorder
     rng = np.random.default_rng(0)
     with LiberoEnv("object", 0) as env:
         with DemoWriter(demo_path(root / "demos", env.task.name), env.task, image_size=128) as w:

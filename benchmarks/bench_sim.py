@@ -1,4 +1,4 @@
-"""Simulator wrapper overhead: `sims.env.LiberoEnv` vs bare LIBERO/robosuite on the same scene.
+"""Simulator wrapper overhead: `sims.libero.env.LiberoEnv` vs bare LIBERO/robosuite on the same scene.
 
 Measures, interleaved in one process (so machine noise hits both alike):
   * step time with two 128x128 cameras, and without rendering;
@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from sims.env import LiberoEnv
-from sims.files import write_json
+from sims.libero.env import LiberoEnv
+from common.files import write_json
 from sims.gl import configure_gl
 from sims.suites import get_task
 

@@ -39,7 +39,7 @@ import torch
 from benchmarks.bench_cache import synthetic_store
 from cache.dataset import Prefetcher, TimestepBatches, to_torch
 from policy.language import LANG_DIM
-from sims.conventions import ACTION_DIM, PROPRIO_DIM
+from common.conventions import ACTION_DIM, PROPRIO_DIM
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -345,7 +345,7 @@ class Check:
         print(f"[gpu-check {self.budget.elapsed():6.1f} s] {msg}", flush=True)
 
     def save(self) -> None:
-        from sims.files import write_json, write_text
+        from common.files import write_json, write_text
         self.result["elapsed_s"] = round(self.budget.elapsed(), 2)
         write_json(self.out / JSON_NAME, self.result)
         try:
@@ -421,9 +421,9 @@ class Check:
         if self._demos is None:
             import numpy as np
 
-            from sims.demos import DemoWriter, demo_path
-            from sims.env import LiberoEnv
-            from sims.record import Recorder
+            from formats.demos import DemoWriter, demo_path
+            from sims.libero.env import LiberoEnv
+            from sims.libero.record import Recorder
             t0 = time.monotonic()
             folder = self.work / "demos" / "object"
             env = LiberoEnv("object", 0, image_size=128)
@@ -606,7 +606,7 @@ class Check:
         from pipeline.features import encode_frames
         from policy.backbones import load_backbone
         from policy.preprocess import BACKBONE_IMAGE_SIZE, prepare_views
-        from sims.demos import DemoFile, list_demo_files
+        from formats.demos import DemoFile, list_demo_files
         folder = self.demos()
         frames = []
         for f in list_demo_files(folder):
@@ -755,7 +755,7 @@ class Check:
 
         from pipeline.eval import EvalConfig, evaluate
         from policy.pretrained import from_pretrained
-        from sims.demos import DemoFile, list_demo_files
+        from formats.demos import DemoFile, list_demo_files
         rec["rows"] = []
         run = self.device_run()
         # one short episode, the live backbone on the device

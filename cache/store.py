@@ -12,8 +12,8 @@ Layout (D demos, T = longest demo, V views, L layers, P tokens per view, C chann
                per demo, one inner chunk per timestep (V x S x S x 3 bytes: 96 KiB at 2 x 128 px), raw
                bytes (zstd level 1 measured: 1.41x smaller on LIBERO frames, but its decode, ~0.3 GB/s on
                one core here, is ~35x a memcpy and would cap random batches far below the disk)
-    actions    [D, T, 7]  float32  proprio [D, T, 8] float32   (one chunk per demo; sims/conventions.py)
-    object_state [D, T, S] float32 privileged object poses (sims/privileged.py), zero-padded to the
+    actions    [D, T, 7]  float32  proprio [D, T, 8] float32   (one chunk per demo; common/conventions.py)
+    object_state [D, T, S] float32 privileged object poses (sims/libero/privileged.py), zero-padded to the
                widest task; only for the diagnostic POLICY=state control (absent when S = 0)
     lengths    [D] int32   task_index [D] int32   done [D] bool   (one chunk per demo)
     lang_emb   [n_tasks, 384] float32   (all-MiniLM-L6-v2 of each task's instruction)
@@ -42,8 +42,8 @@ import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
 
-from sims.conventions import ACTION_DIM, PROPRIO_DIM
-from sims.files import atomic_path
+from common.conventions import ACTION_DIM, PROPRIO_DIM
+from common.files import atomic_path
 
 SCHEMA = 1
 DTYPES = ("fp16", "bf16", "int8")

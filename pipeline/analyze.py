@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from sims.demos import DemoFile, list_demo_files
-from sims.files import write_json, write_text
+from formats.demos import DemoFile, list_demo_files
+from common.files import write_json, write_text
 from sims.suites import Task, get_suite, parse_tasks
 from sims.views import View, resolve_views
 
@@ -81,7 +81,7 @@ def select_frames(files: dict[str, Path], tasks: list[Task], n: int, seed: int) 
     and over time within each demo (stratified: the k frames of a demo fall in k equal time bins)."""
     if n < 2:
         raise ValueError(f"frames must be >= 2 (the invariance ratio compares different frames), got {n}")
-    from sims.lerobot import no_states_reason
+    from formats.lerobot import no_states_reason
     rng = np.random.default_rng(seed)
     demos = []
     for task in tasks:
@@ -147,7 +147,7 @@ def batched(fn, n: int, batch: int) -> np.ndarray:
 
 def embed_policy(policy, rendered: Rendered, views: list[View], names: list[str], batch: int) -> dict[str, np.ndarray]:
     """{view: [N, D]}: the agentview's trunk input vector of a RolloutPolicy at each view."""
-    from sims.conventions import VIEW_ORDER
+    from common.conventions import VIEW_ORDER
     a = VIEW_ORDER.index("agentview")     # the store's and the policy's view order
     out = {}
     for v in views:
@@ -158,7 +158,7 @@ def embed_policy(policy, rendered: Rendered, views: list[View], names: list[str]
 
 def embed_backbone(embedder, rendered: Rendered, views: list[View], batch: int) -> dict[int, dict[str, np.ndarray]]:
     """{layer: {view: [N, C]}}: the agentview's tokens mean-pooled, per stored layer."""
-    from sims.conventions import VIEW_ORDER
+    from common.conventions import VIEW_ORDER
     a = VIEW_ORDER.index("agentview")
     per_view = {v.name: batched(lambda s: embedder(rendered.agentview[v.name][s], rendered.wrist[s])[:, a],
                                 len(rendered.wrist), batch) for v in views}

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sims.files import atomic_path, write_json
+from common.files import atomic_path, write_json
 
 from .config import parse
 from .paths import artifacts_root
@@ -58,8 +58,8 @@ def eval_scene(item: tuple) -> dict:
     """One held-out scene (pool worker): its set, the target's (x, y), the oracle's tokens."""
     (suite, task, name, seed, pair), folder = item
     from policy.backbones.oracle import oracle_tokens
-    from sims import multiview as mv
-    from sims.placement import reset
+    from sims.libero import multiview as mv
+    from sims.libero.placement import reset
     from sims.pool import EnvSpec
     from sims.pool import env as pool_env
     env = pool_env(EnvSpec(suite, task, image_size=126, hard_reset=False, options=(("rgb", False),)))
@@ -204,7 +204,7 @@ def trivial(train_data: str | Path, scenes: dict, n_classes: int, patch: int) ->
 
 
 def plot(path: Path, scenes: dict, preds: dict, k: int = 4) -> None:
-    from sims.files import pyplot, save_figure
+    from common.files import pyplot, save_figure
     plt = pyplot()
     idx = np.linspace(0, len(scenes["rgb"]) - 1, k).astype(int)
     cols = 2 + len(preds)

@@ -1,5 +1,5 @@
 """`make coverage SUITE=object [TASKS=0,3] [EPISODES=50] [FIRST=0] [WORKERS=2] [PLACEMENT=..]`: how often the
-scripted expert (sims/expert.py; CALVIN: sims/calvin_expert.py) solves each task, over the fixed init states
+scripted expert (sims/libero/expert.py; CALVIN: sims/calvin/expert.py) solves each task, over the fixed init states
 FIRST..FIRST+EPISODES-1 (PLACEMENT=sampled|wide, and CALVIN: the placement seeds of that range), without noise.
 
 Prints a Markdown table (task, success rate, mean steps of the successful episodes, main failure
@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from tqdm import tqdm
 
 from cache.store import code_version, now_iso
-from sims.files import write_json, write_text
+from common.files import write_json, write_text
 from sims.pool import EnvSpec, SimPool
 from sims.pool import env as pool_env
 from sims.suites import N_FIXED_INIT_STATES, check_placement, default_placement, get_suite, load, parse_tasks, scenes, simulator
@@ -33,7 +33,7 @@ class CoverageConfig:
     tasks: str = field(default="all", metadata={"help": "task indices or names, comma-separated, or all"})
     episodes: int = field(default=N_FIXED_INIT_STATES, metadata={"help": f"init states 0..episodes-1 per task (max {N_FIXED_INIT_STATES})"})
     first: int = field(default=0, metadata={"help": "first init state or placement seed (first..first+episodes-1)"})
-    placement: str | None = field(default=None, metadata={"help": "fixed (LIBERO's init states, its default), sampled or wide (sims/placement.py); CALVIN: seeded (its default) or wide (the task's fixture anywhere in its travel; sims/calvin.py)"})
+    placement: str | None = field(default=None, metadata={"help": "fixed (LIBERO's init states, its default), sampled or wide (sims/libero/placement.py); CALVIN: seeded (its default) or wide (the task's fixture anywhere in its travel; sims/calvin/env.py)"})
     workers: int = field(default=2, metadata={"help": "parallel simulator processes (1 = in this process)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
 

@@ -1,8 +1,8 @@
 """`make demos SUITE=object [TASKS=0,3] [N=50] [SEED=0] [WORKERS=2] [NOISE=0.0] [PLACEMENT=..]`: N successful
 scripted-expert demos per task, in the official LIBERO HDF5 layout with the simulator states.
-`SUITE=calvin`: CALVIN env D's expert (sims/calvin_expert.py), try k on the seeded scene k, the same
-layout with CALVIN's values (sims/record.py: calvin_demo). `SRC=<dir>` (`--source`, `make import-calvin`)
-imports the official CALVIN dataset's annotated windows instead (sims/calvin_dataset.py).
+`SUITE=calvin`: CALVIN env D's expert (sims/calvin/expert.py), try k on the seeded scene k, the same
+layout with CALVIN's values (sims/calvin/record.py: calvin_demo). `SRC=<dir>` (`--source`, `make import-calvin`)
+imports the official CALVIN dataset's annotated windows instead (sims/calvin/dataset.py).
 
     $ARTIFACTS/demos/<suite>/<task_name>_demo.hdf5        (or --data DIR)
     $ARTIFACTS/demos/<suite>/.parts/<task_name>/          work folder: ledger.jsonl, try_<k>.hdf5
@@ -26,8 +26,8 @@ from typing import Optional
 
 from tqdm import tqdm
 
-from sims.demos import Demo, DemoFile, DemoWriter, demo_path
-from sims.conventions import EVAL_SEED_START
+from formats.demos import Demo, DemoFile, DemoWriter, demo_path
+from common.conventions import EVAL_SEED_START
 from sims.pool import EnvSpec, SimPool
 from sims.pool import env as pool_env
 from sims.suites import (N_FIXED_INIT_STATES, Task, check_placement as check_suite_placement, default_placement,
@@ -48,13 +48,13 @@ class DemosConfig:
     seed: int = field(default=0, metadata={"help": "seed of the action noise streams"})
     workers: int = field(default=2, metadata={"help": "parallel simulator processes (1 = in this process)"})
     noise: float = field(default=0.0, metadata={"help": "std of Gaussian noise on the executed xyz/rotation actions; the expert's own action is recorded (DART)"})
-    placement: str | None = field(default=None, metadata={"help": "initial scenes: fixed (try k starts from LIBERO's init state k mod 50; LIBERO's default), sampled or wide (try k from placement seed k; sims/placement.py); CALVIN: seeded (try k on the scene of seed k; its default) or wide (the same scene, the task's fixture anywhere in its travel; sims/calvin.py)"})
+    placement: str | None = field(default=None, metadata={"help": "initial scenes: fixed (try k starts from LIBERO's init state k mod 50; LIBERO's default), sampled or wide (try k from placement seed k; sims/libero/placement.py); CALVIN: seeded (try k on the scene of seed k; its default) or wide (the same scene, the task's fixture anywhere in its travel; sims/calvin/env.py)"})
     data: str | None = field(default=None, metadata={"help": "output folder (default $ARTIFACTS/demos/<suite>)"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
     # Optional[...] rather than `int | None`: pipeline.config casts only typing.Union optionals to int
     max_tries: Optional[int] = field(default=None, metadata={"help": "tries per task before giving up (default 3*n)"})
     image_size: Optional[int] = field(default=None, metadata={"help": "camera resolution (default: the simulator's, LIBERO 128, CALVIN 200)"})
-    source: str | None = field(default=None, metadata={"help": "official dataset folder to import instead of running the expert (CALVIN: a task_D_D split, e.g. task_D_D/training; sims/calvin_dataset.py)"})
+    source: str | None = field(default=None, metadata={"help": "official dataset folder to import instead of running the expert (CALVIN: a task_D_D split, e.g. task_D_D/training; sims/calvin/dataset.py)"})
 
 
 # ---- worker side -------------------------------------------------------------------------------

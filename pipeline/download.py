@@ -17,8 +17,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sims.demos import DemoFile
-from sims.lerobot import fetch_libero_files, libero_hf_repo
+from formats.demos import DemoFile
+from formats.lerobot import fetch_libero_files, libero_hf_repo
 from sims.suites import get_suite, list_tasks
 
 from .config import parse

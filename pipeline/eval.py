@@ -29,8 +29,8 @@ import numpy as np
 from tqdm import tqdm
 
 from policy.checkpoint import load_checkpoint, uses_random_backbone
-from sims.conventions import EVAL_SEED_START, VIEW_ORDER
-from sims.files import atomic_path, file_stats, write_json
+from common.conventions import EVAL_SEED_START, VIEW_ORDER
+from common.files import atomic_path, file_stats, write_json
 from sims.pool import EnvSpec, SimPool, reset_episode, step_episode
 from sims.suites import (N_FIXED_INIT_STATES, Task, check_placement as check_suite_placement, default_placement,
                          get_suite, parse_tasks, simulator)
@@ -60,7 +60,7 @@ class EvalConfig:
     video: bool = field(default=False, metadata={"help": "MP4 of the first episode per task and view"})
     sample: bool = field(default=False, metadata={"help": "VQ-BeT head: sample the codes (default: argmax)"})
     temperature: float = field(default=1.0, metadata={"help": "VQ-BeT head: softmax temperature when sampling"})
-    placement: str | None = field(default=None, metadata={"help": "initial scenes: fixed (LIBERO's init states; its default), sampled (LIBERO's sampler), wide (widened regions); sims/placement.py; CALVIN: seeded (its default) or wide (the task's fixture anywhere in its travel; sims/calvin.py)"})
+    placement: str | None = field(default=None, metadata={"help": "initial scenes: fixed (LIBERO's init states; its default), sampled (LIBERO's sampler), wide (widened regions); sims/libero/placement.py; CALVIN: seeded (its default) or wide (the task's fixture anywhere in its travel; sims/calvin/env.py)"})
     first: Optional[int] = field(default=None, metadata={"help": f"first init state (fixed) or placement seed (default: 0 for fixed, {EVAL_SEED_START} for sampled/wide, disjoint from demo seeds)"})
     held_out: bool = field(default=True, metadata={"help": "seeded placements (sampled, wide): refuse a seed a training demo started from (default); 0 allows them: `--first 0 --held-out 0` replays the training demos' own placements, a fit diagnostic the results and `make report` label as such (never pooled with held-out episodes)"})
     ablate: str = field(default="", metadata={"help": "zero:agentview, zero:wrist, shuffle:agentview or shuffle:wrist (a camera's tokens zeroed or taken from another episode)"})

@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Optional
 
-from sims.files import write_json
+from common.files import write_json
 
 from .config import parse
 from .paths import demos_dir, features_dir, run_dir, store_path
@@ -118,7 +118,7 @@ def parse_shard(spec: str) -> tuple[int, int]:
 
 
 def demo_timesteps(data: Path, suite: str, tasks: str) -> int:
-    from sims.demos import DemoFile, list_demo_files
+    from formats.demos import DemoFile, list_demo_files
     from sims.suites import parse_tasks
     names = {t.name for t in parse_tasks(suite, tasks)}
     files = [f for f in list_demo_files(data) if f.name[: -len("_demo.hdf5")] in names]

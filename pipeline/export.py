@@ -7,7 +7,7 @@ The first view is `observation.images.image` (`original`: the stored agentview),
 LeRobot's LIBERO conversions; `observation.state` = the 8-D proprio, `action` = the 7-D action
 (in the demo files' dtype: float64, so `make import` gives them back bit for bit). Video AV1
 (libsvtav1) or H.264 (libx264) through PyAV, or PNG images in the table.
-`make import SRC=<that folder>` reads it back. Work: sims/lerobot.py; facts: docs/datasets.md.
+`make import SRC=<that folder>` reads it back. Work: formats/lerobot.py; facts: docs/datasets.md.
 """
 from __future__ import annotations
 
@@ -15,8 +15,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sims.demos import DemoFile, list_demo_files
-from sims.lerobot import ENCODINGS, export_demos
+from formats.demos import DemoFile, list_demo_files
+from formats.lerobot import ENCODINGS, export_demos
 from sims.suites import get_suite, parse_tasks
 from sims.views import resolve_views
 

@@ -33,12 +33,12 @@ import numpy as np
 from tqdm import tqdm
 
 from cache.store import DemoRef, FeatureStore, code_version, now_iso
-from sims.demos import DemoFile, list_demo_files
-from sims.files import file_stats, sha256_file
+from formats.demos import DemoFile, list_demo_files
+from common.files import file_stats, sha256_file
 from sims.suites import get_suite, list_tasks, parse_tasks, simulator
 
 from policy.preprocess import BACKBONE_IMAGE_SIZE, IMAGE_PREPROCESS_ID, POLICY_IMAGE_SIZE, policy_frames
-from sims.conventions import ACTION_DIM, HDF5_IMAGE_KEY, VIEW_ORDER
+from common.conventions import ACTION_DIM, HDF5_IMAGE_KEY, VIEW_ORDER
 
 from .config import parse
 from .paths import demos_dir, store_path, suite_stores
@@ -236,7 +236,7 @@ def load_demo(folder: Path, ref: DemoRef, image_size: int | None, source_size: i
     """Read and validate one demo. `image_size`: backbone input size (None: no backbone frames);
     `frame_size`: size of the uint8 frames to store (None: none); `states`: keep the simulator states
     (checked finite: demos imported without states cannot be re-rendered)."""
-    from sims.privileged import object_state
+    from sims.libero.privileged import object_state
     path = folder / ref.file
     with DemoFile(path) as df:
         d = df.demo(ref.key)
@@ -317,7 +317,7 @@ def open_store(cfg: FeaturesConfig, suite: str, data: Path, src: SourceDemos, mo
     name = store_name(tok["backbone"], tok["layers"], tok["image_size"], tok["dtype"], frames)
     out = Path(cfg.out) if cfg.out else store_path(suite, name, cfg.artifacts)
     lang = embed_instructions([t["instruction"] for t in src.tasks])
-    for t in src.tasks:  # privileged object-state layout, for the POLICY=state control (sims/privileged.py)
+    for t in src.tasks:  # privileged object-state layout, for the POLICY=state control (sims/libero/privileged.py)
         index, size, pos = task_layout(suite, t["suite_index"])
         t["object_state_index"], t["state_size"], t["object_pos_offsets"] = list(index), size, list(pos)
     state_dim = max(len(t["object_state_index"]) for t in src.tasks)

@@ -17,7 +17,7 @@ import torch
 
 from cache.dataset import TimestepBatches, to_torch
 from cache.store import FeatureStore
-from sims.demos import DemoFile
+from formats.demos import DemoFile
 
 from .config import parse
 from policy.preprocess import prepare_views

@@ -8,14 +8,14 @@ record `data.attrs["source"] = "lerobot:<SRC>"`; they hold no simulator states (
 `make render` refuses them. A hub repo id downloads the metadata, then only the files the chosen
 episodes need, through huggingface_hub into its cache (episodes without a `tasks` column, as in
 HuggingFaceVLA/libero: every data file first, since only its rows name the tasks). The files of one
-run appear together or not at all. Work: sims/lerobot.py; facts: docs/datasets.md.
+run appear together or not at all. Work: formats/lerobot.py; facts: docs/datasets.md.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sims.lerobot import (ACTION_KEY, CAMERA_KEY, STATE_KEY, WRIST_KEY, ImportOptions, LeRobotDataset, hub_snapshot,
+from formats.lerobot import (ACTION_KEY, CAMERA_KEY, STATE_KEY, WRIST_KEY, ImportOptions, LeRobotDataset, hub_snapshot,
                           import_dataset, is_hub_id, plan_import)
 from sims.suites import get_suite
 

@@ -29,14 +29,14 @@ Budgets: every policy (all of them train the same trunk) gets `--steps` and `--b
 `--state-steps` (the controls), `--baku-steps` or `--baku-batch` (the frame policies) override them;
 the report lists each policy's steps and batch.
 
-Protocol `wide` (default): demos start from `wide` placements (sims/placement.py: objects and the
+Protocol `wide` (default): demos start from `wide` placements (sims/libero/placement.py: objects and the
 basket spread over +-10 cm), evaluation from held-out `wide` placements (seeds from 100000, never a
 demo's). Protocol `fixed`: LIBERO's 50 fixed init states for demos and evaluation (the previous
 protocol, where the scenes barely differ and a blind policy can pass).
 
 `SUITE=calvin`: the same check on two CALVIN env D tasks (open the drawer, move the slider left),
 noise-free demos, 196 px backbone input. Protocol `wide` (default): the task's door starts anywhere in
-its travel from which the task is possible (sims/calvin.py, WIDE_RANGES; demo try k on seed k,
+its travel from which the task is possible (sims/calvin/env.py, WIDE_RANGES; demo try k on seed k,
 evaluation from seed 100000); `seeded`: near the end of its travel, where a blind policy passes.
 
 Everything lives under `$ARTIFACTS/learn-check/<protocol>/` (CALVIN: `learn-check/calvin_<protocol>/`); every stage resumes. Output: `report.md`
@@ -53,7 +53,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Optional
 
-from sims.files import write_json, write_text
+from common.files import write_json, write_text
 from sims.threads import run_alone
 
 from .config import parse
@@ -372,7 +372,7 @@ def reused_controls(cfg: LearnCheckConfig, policies: list[str], root: Path) -> d
     from sims.suites import parse_tasks
     tasks = [t.name for t in parse_tasks(cfg.suite, cfg.tasks)]
     from .paths import demos_dir
-    from sims.demos import demo_path, trajectory_digest
+    from formats.demos import demo_path, trajectory_digest
     mine = {t: trajectory_digest(demo_path(demos_dir(cfg.suite, root), t)) for t in tasks}
     if theirs.get("digests", {}).get("demos") != mine:
         raise ValueError(f"--controls-from {src}: its demos {theirs.get('digests', {}).get('demos')} are not this run's "
@@ -581,7 +581,7 @@ def episodes_line(cfg: LearnCheckConfig, policies: list[str]) -> str:
 def digests(suite: str, tasks: list[str], root: Path, store: Path) -> dict:
     """What the trainings read, as digests: each task's demo file (actions, states) and the store's inputs."""
     from cache.store import FeatureStore
-    from sims.demos import demo_path, trajectory_digest
+    from formats.demos import demo_path, trajectory_digest
 
     from .paths import demos_dir
     return {"demos": {t: trajectory_digest(demo_path(demos_dir(suite, root), t)) for t in tasks},

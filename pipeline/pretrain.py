@@ -1,7 +1,7 @@
 """`make pretrain-data` and `make pretrain-backbone [CONFIG=vggt-s] [STEPS=..] [NAME=..]`: a small VGGT
 trained here on multi-view LIBERO renders with VGGT's own objectives.
 
-    make pretrain-data       multi-view sets (sims/multiview.py) of LIBERO scenes of every suite but the
+    make pretrain-data       multi-view sets (sims/libero/multiview.py) of LIBERO scenes of every suite but the
                              held-out tasks, into $ARTIFACTS/pretrain/sets/<suite>/<task>_e<k>.npz (one
                              shard per episode, written atomically; a rerun makes only missing shards)
     make pretrain-backbone   the data (as above, when missing), then the training
@@ -9,7 +9,7 @@ trained here on multi-view LIBERO renders with VGGT's own objectives.
                              a rerun resumes the training where it stopped
 
 The learning check's two tasks (object 0 and 1) are held out of the data (`--held-out`), and no drawn
-camera comes within 10 degrees of an evaluation view (sims/multiview.py); `make backbone-eval` measures
+camera comes within 10 degrees of an evaluation view (sims/libero/multiview.py); `make backbone-eval` measures
 on exactly those.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sims.files import atomic_path, write_json
+from common.files import atomic_path, write_json
 
 from .config import parse
 from .paths import artifacts_root
@@ -32,7 +32,7 @@ HELD_OUT = "object:0,1"      # the learning check's default tasks (pipeline/lear
 
 @dataclass
 class PretrainDataConfig:
-    """Multi-view sets of LIBERO scenes for pretraining (sims/multiview.py)."""
+    """Multi-view sets of LIBERO scenes for pretraining (sims/libero/multiview.py)."""
     suites: str = field(default=",".join(SUITES), metadata={"help": "LIBERO suites, comma-separated"})
     held_out: str = field(default=HELD_OUT, metadata={"help": "tasks kept out, suite:i,j[;suite:k]"})
     episodes: int = field(default=4, metadata={"help": "episodes (wide placements) per task"})
@@ -93,7 +93,7 @@ def shard_path(folder: Path, suite: str, task_name: str, episode: int) -> Path:
 def make_shard(item: tuple) -> dict:
     """One episode's sets into its shard (a pool worker; the env is cached per task): item = (job, cfg, folder)."""
     job, cfg, folder = item
-    from sims import multiview as mv
+    from sims.libero import multiview as mv
     from sims.pool import EnvSpec
     from sims.pool import env as pool_env
     suite, task, name, episode, seed = job
@@ -121,7 +121,7 @@ def _stable_seed(seed: int, name: str, episode: int) -> int:
 def make_data(cfg: PretrainDataConfig) -> Path:
     from tqdm import tqdm
 
-    from sims import multiview as mv
+    from sims.libero import multiview as mv
     from sims.pool import SimPool
     folder = data_dir(cfg.data, cfg.artifacts)
     jobs = jobs_of(cfg)

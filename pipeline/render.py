@@ -2,8 +2,8 @@
 images at other camera views, from each step's stored simulator `states` (never by replaying
 actions, never from the stored `model_file` XML, which carries the original camera and would win).
 
-Output, next to the demo files: `<DATA>/views/<view>/<task>_demo.hdf5` (see sims/demos.py).
-SUITE=calvin re-renders CALVIN's static camera the same way (sims/calvin.py: render_camera; views
+Output, next to the demo files: `<DATA>/views/<view>/<task>_demo.hdf5` (see formats/demos.py).
+SUITE=calvin re-renders CALVIN's static camera the same way (sims/calvin/env.py: render_camera; views
 unseen_left/right/high/low). Each (task, view) file is written under a temp name and renamed when
 complete, so a rerun skips finished files and redoes only interrupted ones.
 """
@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from sims.conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, MOVABLE_CAMERA, upright
-from sims.demos import AtomicH5, DemoFile, list_demo_files, view_path
-from sims.lerobot import no_states_reason
+from common.conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, MOVABLE_CAMERA, upright
+from formats.demos import AtomicH5, DemoFile, list_demo_files, view_path
+from formats.lerobot import no_states_reason
 from sims.suites import get_suite, list_tasks, make_env, parse_tasks
 from sims.views import View, resolve_views
 

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from policy.weights_id import parse_weights_id
-from sims.files import pyplot, save_figure, write_text
+from common.files import pyplot, save_figure, write_text
 from sims.views import view_level
 
 from .config import parse

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sims.files import pyplot, save_figure, write_text
+from common.files import pyplot, save_figure, write_text
 
 from .stats import wilson
 

@@ -12,7 +12,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from sims.files import write_text
+from common.files import write_text
 
 from .config import parse
 from .learn_check import Stages

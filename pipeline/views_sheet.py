@@ -10,11 +10,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sims.env import LiberoEnv
+from sims.libero.env import LiberoEnv
 from sims.suites import SUITES, get_suite
 from sims.views import named_views, resolve_views
 
-from sims.files import atomic_path
+from common.files import atomic_path
 
 from .config import parse
 from .paths import REPO_ROOT

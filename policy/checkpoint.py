@@ -27,7 +27,7 @@ import pickle
 import zipfile
 from pathlib import Path
 
-from sims.files import atomic_path
+from common.files import atomic_path
 
 CKPT_FORMAT = 2
 READABLE_FORMATS = (1, 2)

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 from torch import nn
 
-from sims.conventions import PROPRIO_DIM
+from common.conventions import PROPRIO_DIM
 
 from .language import LANG_DIM
 

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from sims.conventions import ACTION_DIM
+from common.conventions import ACTION_DIM
 
 from .encoders import EncoderConfig, lang_encoder, proprio_encoder
 from .heads import HEADS
@@ -104,7 +104,7 @@ class GeoAwarePolicy(nn.Module):
 
 class StatePolicy(GeoAwarePolicy):
     """DIAGNOSTIC CONTROL, never a baseline: the same trunk, head, language and proprio, with the
-    vision tokens replaced by one token of the simulator's privileged object state (sims/privileged.py).
+    vision tokens replaced by one token of the simulator's privileged object state (sims/libero/privileged.py).
     If this learns and the vision policy does not, the pipeline is sound and the features are weak."""
 
     obs_keys = ("state",)

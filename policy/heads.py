@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from sims.conventions import ACTION_DIM
+from common.conventions import ACTION_DIM
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """The one image preprocessing shared by feature extraction and live evaluation.
 
 Input: upright uint8 images `[..., H, W, 3]` as `sims` returns them (the OpenGL flip is already
-undone in `sims.conventions.upright`; nothing here flips). Output: float32 `[..., 3, S, S]` in [0, 1]
+undone in `common.conventions.upright`; nothing here flips). Output: float32 `[..., 3, S, S]` in [0, 1]
 at the backbone's input size (126 = 9 x 14 for VGGT at LIBERO's 128 px), resized with OpenCV's
 INTER_AREA (pixel-area averaging: the standard, alias-free choice for a small downscale). Views are
 stacked agentview first, wrist second (VGGT's frame 0 is its reference frame).
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sims.conventions import VIEW_ORDER
+from common.conventions import VIEW_ORDER
 
 BACKBONE_IMAGE_SIZE = 126
 INTERPOLATION = "cv2.INTER_AREA"

@@ -107,7 +107,7 @@ def save_pretrained(ckpt: dict, directory: str | os.PathLike) -> Path:
     normalization.json into `directory`, under a temp name, renamed when complete."""
     from safetensors.torch import save_file
 
-    from sims.files import atomic_path
+    from common.files import atomic_path
     directory = Path(directory)
     with atomic_path(directory) as tmp:
         tmp.mkdir(parents=True)

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from cache.store import storage_roundtrip
-from sims.privileged import object_state
+from sims.libero.privileged import object_state
 
 from .checkpoint import build_from_checkpoint
 from .preprocess import policy_frames, prepare_views

@@ -35,8 +35,8 @@ from tqdm import tqdm
 
 from cache.dataset import Prefetcher, TimestepBatches, to_torch
 from cache.store import FeatureStore, code_version
-from sims.conventions import VIEW_ORDER
-from sims.files import pyplot, save_figure, write_json, write_text
+from common.conventions import VIEW_ORDER
+from common.files import pyplot, save_figure, write_json, write_text
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .device import select_device

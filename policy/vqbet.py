@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sims.conventions import ACTION_DIM
+from common.conventions import ACTION_DIM
 
 
 @dataclass

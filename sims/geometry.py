@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .views import CameraInfo
+from sims.views import CameraInfo
 
 ROLES = ("scene", "robot", "target", "container", "other")   # code = index
 ROLE_CODE = {name: i for i, name in enumerate(ROLES)}
@@ -31,7 +31,7 @@ class Geometry:
     """One camera's geometry at one moment: `depth` [S, S] float32, metres along the optical axis (the
     camera-frame z, OpenCV convention), clipped to MAX_DEPTH_M; `roles` [S, S] uint8 codes of ROLES;
     `camera`: its intrinsics and pose at this size (CameraInfo: upright pixels, K, world_from_camera);
-    `geoms` [S, S] int32 (LIBERO, when asked for: the multi-view pretraining sets of sims/multiview.py):
+    `geoms` [S, S] int32 (LIBERO, when asked for: the multi-view pretraining sets of sims/libero/multiview.py):
     the MuJoCo geom id under each pixel, -1 where none."""
     depth: np.ndarray
     roles: np.ndarray

@@ -12,14 +12,14 @@ module in the id, `gymnasium.make("sims.gym_env:geoaware/LIBERO-Object-v0", ...)
 
 Options: `task` an index or a name of the suite; `view` any named or parametric view (`original`,
 `unseen_left`, `yaw=30,elev=10`, ...: sims/views.py); `placement` LIBERO `fixed` (the seed picks one of
-LIBERO's 50 init states, seed % 50), `sampled` or `wide` (the seed draws the scene, sims/placement.py);
+LIBERO's 50 init states, seed % 50), `sampled` or `wide` (the seed draws the scene, sims/libero/placement.py);
 CALVIN `seeded` or `wide`; `image_size` the render size (LIBERO 128, CALVIN 200); `max_steps` the
 episode limit (the suite's).
 
 Observations (a Dict space): `agentview` and `wrist` (H, W, 3) uint8, upright (the policy's orientation;
 LIBERO's own `agentview_image` is upside down, LeRobot's `observation.images.image` rotated 180 degrees:
-sims/conventions.py); `proprio` (8,) float32 (LIBERO: eef position, axis-angle, gripper qpos = LeRobot's
-`observation.state`; CALVIN: sims/calvin.py); `state` the flat simulator state (privileged: only the
+common/conventions.py); `proprio` (8,) float32 (LIBERO: eef position, axis-angle, gripper qpos = LeRobot's
+`observation.state`; CALVIN: sims/calvin/env.py); `state` the flat simulator state (privileged: only the
 state control reads it); `instruction` the task's language instruction. Action: (7,) in [-1, 1] (LIBERO:
 OSC deltas + gripper, -1 open; CALVIN: rel_actions, +1 open). Reward 1 on success; `terminated` on
 success, `truncated` at the step limit. `info`: success, seed, placement, instruction, task.
@@ -33,7 +33,7 @@ import string
 
 import numpy as np
 
-from .conventions import ACTION_DIM
+from common.conventions import ACTION_DIM
 
 SUITE_IDS = {"spatial": "LIBERO-Spatial", "object": "LIBERO-Object", "goal": "LIBERO-Goal", "long": "LIBERO-Long",
              "90": "LIBERO-90", "calvin": "CALVIN-D"}
@@ -59,7 +59,7 @@ class GeoAwareEnv(_gym().Env):
     def __init__(self, suite: str = "object", task: int | str = 0, view: str = "original", placement: str | None = None,
                  image_size: int | None = None, max_steps: int | None = None, render_mode: str | None = "rgb_array"):
         gym = _gym()
-        from .suites import check_placement, default_placement, get_suite, get_task, simulator
+        from sims.suites import check_placement, default_placement, get_suite, get_task, simulator
         self.suite = get_suite(suite).name
         sim = simulator(self.suite)
         self.placement = default_placement(self.suite, placement)
@@ -69,7 +69,7 @@ class GeoAwareEnv(_gym().Env):
             raise ValueError(f"render_mode {render_mode!r}: valid: rgb_array (or None)")
         self.render_mode = render_mode
         size = sim.render_size if image_size is None else int(image_size)
-        from .suites import make_env
+        from sims.suites import make_env
         self._env = make_env(self.suite, self.task.index, image_size=size, max_steps=max_steps)
         self._env.set_view(view)   # refuses an unknown view in one line, listing the valid ones
         self.view = self._env.view
@@ -88,7 +88,7 @@ class GeoAwareEnv(_gym().Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
 
     def _initial_state_size(self) -> np.ndarray:
-        from .pool import start_episode
+        from sims.pool import start_episode
         obs = start_episode(self._env, self.view, 0, self.placement)   # builds the scene once
         return obs["state"]
 
@@ -103,7 +103,7 @@ class GeoAwareEnv(_gym().Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """A new episode from placement seed `seed` (default: the next one after the last, from 0)."""
         super().reset(seed=seed)
-        from .pool import start_episode
+        from sims.pool import start_episode
         if seed is None:
             seed = 0 if self._seed is None else self._seed + 1
         if not isinstance(seed, (int, np.integer)) or seed < 0:

@@ -32,8 +32,8 @@ import warnings
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
-from . import suites as _suites
-from .threads import simulator_process, torch_thread_count
+from sims import suites as _suites
+from sims.threads import simulator_process, torch_thread_count
 
 LIVENESS_POLL_S = 1.0   # how often a waiting driver checks that its worker process is still alive
 
@@ -47,7 +47,7 @@ SIMULATORS = {name: sim.env for name, sim in _suites.SIMULATORS.items()}
 
 
 def simulator_of(suite: str) -> str:
-    """The simulator a suite runs on: `calvin` (env D, sims/calvin.py) or `libero` (LIBERO's suites)."""
+    """The simulator a suite runs on: `calvin` (env D, sims/calvin/env.py) or `libero` (LIBERO's suites)."""
     return _suites.get_suite(suite).simulator
 
 
@@ -245,7 +245,7 @@ class SimPool:
 # ---- episode stepping, for drivers that choose every action (evaluation) -------------------------
 def reset_episode(spec: EnvSpec, view, init, placement: str = "fixed") -> tuple[dict, bool, bool, dict]:
     """Build or reuse the env, set the view, reset to `init`: a fixed init-state index or flat state, or,
-    with placement sampled / wide, the placement seed (sims/placement.py). Returns what a step returns:
+    with placement sampled / wide, the placement seed (sims/libero/placement.py). Returns what a step returns:
     (obs, success False, done False, timings: the reset's seconds)."""
     import time
     t0 = time.perf_counter()
@@ -260,7 +260,7 @@ def start_episode(e, view, init, placement: str = "fixed") -> dict:
     wide / seeded, the placement seed): how every episode starts, in `make eval` and in the gymnasium
     environments (sims/gym_env.py). Returns the first observation."""
     e.set_view(view)
-    if placement != "fixed":   # a seed: the suite's simulator draws the scene (sims/placement.py, sims/calvin.py)
+    if placement != "fixed":   # a seed: the suite's simulator draws the scene (sims/libero/placement.py, sims/calvin/env.py)
         init = _suites.scenes(e.suite if isinstance(e.suite, str) else e.suite.name).initial_state(e, placement, int(init))
     return e.reset(init)
 

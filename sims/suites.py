@@ -1,8 +1,8 @@
 """Suites and tasks by short name, the simulator each suite runs on, and the project's max-steps convention.
 
-LIBERO's suites (`SUITES`) and CALVIN env D (`calvin`, sims/calvin.py) are all suites here:
+LIBERO's suites (`SUITES`) and CALVIN env D (`calvin`, sims/calvin/env.py) are all suites here:
 `get_suite`, `list_tasks`, `get_task` and `parse_tasks` serve both (CALVIN's tasks are
-`sims.calvin.CalvinTask`s: name, language, index, family "calvin"). A suite's `simulator` names its
+`sims.calvin.env.CalvinTask`s: name, language, index, family "calvin"). A suite's `simulator` names its
 `Simulator` (`SIMULATORS`): the one place that says, per simulator, which environment class, scripted
 expert, initial-scene functions, privileged-state layout and default image sizes the stages use, so
 no stage asks which simulator it runs.
@@ -41,7 +41,7 @@ SUITES: dict[str, Suite] = {s.name: s for s in (   # LIBERO's suites
     Suite("long", "libero_10", 520),
     Suite("90", "libero_90", 400),
 )}
-CALVIN = Suite("calvin", None, 360, simulator="calvin")   # CALVIN env D, its 8 tasks (sims/calvin.py)
+CALVIN = Suite("calvin", None, 360, simulator="calvin")   # CALVIN env D, its 8 tasks (sims/calvin/env.py)
 ALL_SUITES: dict[str, Suite] = {**SUITES, CALVIN.name: CALVIN}
 
 
@@ -66,17 +66,17 @@ class Simulator:
 
 
 SIMULATORS: dict[str, Simulator] = {s.name: s for s in (
-    Simulator("libero", "LIBERO", env="sims.env:LiberoEnv", tasks="sims.suites:_libero_tasks",
-              expert="sims.expert:run_episode", scenes="sims.placement", layout="sims.privileged:task_layout",
+    Simulator("libero", "LIBERO", env="sims.libero.env:LiberoEnv", tasks="sims.suites:_libero_tasks",
+              expert="sims.libero.expert:run_episode", scenes="sims.libero.placement", layout="sims.libero.privileged:task_layout",
               placement="fixed", fixed_starts=N_FIXED_INIT_STATES, render_size=128, backbone_size=126,
               frame_size=128, eval_episodes=10),
     # CALVIN renders its static camera at 200 px (BAKU's CALVIN input: frames stay 200); the paper's
     # backbone input, 198 px, is not a multiple of VGGT's patch size 14 (docs/vggt.md): 196 = 14 x 14 is
     # what LIBERO's rule (126 from 128) gives here.
-    Simulator("calvin", "CALVIN env D", env="sims.calvin:make_env", tasks="sims.calvin:suite_tasks",
-              expert="sims.calvin_expert:run_episode", scenes="sims.calvin", layout="sims.calvin:task_layout",
+    Simulator("calvin", "CALVIN env D", env="sims.calvin.env:make_env", tasks="sims.calvin.env:suite_tasks",
+              expert="sims.calvin.expert:run_episode", scenes="sims.calvin.env", layout="sims.calvin.env:task_layout",
               placement="seeded", fixed_starts=None, render_size=200, backbone_size=196, frame_size=200,
-              eval_episodes=50, importer="sims.calvin_dataset:import_demos"),
+              eval_episodes=50, importer="sims.calvin.dataset:import_demos"),
 )}
 
 
@@ -149,7 +149,7 @@ class Task:
         return FAMILIES.get(self.problem, self.problem.lower())
 
     def file_attrs(self, image_size: int | None = None) -> dict:
-        """The `data` attributes of this task's demo file (sims/demos.py), as LIBERO writes them."""
+        """The `data` attributes of this task's demo file (formats/demos.py), as LIBERO writes them."""
         import json
         bddl = Path(self.bddl_file)
         env_kwargs = {"bddl_file_name": str(bddl), "camera_heights": image_size, "camera_widths": image_size,
@@ -182,7 +182,7 @@ def get_suite(name: str | Suite) -> Suite:
 
 @lru_cache(maxsize=None)
 def _benchmark(suite: str):
-    from .gl import configure_gl
+    from sims.gl import configure_gl
     configure_gl()   # LIBERO imports robosuite, which imports MuJoCo
     from libero.libero import benchmark
     with contextlib.redirect_stdout(io.StringIO()):  # LIBERO prints a task-order banner

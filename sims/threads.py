@@ -54,7 +54,7 @@ def run_alone(fn, *args, **kwargs):
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
 
-    from .pool import WorkerDied
+    from sims.pool import WorkerDied
     saved = dict(os.environ)
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
         try:

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .gl import configure_gl
+from sims.gl import configure_gl
 
 PARAM_KEYS = ("yaw", "elev", "dist", "fovy", "pan", "tilt")
 
@@ -175,7 +175,7 @@ FAMILY_UNSEEN: dict[str, dict[str, dict]] = {
 # Tabletop (spatial, goal): the wooden cabinet at the front left hides most of the table from the
 # low right orbit; a steeper, smaller turn keeps the workspace visible.
 FAMILY_UNSEEN["tabletop"] = {**_UNSEEN_BASE, "unseen_right": dict(yaw=-25.0, elev=20.0)}
-# CALVIN env D (sims/calvin.py), family "calvin": its static camera looks down 30 deg from 4.2 m with a
+# CALVIN env D (sims/calvin/env.py), family "calvin": its static camera looks down 30 deg from 4.2 m with a
 # 10 deg field of view, so the table fills the image; the side orbits step back a little (dist > 1) to
 # keep the whole table, the slider cabinet, the lightbulb and the drawer in the picture.
 CALVIN_UNSEEN = {

@@ -21,7 +21,7 @@ torch_threads = os.environ.setdefault("OMP_NUM_THREADS", "2")
 @pytest.fixture(scope="session")
 def object_env():
     """LIBERO-Object task 0, both cameras at 128x128; tests restore the original view when done."""
-    from sims.env import LiberoEnv
+    from sims.libero.env import LiberoEnv
     env = LiberoEnv("object", 0, image_size=128)
     env.reset(0)
     yield env
@@ -38,7 +38,7 @@ def env(object_env):
 @pytest.fixture(scope="session")
 def recorded_demo(object_env):
     """A short real rollout (random actions) recorded from init state 1 of LIBERO-Object task 0."""
-    from sims.record import Recorder
+    from sims.libero.record import Recorder
     env = object_env
     env.set_view("original")
     obs = env.reset(1)
@@ -54,7 +54,7 @@ def recorded_demo(object_env):
 
 @pytest.fixture()
 def demo_file(tmp_path, recorded_demo, object_env):
-    from sims.demos import DemoWriter, demo_path
+    from formats.demos import DemoWriter, demo_path
     path = demo_path(tmp_path / "demos", object_env.task.name)
     with DemoWriter(path, object_env.task, image_size=128) as w:
         w.add(recorded_demo)
@@ -69,7 +69,7 @@ LENGTHS = (12, 11, 10, 9, 8, 7)
 def cache_demo_dir(tmp_path_factory, recorded_demo, object_env):
     """Six real demos of different lengths (prefixes of one recorded rollout), one task."""
     from dataclasses import replace
-    from sims.demos import DemoWriter, demo_path
+    from formats.demos import DemoWriter, demo_path
     folder = tmp_path_factory.mktemp("cache_demos")
     with DemoWriter(demo_path(folder, object_env.task.name), object_env.task, image_size=128) as w:
         for T in LENGTHS:
@@ -129,10 +129,10 @@ def calvin_or_skip() -> None:
     """At a CALVIN test module's top: skip it only where calvin_env cannot be installed (no copy of it in
     shared/third_party, nothing at CALVIN_ENV). Where a copy exists, `make setup` installs it, so a broken
     install or a missing dependency is an error here, never a silent skip."""
-    from sims import calvin_install
+    from sims.calvin import install as calvin_install
     if calvin_install.default_src() is None and not os.environ.get("CALVIN_ENV") and calvin_install.locate() is None:
         pytest.skip("calvin_env is not available (no shared/third_party copy, no CALVIN_ENV): "
-                    "`python -m sims.calvin_install --src <calvin_env checkout>`", allow_module_level=True)
+                    "`python -m sims.calvin.install --src <calvin_env checkout>`", allow_module_level=True)
     calvin_install.require()    # raises with a one-line fix when anything is missing
     import calvin_env  # noqa: F401
 

@@ -8,7 +8,7 @@ from conftest import train_run
 from pipeline.analyze import AnalyzeConfig, analyze, select_frames
 from pipeline.stats import invariance, mean_ci
 from policy.checkpoint import load_checkpoint
-from sims.demos import DemoFile, list_demo_files
+from formats.demos import DemoFile, list_demo_files
 from sims.suites import get_task
 
 

@@ -10,7 +10,7 @@ from conftest import train_run
 from pipeline.features import FeaturesConfig, run
 from policy.checkpoint import load_checkpoint
 from policy.rollout import RolloutPolicy
-from sims.demos import DemoFile
+from formats.demos import DemoFile
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,7 @@ from cache.store import FeatureStore, StoreMismatchError, dequantize_int8, quant
 from pipeline.features import FeaturesConfig, run
 from pipeline.paths import REPO_ROOT
 from policy.preprocess import prepare_views
-from sims.demos import DemoFile, DemoWriter, demo_path
+from formats.demos import DemoFile, DemoWriter, demo_path
 
 from conftest import LENGTHS
 

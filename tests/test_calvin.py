@@ -1,4 +1,4 @@
-"""CALVIN env D (sims/calvin.py), its installer and its scripted expert; the camera-shift levels on its
+"""CALVIN env D (sims/calvin/env.py), its installer and its scripted expert; the camera-shift levels on its
 static camera. Skipped where no calvin_env copy exists (conftest.calvin_or_skip)."""
 import math
 import os
@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from conftest import calvin_or_skip
-from sims import calvin_install
+from sims.calvin import install as calvin_install
 
 ROOT = Path(__file__).resolve().parent.parent
 calvin_or_skip()   # puts $CALVIN_ENV or the installed copy on sys.path; an error where a copy exists
 
-from sims.calvin import (CALVIN_UNSEEN, DRAWER, LED, LIGHTBULB, SLIDER, STATE_DIM, SWITCH, TASKS,  # noqa: E402
+from sims.calvin.env import (CALVIN_UNSEEN, DRAWER, LED, LIGHTBULB, SLIDER, STATE_DIM, SWITCH, TASKS,  # noqa: E402
                          CalvinEnv, calvin_views, get_task)
 from sims.views import View, get_view, quat_to_mat  # noqa: E402
 
@@ -121,8 +121,8 @@ def test_precondition_holds_after_reset(cenv, seed):
 def test_wide_placement_spreads_the_tasks_own_fixture_and_keeps_the_rest(cenv, headless):
     """`wide`: the seeded scene of the same seed with the task's door anywhere in WIDE_RANGES; the
     precondition still holds, the expert still solves it, and an unknown placement is refused."""
-    from sims.calvin import WIDE_RANGES, initial_state
-    from sims.calvin_expert import run_episode
+    from sims.calvin.env import WIDE_RANGES, initial_state
+    from sims.calvin.expert import run_episode
     seeds = range(40)
     for task, (index, lo, hi) in WIDE_RANGES.items():
         wide = np.array([cenv.initial_state(s, task, placement="wide") for s in seeds])
@@ -203,7 +203,7 @@ def test_unseen_view_moves_the_camera_and_keeps_the_table(cenv, view):
 
 
 def test_default_image_size_and_pool_constructor():
-    from sims.calvin import make_env
+    from sims.calvin.env import make_env
     with make_env("calvin", "turn_on_led", max_steps=50) as e:
         obs = e.reset(0)
         assert obs["agentview"].shape == (200, 200, 3) and obs["wrist"].shape == (200, 200, 3)
@@ -214,7 +214,7 @@ def test_default_image_size_and_pool_constructor():
 
 @pytest.mark.parametrize("task", ["open_drawer", "turn_on_led"])
 def test_expert_solves_and_zero_actions_do_not(headless, task):
-    from sims.calvin_expert import run_episode
+    from sims.calvin.expert import run_episode
     e = headless(task)
     ok, steps, episode, reason = run_episode(e, seed=4, record=True)
     assert ok, reason
@@ -241,13 +241,13 @@ def test_installer_copies_idempotently_and_require_explains(tmp_path, monkeypatc
     paths = calvin_install.locate()
     assert paths.root == dest.resolve() and paths.tasks_yaml == dest.resolve() / "calvin" / "new_playtable_tasks.yaml"
     monkeypatch.setenv("CALVIN_ENV", str(tmp_path / "nowhere"))
-    with pytest.raises(calvin_install.CalvinNotInstalled, match=r"python -m sims.calvin_install") as e:
+    with pytest.raises(calvin_install.CalvinNotInstalled, match=r"python -m sims.calvin.install") as e:
         calvin_install.require()
     assert "\n" not in str(e.value)
 
 
 def test_installer_cli_skips_a_missing_source(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "sims.calvin_install", "--src", str(tmp_path / "none"), "--if-available",
+    r = subprocess.run([sys.executable, "-m", "sims.calvin.install", "--src", str(tmp_path / "none"), "--if-available",
                         "--dest", str(tmp_path / "d")], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "not found" in r.stdout
 

@@ -11,7 +11,7 @@ from conftest import calvin_or_skip
 
 calvin_or_skip()   # puts $CALVIN_ENV or the installed copy on sys.path; an error where a copy exists
 
-from sims.demos import DemoFile  # noqa: E402
+from formats.demos import DemoFile  # noqa: E402
 
 TASK = "turn_on_led"   # the expert's shortest task (~26 steps)
 SIZE = 56              # small renders (a multiple of 14: also the backbone input)
@@ -69,7 +69,7 @@ def test_coverage_stage_runs_the_calvin_expert(root):
 
 
 def test_demo_file_layout_and_states_rerender(demos):
-    from sims.calvin import CalvinEnv
+    from sims.calvin.env import CalvinEnv
     with DemoFile(demos) as f:
         assert f.keys == ["demo_0"] and f.language == "press the button to turn on the led light"
         assert f.env_args["type"] == "calvin" and f.image_convention == "opengl"
@@ -90,7 +90,7 @@ def test_demo_file_layout_and_states_rerender(demos):
 
 def test_render_stage_rerenders_calvin_demos_at_an_unseen_view(demos):
     from pipeline.render import main
-    from sims.demos import view_path
+    from formats.demos import view_path
     main(["--suite", "calvin", "--views", "unseen_left", "--data", str(demos.parent)])
     import h5py
     with h5py.File(view_path(demos, "unseen_left")) as f, DemoFile(demos) as df:
@@ -98,7 +98,7 @@ def test_render_stage_rerenders_calvin_demos_at_an_unseen_view(demos):
         assert f["data"].attrs["view"] == "unseen_left" and f["data"].attrs["camera_K"].shape == (3, 3)
         d = df.demo(0)
     assert imgs.shape == d.agentview.shape and np.abs(imgs.astype(int) - d.agentview).mean() > 5
-    from sims.calvin import CalvinEnv
+    from sims.calvin.env import CalvinEnv
     with CalvinEnv(TASK, image_size=SIZE) as env:                  # the simulator's frames at that view
         env.reset(0)
         env.set_view("unseen_left")
@@ -183,7 +183,7 @@ def write_split(split: Path, episodes, annotations, drop_key: str | None = None)
 
 def test_official_dataset_windows_become_demo_files(tmp_path):
     from pipeline.demos import DemosConfig, generate
-    from sims.calvin import full_state
+    from sims.calvin.env import full_state
     src = tmp_path / "task_D_D"
     annotations = [("open_drawer", (1, 4), "pull the drawer"), ("turn_on_led", (8, 12), "crosses a boundary"),
                    ("turn_on_led", (11, 14), "press the button"), ("open_drawer", (2, 6), "open the drawer"),
@@ -266,7 +266,7 @@ def test_oracle_backbone_on_calvin_stored_equals_live_and_evaluates(demos, root)
     from policy.backbones.oracle import CHANNELS
     from policy.checkpoint import load_checkpoint
     from policy.rollout import RolloutPolicy
-    from sims.calvin import CalvinEnv
+    from sims.calvin.env import CalvinEnv
     store_path = run(FeaturesConfig(suite="calvin", backbone="oracle", image_size=SIZE, artifacts=str(root)),
                      progress=False).path
     store = FeatureStore(store_path)

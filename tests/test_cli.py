@@ -10,7 +10,7 @@ import pytest
 
 from pipeline.__main__ import STAGES
 from pipeline.paths import REPO_ROOT
-from sims.demos import DemoFile, view_path
+from formats.demos import DemoFile, view_path
 
 
 def run(*args, env=None):

@@ -6,7 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
-from sims.demos import AtomicH5, DemoFile, DemoWriter, list_demo_files
+from formats.demos import AtomicH5, DemoFile, DemoWriter, list_demo_files
 
 
 def test_round_trip_keeps_every_field(demo_file, recorded_demo):

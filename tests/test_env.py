@@ -43,7 +43,7 @@ def test_success_is_reported_when_the_goal_holds(env):
 
 
 def test_original_view_is_the_scene_default_camera_exactly(env):
-    from sims.env import LiberoEnv
+    from sims.libero.env import LiberoEnv
     with LiberoEnv("object", 0, render=False) as fresh:  # the model as LIBERO builds it, untouched
         cid = fresh.sim.model.camera_name2id("agentview")
         pos, quat, fovy = (np.array(fresh.sim.model.cam_pos[cid]), np.array(fresh.sim.model.cam_quat[cid]),
@@ -89,7 +89,7 @@ def test_fovy_and_parametric_views(env):
 
 
 def test_two_envs_in_one_process_each_render_their_own_scene(env):
-    from sims.env import LiberoEnv
+    from sims.libero.env import LiberoEnv
     state = env.reset(0)["state"]
     before = env.render_camera(state)
     other = LiberoEnv("object", 1, image_size=128)
@@ -105,7 +105,7 @@ def test_two_envs_in_one_process_each_render_their_own_scene(env):
 def test_soft_reset_forgets_the_previous_episodes_grip(monkeypatch):
     """robosuite's gripper integrates its command and a soft reset keeps it; the pool workers' envs
     (hard_reset=False) would start every episode with the grip the previous one ended in."""
-    from sims.env import LiberoEnv
+    from sims.libero.env import LiberoEnv
     close = np.array([0, 0, 0, 0, 0, 0, 1.0])
 
     def reset_after_a_closed_grip(env):

@@ -9,8 +9,8 @@ from cache.dataset import TimestepBatches, to_torch
 from pipeline.eval import EvalConfig, evaluate
 from policy.checkpoint import load_checkpoint
 from policy.rollout import EpisodeActor, RolloutPolicy, TemporalAggregator
-from sims.demos import DemoFile
-from sims.env import LiberoEnv
+from formats.demos import DemoFile
+from sims.libero.env import LiberoEnv
 
 
 def test_live_tokens_of_a_rerendered_demo_frame_equal_the_cached_tokens(tiny_ckpt, tiny_store, cache_demo_dir, env):

@@ -6,7 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
-from sims.bddl_goals import Goal, Scene, order_goals, parse_goals
+from sims.libero.bddl_goals import Goal, Scene, order_goals, parse_goals
 
 TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"   # LIBERO-Object task 0
 
@@ -33,8 +33,8 @@ def test_object_geometry_from_collision_geoms(object_env):
 
 
 def test_expert_solves_object_task_without_rendering(object_env):
-    from sims.env import LiberoEnv
-    from sims.expert import run_episode
+    from sims.libero.env import LiberoEnv
+    from sims.libero.expert import run_episode
     with LiberoEnv("object", 0, render=False, hard_reset=False) as env:
         ok, steps, demo, reason = run_episode(env, 1, record=False)
         assert ok and reason is None and demo is None
@@ -44,7 +44,7 @@ def test_expert_solves_object_task_without_rendering(object_env):
 
 def test_noisy_demos_execute_the_noise_and_record_the_expert_label(env, monkeypatch):
     """DART: the executed action carries the noise, the recorded label is the expert's own action."""
-    from sims.expert import run_episode
+    from sims.libero.expert import run_episode
     executed = []
     step = env.step
     monkeypatch.setattr(env, "step", lambda a: (executed.append(np.array(a)), step(a))[1])
@@ -108,8 +108,8 @@ def test_demos_stage_writes_official_layout(two_demos, capsys):
 
 
 def test_replaying_recorded_actions_reaches_the_goal_at_the_last_step(two_demos):
-    from sims.demos import DemoFile
-    from sims.env import LiberoEnv
+    from formats.demos import DemoFile
+    from sims.libero.env import LiberoEnv
     path, _ = two_demos
     with DemoFile(path) as f:
         d = f.demo(1, images=False)
@@ -154,7 +154,7 @@ def _hopeless_run(tmp_path, n: int, max_tries=None):
     """The demos stage's bookkeeping (TaskRun, finish_try) fed failed tries, one at a time as one worker
     would: returns (the task run, the tries it asked for)."""
     from pipeline.demos import DemosConfig, TaskRun, finish_try, resolved
-    from sims.demos import demo_path
+    from formats.demos import demo_path
     from sims.suites import get_task
     cfg = resolved(DemosConfig(suite="object", tasks="0", n=n, max_tries=max_tries, workers=1))
     run = TaskRun(get_task("object", 0), demo_path(tmp_path / "demos", TASK), cfg)
@@ -198,7 +198,7 @@ def test_a_task_that_gives_up_after_some_successes_keeps_them_and_a_rerun_resume
     import copy
 
     from pipeline.demos import DemosConfig, TaskRun, finish_try, resolved
-    from sims.demos import DemoFile, DemoWriter, demo_path
+    from formats.demos import DemoFile, DemoWriter, demo_path
     from sims.suites import get_task
     out = tmp_path / "demos"
 
@@ -246,14 +246,14 @@ class _StubEnv:
 
 
 def _stub_expert():
-    from sims.expert import Expert
+    from sims.libero.expert import Expert
     ex = Expert.__new__(Expert)
     ex.env, ex.log = _StubEnv(), []
     return ex
 
 
 def test_drawer_push_rotation_leans_the_hand_toward_the_push():
-    from sims.expert import PUSH_LEAN
+    from sims.libero.expert import PUSH_LEAN
     ex = _stub_expert()
     m = np.array([1.0, 0.0])
     R = ex._lean_rot(m, PUSH_LEAN)
@@ -266,7 +266,7 @@ def test_drawer_push_rotation_leans_the_hand_toward_the_push():
 def test_across_grasp_turns_away_from_a_neighbour_that_blocks_the_hand():
     """A round can whose default yaw puts the open hand on a neighbour is taken at a clear yaw; with
     every yaw blocked the grasp is raised instead (never below the support)."""
-    from sims.bddl_goals import Shape
+    from sims.libero.bddl_goals import Shape
     ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
     ring = np.c_[0.03 * np.cos(ang), 0.03 * np.sin(ang)]
     pts = np.r_[np.c_[ring, np.full(16, 0.90)], np.c_[ring, np.full(16, 1.00)]]
@@ -289,8 +289,8 @@ def test_across_grasp_turns_away_from_a_neighbour_that_blocks_the_hand():
 def test_push_goes_inside_a_dish_and_behind_a_flat_box():
     """A dish (floor below its rim: a plate) is pushed from inside, so the hand needs no room beside
     it; an object without a rim is pushed from behind. A push that never gets there gives up."""
-    from sims.bddl_goals import Goal, Shape
-    from sims.expert import ExpertFailure
+    from sims.libero.bddl_goals import Goal, Shape
+    from sims.libero.expert import ExpertFailure
     pts = np.array([[x, y, z] for x in (-0.07, 0.07) for y in (-0.07, 0.07) for z in (0.90, 0.92)])
     chosen = []
 
@@ -327,7 +327,7 @@ def test_object_under_the_opening_drawer_is_pushed_out_first():
     """A bowl that the pulled-out drawer would overhang is pushed out of the drawer's swept footprint
     (grown by the palm's reach) through its nearest side before the drawer is opened; one clear of
     it, or standing higher than the drawer's bottom, is left alone."""
-    from sims.bddl_goals import Joint, Shape
+    from sims.libero.bddl_goals import Joint, Shape
     drawer = np.array([[x, y, z] for x in (-0.07, 0.15) for y in (-0.33, -0.13) for z in (1.05, 1.12)])
     bowl_at = {"bowl_1": np.array([-0.08, 0.01, 0.90])}
 
@@ -389,8 +389,8 @@ def test_placing_on_a_fixture_region_aims_at_its_top_and_centre(task, subject, r
     open and the pot goes to its centre (the floor under it made every spot read as covered, and the
     'least covered' corner let the moka pot topple, Long task 2 at 30/50). The wine rack's bars cover
     every spot of its cradle: the fallback is the region's centre, not a spot 1 cm off it."""
-    from sims.env import LiberoEnv
-    from sims.expert import Expert, reset_env
+    from sims.libero.env import LiberoEnv
+    from sims.libero.expert import Expert, reset_env
     env = LiberoEnv("goal", task, render=False)
     try:
         reset_env(env, 0, 1)
@@ -415,8 +415,8 @@ def test_mug_goes_into_the_microwave_by_its_handle_and_the_door_is_pushed_shut(o
     """LIBERO-Long task 9: the cavity (floor 0.944, roof 1.088) opens toward -y, the roof's edge 10 cm
     out from the region's centre; a basket open from above is not roofed. The whole task from init
     state 0: the mug inside and the door shut (it was 0/50 before the sideways insertion and the swing)."""
-    from sims.env import LiberoEnv
-    from sims.expert import Expert, reset_env, run_episode
+    from sims.libero.env import LiberoEnv
+    from sims.libero.expert import Expert, reset_env, run_episode
     basket = Expert(object_env)
     basket.reset()
     assert basket._roofed_opening(basket.scene.goals[0]) is None
@@ -438,8 +438,8 @@ def test_mug_goes_into_the_microwave_by_its_handle_and_the_door_is_pushed_shut(o
 def _expert_episode(suite: str, task: int, init: int):
     """The expert from init state `init` as coverage runs it (reset seed drawn from the init state's
     rng): (success, the expert with its log)."""
-    from sims.env import LiberoEnv
-    from sims.expert import Expert, reset_env
+    from sims.libero.env import LiberoEnv
+    from sims.libero.expert import Expert, reset_env
     env = LiberoEnv(suite, task, render=False)
     try:
         obs = reset_env(env, init, int(np.random.default_rng(init).integers(2**31 - 1)))

@@ -14,7 +14,7 @@ from cache.store import FeatureStore, StoreMismatchError
 from pipeline.features import IMAGE_PREPROCESS_ID, FeaturesConfig, run, store_name
 from pipeline.paths import REPO_ROOT
 from policy.preprocess import resize_frames
-from sims.demos import DemoFile
+from formats.demos import DemoFile
 
 from conftest import LENGTHS
 

@@ -11,8 +11,8 @@ import torch
 from cache.store import FeatureStore
 from conftest import train_run
 from policy.checkpoint import build_from_checkpoint, load_checkpoint
-from sims.demos import DemoFile, list_demo_files
-from sims.privileged import object_state, object_state_layout, position_offsets
+from formats.demos import DemoFile, list_demo_files
+from sims.libero.privileged import object_state, object_state_layout, position_offsets
 
 
 def test_object_state_layout_reads_object_poses_from_the_flat_state(object_env):
@@ -136,7 +136,7 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     run_check(cfg, ["--tasks", "0"], progress=False)
     assert json.loads((root / "times.json").read_text()) == first
     # digests of what the trainings read: equal on the rerun, changed by one action moved 1e-3
-    from sims.demos import demo_path, trajectory_digest
+    from formats.demos import demo_path, trajectory_digest
     digests = json.loads((root / "summary.json").read_text())["digests"]
     assert digests == summary["digests"] and "Digests (two runs with equal digests" in text
     (task, digest), = digests["demos"].items()

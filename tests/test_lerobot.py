@@ -1,4 +1,4 @@
-"""LeRobot v3.0 import / export (sims/lerobot.py, make import / export / download), on tiny datasets the
+"""LeRobot v3.0 import / export (formats/lerobot.py, make import / export / download), on tiny datasets the
 tests write themselves: two LIBERO-Object tasks, two or three short episodes each, 32-64 px."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from sims.demos import Demo, DemoFile, DemoWriter, demo_path
+from formats.demos import Demo, DemoFile, DemoWriter, demo_path
 from sims.suites import list_tasks
 
 S = 48          # demo image size of the round trips
@@ -50,14 +50,14 @@ def demos_dir(tmp_path_factory, tasks):
 
 
 def export(demos_dir, tasks, out, encoding, **kw):
-    from sims.lerobot import export_demos
+    from formats.lerobot import export_demos
     files = [(demo_path(demos_dir, t.name), t.language) for t in tasks]
     return export_demos(files, out, ["original"], encoding=encoding, progress=False, **kw)
 
 
 def run_import(src, out, suite="object", tasks_spec=None, size=S, **kw):
     from policy.preprocess import resize_frames
-    from sims.lerobot import ImportOptions, LeRobotDataset, import_dataset, plan_import
+    from formats.lerobot import ImportOptions, LeRobotDataset, import_dataset, plan_import
     opts = ImportOptions(image_size=size, **kw)
     plan = plan_import(LeRobotDataset(src), str(src), lambda s: Path(out), suite, tasks_spec, opts)
     return plan, import_dataset(plan, resize_frames, opts, progress=False)
@@ -121,7 +121,7 @@ def test_export_import_roundtrip(exported, demos_dir, tasks, tmp_path, encoding)
                     d = np.abs(va[None] - vb[:, None]).mean(axis=(2, 3, 4))      # [decoded, source]
                     assert (d.argmin(axis=1) == np.arange(len(va))).all(), (view, d.round(1))
                 assert db.states.shape == (len(da), t.init_states().shape[1]) and np.isnan(db.states).all()
-                from sims.conventions import quat_xyzw_to_axis_angle
+                from common.conventions import quat_xyzw_to_axis_angle
                 assert np.allclose(quat_xyzw_to_axis_angle(db.robot_states[:, 5:9]), db.ee_states[:, 3:])
                 assert np.array_equal(db.robot_states[:, :2], db.gripper_states)
         with h5py.File(demo_path(tmp_path / "imported", t.name)) as f:
@@ -132,7 +132,7 @@ def test_export_import_roundtrip(exported, demos_dir, tasks, tmp_path, encoding)
 
 def test_reexport_of_import_is_bit_equal(exported, tmp_path, tasks):
     """import -> export (PNG) -> import gives the same arrays bit for bit (float32 values survive)."""
-    from sims.lerobot import export_demos
+    from formats.lerobot import export_demos
     _, r1 = run_import(exported["png"], tmp_path / "a")
     files = [(demo_path(tmp_path / "a", t.name), t.language) for t in tasks]
     export_demos(files, tmp_path / "again", ["original"], encoding="png", progress=False)
@@ -148,7 +148,7 @@ def test_reexport_of_import_is_bit_equal(exported, tmp_path, tasks):
 def test_several_files_and_subset(demos_dir, tasks, tmp_path):
     """Tiny file limits: every episode in its own data file, several video files (indices followed);
     TASKS= imports one task only; a rerun skips the complete file."""
-    from sims.lerobot import LeRobotDataset
+    from formats.lerobot import LeRobotDataset
     src = export(demos_dir, tasks, tmp_path / "split", "av1", data_file_mb=1e-6, video_file_mb=1e-6).path
     ds = LeRobotDataset(src)
     assert len({e.data_file for e in ds.episodes}) == 4
@@ -168,7 +168,7 @@ def test_writer_keeps_float32_source(tmp_path, tasks):
     float64 ones are written as float64."""
     import pyarrow as pa
     import pyarrow.parquet as pq
-    from sims.lerobot import CAMERA_KEY, WRIST_KEY, LeRobotWriter
+    from formats.lerobot import CAMERA_KEY, WRIST_KEY, LeRobotWriter
     rng = np.random.default_rng(5)
     img = rng.integers(0, 256, (3, 16, 16, 3), dtype=np.uint8)
     for dtype in (np.float32, np.float64):
@@ -186,7 +186,7 @@ def test_writer_keeps_float32_source(tmp_path, tasks):
 
 
 def test_export_accepts_writer_limits(tmp_path):
-    from sims.lerobot import LeRobotWriter
+    from formats.lerobot import LeRobotWriter
     with pytest.raises(ValueError):
         LeRobotWriter(tmp_path / "x", 20, {"observation.images.image": (32, 32)}, encoding="vp9")
 
@@ -255,7 +255,7 @@ def _nothing_written(folder: Path) -> None:
 
 
 def test_missing_info_json(exported, tmp_path):
-    from sims.lerobot import LeRobotDataset
+    from formats.lerobot import LeRobotDataset
     src = _copy(exported["png"], tmp_path / "ds")
     (src / "meta/info.json").unlink()
     with pytest.raises(FileNotFoundError) as e:
@@ -303,7 +303,7 @@ def test_video_shorter_than_episodes(exported, tmp_path):
 def test_video_ends_early_while_decoding(exported, tmp_path):
     """A container whose index claims more frames than it decodes: the decode error removes every
     partly written file."""
-    from sims.lerobot import VideoCursor
+    from formats.lerobot import VideoCursor
     mp4 = exported["h264"] / "videos/observation.images.image/chunk-000/file-000.mp4"
     whole = VideoCursor(20).read(mp4, 0, 2 * sum(LENGTHS))                      # one sequential decode
     for ahead in (VideoCursor.SEEK_AHEAD, 4):                  # 4: the 11-frame gap below seeks instead
@@ -385,7 +385,7 @@ def test_existing_other_file_is_not_replaced(exported, demos_dir, tmp_path, task
 
 
 def test_export_refuses_existing_output_and_missing_view(exported, demos_dir, tasks, tmp_path):
-    from sims.lerobot import export_demos
+    from formats.lerobot import export_demos
     files = [(demo_path(demos_dir, t.name), t.language) for t in tasks]
     with pytest.raises(ValueError) as e:
         export_demos(files, exported["png"], ["original"], encoding="png", progress=False)
@@ -399,9 +399,9 @@ def test_export_refuses_existing_output_and_missing_view(exported, demos_dir, ta
 def test_export_with_rendered_view(demos_dir, tasks, tmp_path):
     """A view file (as make render writes it) becomes observation.images.image_<view>; importing that key
     as the agentview gives the view's frames back."""
-    from sims.conventions import upright
-    from sims.demos import view_path
-    from sims.lerobot import export_demos
+    from common.conventions import upright
+    from formats.demos import view_path
+    from formats.lerobot import export_demos
     folder = _copy(demos_dir, tmp_path / "demos")
     for t in tasks:
         f = demo_path(folder, t.name)
@@ -502,7 +502,7 @@ def test_hub_import_fetches_what_it_needs(layout, demos_dir, exported, tasks, tm
     task_index names each episode's task, and nothing more (they hold the images too)."""
     import pyarrow.parquet as pq
     from pipeline.import_data import ImportConfig, run
-    from sims.lerobot import LeRobotDataset
+    from formats.lerobot import LeRobotDataset
     if layout == "tasks_column":
         src = export(demos_dir, tasks, tmp_path / "src", "h264", data_file_mb=1e-6, video_file_mb=1e-6).path
         ds = LeRobotDataset(src)
@@ -549,7 +549,7 @@ def test_download_links_files_where_features_look(tmp_path, monkeypatch, tasks):
     from cache.store import FeatureStore
     from pipeline.download import DownloadConfig, run
     from pipeline.features import FeaturesConfig, run as features
-    from sims.lerobot import LIBERO_HF_REPO
+    from formats.lerobot import LIBERO_HF_REPO
     calls, long_tasks = [], list_tasks("long")
 
     def fake_snapshot(repo_id, repo_type, local_dir, allow_patterns, **kw):

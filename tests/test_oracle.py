@@ -174,8 +174,8 @@ def test_stored_tokens_equal_the_live_path_exactly(oracle_store, oracle_ckpt, ca
     from cache.store import FeatureStore
     from policy.checkpoint import load_checkpoint
     from policy.rollout import RolloutPolicy
-    from sims.demos import DemoFile
-    from sims.env import LiberoEnv
+    from formats.demos import DemoFile
+    from sims.libero.env import LiberoEnv
     store = FeatureStore(oracle_store)
     fp = store.fingerprint
     assert fp["backbone"]["weights"] == "oracle:v2" and (store.V, store.L, store.P, store.C) == (2, 1, 81, 25)
@@ -256,9 +256,9 @@ def aiming_demos(object_env, tmp_path_factory):
     """24 short demos from `wide` placements (seeds 0-23) of LIBERO-Object task 0: the hand holds still at
     its start and every label aims it at the soup can, xyz = 3 x (can - hand): the right action is a
     function of where the can is, which only an observation can tell (the hand's start is the same in all)."""
-    from sims.demos import DemoWriter, demo_path
-    from sims.placement import initial_state
-    from sims.record import Recorder
+    from formats.demos import DemoWriter, demo_path
+    from sims.libero.placement import initial_state
+    from sims.libero.record import Recorder
     env = object_env
     env.set_view("original")
     m = env.sim.model._model

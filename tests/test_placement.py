@@ -1,4 +1,4 @@
-"""Placement modes (sims/placement.py) on LIBERO-Object task 0: determinism, spread, bounds, rest.
+"""Placement modes (sims/libero/placement.py) on LIBERO-Object task 0: determinism, spread, bounds, rest.
 
 One non-rendering, soft-reset env for the module (building one costs ~10 s here; a soft reset is
 what the demo and coverage stages use and takes ~0.1 s instead of ~5 s for a hard one).
@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from sims import placement as P
+from sims.libero import placement as P
 
 TARGET, BASKET = "alphabet_soup_1", "basket_1"
 WIDE_SEEDS = range(8)
@@ -23,7 +23,7 @@ def env():
     """Built with numpy's RNG seeded: constructing the env compiles the model from the XML and runs
     LIBERO's reset once, which gives test_soft_reset_draws_what_a_hard_reset_draws a model-rebuild
     draw for free (`env.ctor_state`)."""
-    from sims.env import LiberoEnv
+    from sims.libero.env import LiberoEnv
     with P._numpy_seeded(CTOR_SEED):
         env = LiberoEnv("object", 0, render=False, hard_reset=False)
     env.ctor_state = env.sim_state()
@@ -157,7 +157,7 @@ def test_a_wide_demo_records_its_placement_seed_and_poses_and_training_reads_the
     the features stage collects the seed that evaluation then keeps clear of."""
     from pipeline.demos import attempt
     from pipeline.features import demo_placements
-    from sims.demos import DemoFile
+    from formats.demos import DemoFile
     part = tmp_path / f"{env.task.name}_demo.hdf5"
     from sims.pool import drop_env
     try:

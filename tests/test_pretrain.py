@@ -1,4 +1,4 @@
-"""Pretraining a small VGGT here (sims/multiview.py, policy/backbones/pretraining.py, pretrain_run.py,
+"""Pretraining a small VGGT here (sims/libero/multiview.py, policy/backbones/pretraining.py, pretrain_run.py,
 pipeline/pretrain.py, backbone_eval.py): the ground-truth conventions, the held-out cameras and scenes,
 the normalisation, that the loss falls and beats the trivial predictor, exact resume, that the saved
 aggregator loads as a backbone with the same tokens, and the one-line refusals."""
@@ -21,7 +21,7 @@ VISUAL = np.array([0, 1, 0, 0, 0, 0], dtype=np.uint8)   # robosuite: visual geom
 @pytest.fixture(scope="module")
 def mv_env():
     """LIBERO-Object task 2 (not a held-out task), 126 px, no RGB on steps."""
-    from sims.env import LiberoEnv
+    from sims.libero.env import LiberoEnv
     env = LiberoEnv("object", 2, image_size=SIZE, rgb=False, hard_reset=False)
     env.reset(0)
     yield env
@@ -42,7 +42,7 @@ def test_lifted_pixels_of_a_drawn_camera_land_on_the_surface_mujoco_reports(mv_e
     """A set's depth + K + world_from_camera, for the agentview, the wrist and two drawn cameras: pixels lifted
     with their depth lie on the point mj_ray hits through the pixel centre (an independent distance):
     95% within 5 mm, median within 1 mm (measured: median 0.1-0.2 mm)."""
-    from sims import multiview as mv
+    from sims.libero import multiview as mv
     rng = np.random.default_rng(3)
     state = mv_env.sim_state().copy()
     s = mv.render_set(mv_env, state, ["original", mv.WRIST, *mv.draw_views(mv_env, rng, 2)], SIZE)
@@ -74,7 +74,7 @@ def test_lifted_pixels_of_a_drawn_camera_land_on_the_surface_mujoco_reports(mv_e
 def test_no_drawn_camera_comes_within_10_degrees_of_an_evaluation_view(mv_env):
     """500 drawn cameras, their angles measured from the camera poses: none within 10 deg in azimuth and
     elevation of unseen_left/right/high or an Adapt3R view; and the check does refuse a camera next to one."""
-    from sims import multiview as mv
+    from sims.libero import multiview as mv
     from sims.views import View
     ref = mv.reference_angles(mv_env)
     assert set(ref) == {"unseen_left", "unseen_right", "unseen_high", "adapt3r_small", "adapt3r_medium", "adapt3r_large"}

@@ -6,7 +6,7 @@ import pytest
 from pipeline.report import ReportConfig, report
 from pipeline.results import rate_cell
 from pipeline.stats import paired_difference
-from sims.env import LiberoEnv
+from sims.libero.env import LiberoEnv
 
 
 INPUTS = {"geoaware": ["tokens"], "baku": ["images"], "evo0": ["images", "tokens"], "blind": [], "state": ["state"]}

@@ -24,7 +24,7 @@ from typing import Iterable, Sequence
 
 import torch
 
-from sims.files import sha256_file
+from common.files import sha256_file
 
 from ..weights_id import parse_weights_id, weights_tag  # noqa: F401 (re-exported by policy.backbones)
 
@@ -150,7 +150,7 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, torch.Tensor]:
 
 
 def file_sha256(path: str | os.PathLike, use_cache: bool = True) -> str:
-    """Hex sha256 of a checkpoint file (sims.files.sha256_file: cached in a `<path>.sha256` sidecar)."""
+    """Hex sha256 of a checkpoint file (common.files.sha256_file: cached in a `<path>.sha256` sidecar)."""
     return sha256_file(path, use_cache)
 
 

@@ -1,6 +1,6 @@
 """The pretraining run: multi-view sets in memory, the training loop (exact resume), the saved backbone.
 
-    sets = load_sets(folder)                       # every shard of sims/multiview (npz)
+    sets = load_sets(folder)                       # every shard of sims/libero/multiview (npz)
     run = Pretrainer(cfg, sets, out_dir); run.run()
 
 `out_dir` (`$ARTIFACTS/backbones/<name>/`) holds after a run: `aggregator.safetensors` (the aggregator
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sims.files import atomic_path, write_json
+from common.files import atomic_path, write_json
 
 from .pretraining import PretrainModel, Target, normalise, total_loss
 from .vggt import CONFIGS, VGGTConfig

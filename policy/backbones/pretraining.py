@@ -16,7 +16,7 @@ Facts: ../shared/docs/pretraining.md (VGGT paper and release). What is kept and 
   MLP to a 14 x 14 x 2 patch of (log depth, confidence), pixel-shuffled to full size, then a residual
   3 x 3 conv pair that also sees the image; depth = exp, confidence = 1 + exp (as VGGT).
 * **Segmentation head** (the stand-in for DINOv2's semantics): a linear map of each last-layer patch
-  token to the class fractions of its 14 x 14 pixels (sims/multiview.categories), soft cross-entropy.
+  token to the class fractions of its 14 x 14 pixels (sims/libero/multiview.categories), soft cross-entropy.
 * **Losses**: total = 5 x camera + depth + seg_weight x segmentation. Camera: L1 on T, R and
   0.5 x FoV (the release's weights). Depth: |d - d_gt| c - 0.2 log c over valid pixels, plus the
   confidence-weighted gradient of the depth error at 3 scales.

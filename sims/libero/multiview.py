@@ -17,8 +17,8 @@ view pivot, where the default optical axis meets the table) of a named evaluatio
 `original` (the family's unseen views and the Adapt3R presets): `check_camera_held_out` measures the
 angles from the camera poses themselves, so it holds for offset views too.
 
-States come from a scene drawn with the wide placement (sims/placement.py) and from the scripted
-expert's episode from it (sims/expert.py), every `stride` steps, so the arm, grasped objects and open
+States come from a scene drawn with the wide placement (sims/libero/placement.py) and from the scripted
+expert's episode from it (sims/libero/expert.py), every `stride` steps, so the arm, grasped objects and open
 drawers appear. Everything is a function of (task, seed): `episode_sets`.
 """
 from __future__ import annotations
@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .conventions import MOVABLE_CAMERA
-from .views import ADAPT3R, View, named_views
+from common.conventions import MOVABLE_CAMERA
+from sims.views import ADAPT3R, View, named_views
 
 MIN_ANGLE_DEG = 10.0
 WRIST = "wrist"
@@ -179,8 +179,8 @@ def render_set(env, state: np.ndarray, views: list, size: int) -> ViewSet:
 def episode_states(env, seed: int, n_states: int, stride: int, max_steps: int = 400) -> list[np.ndarray]:
     """Flat states of one episode: the wide-placement scene of `seed`, then the scripted expert's
     episode from it every `stride` steps (fewer when it ends early), `n_states` in all at most."""
-    from .expert import Expert, reset_env
-    from .placement import PlacementError, sample_placement
+    from sims.libero.expert import Expert, reset_env
+    from sims.libero.placement import PlacementError, sample_placement
     for k in range(PLACEMENT_TRIES):      # a crowded scene may have no wide layout for a seed: the next seed
         try:
             p = sample_placement(env, "wide", seed + k)

@@ -13,10 +13,10 @@ the `task_D_D` folder itself, which means its `training` split):
     lang_annotations/auto_lang_ann.npy   a pickled dict: language.ann (instructions), language.task (task ids),
                                       info.indx ([(start, end), ...] annotated windows, inclusive)
 
-Every annotated window of one of the 8 tasks (`sims.calvin.TASKS`, by CALVIN's own task ids) that lies
+Every annotated window of one of the 8 tasks (`sims.calvin.env.TASKS`, by CALVIN's own task ids) that lies
 inside one recorded episode becomes a demo, in the order of the annotation file, at most `n` per task.
 A demo holds, per frame: `rel_actions` as actions (the action space `CalvinEnv.step` takes), the
-47-D state `sims.calvin.full_state(robot_obs ++ scene_obs)` (fingers at half the opening width, the
+47-D state `sims.calvin.env.full_state(robot_obs ++ scene_obs)` (fingers at half the opening width, the
 controller's target = the TCP pose: `render_state` re-renders it, so `make render SUITE=calvin`
 works on imported demos too), the static camera as agentview (resized to `image_size` if it differs,
 INTER_AREA) and the gripper camera as wrist (84 px resized to `image_size`, bilinear, as `CalvinEnv`
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .conventions import ACTION_DIM
+from common.conventions import ACTION_DIM
 
 ANNOTATIONS = Path("lang_annotations") / "auto_lang_ann.npy"
 EPISODES = "ep_start_end_ids.npy"
@@ -114,9 +114,9 @@ def _resize(img: np.ndarray, size: int, interpolation: str) -> np.ndarray:
 
 
 def window_demo(split: Path, start: int, end: int, image_size: int):
-    """Frames start..end (inclusive) of the split -> a `sims.demos.Demo` (see the module docstring)."""
-    from .calvin import full_state
-    from .record import calvin_demo
+    """Frames start..end (inclusive) of the split -> a `formats.demos.Demo` (see the module docstring)."""
+    from sims.calvin.env import full_state
+    from sims.calvin.record import calvin_demo
     frames = [_frame(split, j) for j in range(start, end + 1)]
     where = f"{split}: frames {start}..{end}"
     for k, shape in (("robot_obs", (15,)), ("scene_obs", (24,)), ("rel_actions", (ACTION_DIM,))):
@@ -140,8 +140,8 @@ def import_demos(src: str | Path, out_dir: str | Path, tasks, n: int = 50, image
     """Write `<out_dir>/<task>_demo.hdf5` for each task (CalvinTask or name) from the official dataset at
     `src`, at most n demos each; a complete file with the same windows is kept. Raises ValueError naming
     every requested task without a single annotated window."""
-    from .calvin import get_task
-    from .demos import DemoFile, DemoWriter, demo_path
+    from sims.calvin.env import get_task
+    from formats.demos import DemoFile, DemoWriter, demo_path
     if n < 1:
         raise ValueError(f"--n must be at least 1, got {n}")
     split = find_split(src)

@@ -22,7 +22,7 @@ The v3.0 layout (huggingface/lerobot, `src/lerobot/datasets/utils.py`; docs/data
 LeRobot's LIBERO conversions (`lerobot/libero`: AV1 video; `HuggingFaceVLA/libero`: PNG in the table) name
 the cameras `observation.images.image` (agentview) and `observation.images.image2` (wrist), 256 x 256,
 hold the 8-D `observation.state` (eef position, axis-angle, gripper qpos: our proprio) and the 7-D
-`action`, and store LIBERO's raw renders rotated 180 degrees (`sims.conventions.rot180`).
+`action`, and store LIBERO's raw renders rotated 180 degrees (`common.conventions.rot180`).
 
 Imported demo files carry `data.attrs["source"] = "lerobot:<dataset>"`. LeRobot datasets hold no
 simulator states: the `states` dataset of an imported demo is NaN (the width of the task's MuJoCo state,
@@ -51,9 +51,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .conventions import ACTION_DIM, PROPRIO_DIM, upright
-from .demos import Demo, DemoFile, DemoWriter, demo_path, view_path
-from .files import atomic_path
+from common.conventions import ACTION_DIM, PROPRIO_DIM, upright
+from formats.demos import Demo, DemoFile, DemoWriter, demo_path, view_path
+from common.files import atomic_path
 
 SUPPORTED_VERSIONS = ("v3.0",)
 CODEBASE_VERSION = "v3.0"
@@ -455,7 +455,7 @@ def match_tasks(instructions: list[str], suite: str | None) -> dict[str, "object
     """instruction -> LIBERO Task (sims.suites.Task). `suite` None: the suites LeRobot's LIBERO
     conversions hold (spatial, object, goal, long), then 90. An instruction of no LIBERO task is an error
     listing close matches; one matching several tasks of the chosen suites is an error too."""
-    from .suites import get_suite, list_tasks
+    from sims.suites import get_suite, list_tasks
     order = list(MAIN_SUITES) + ["90"]
     chosen = [get_suite(suite).name] if suite else order
     every: dict[str, list] = {}
@@ -492,7 +492,7 @@ def state_width(task) -> int:
 
 
 def axis_angle_to_quat_xyzw(aa: np.ndarray) -> np.ndarray:
-    """Inverse of sims.conventions.quat_xyzw_to_axis_angle (angles in [0, 2 pi], no sign flip)."""
+    """Inverse of common.conventions.quat_xyzw_to_axis_angle (angles in [0, 2 pi], no sign flip)."""
     aa = np.asarray(aa, np.float64)
     angle = np.linalg.norm(aa, axis=-1)
     safe = angle > 1e-12
@@ -551,7 +551,7 @@ def plan_import(ds: LeRobotDataset, source: str, out_dir: Callable[[str], Path],
     """Which episodes go to which LIBERO demo file; every check that needs no decoding (keys, shapes,
     tasks, files, video lengths, existing outputs) runs here, before anything is written.
     `check_files` False: metadata only (a Hub dataset whose data files are not fetched yet)."""
-    from .suites import parse_tasks
+    from sims.suites import parse_tasks
     opts = opts or ImportOptions()
     if opts.rotate not in (0, 180):
         raise ValueError(f"--rotate {opts.rotate}: valid: 0, 180")

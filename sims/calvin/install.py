@@ -1,6 +1,6 @@
 """Install CALVIN's simulator (mees/calvin_env) into the virtualenv, and find it at run time.
 
-    python -m sims.calvin_install [--src DIR] [--dest DIR] [--if-available] [--force]
+    python -m sims.calvin.install [--src DIR] [--dest DIR] [--if-available] [--force]
 
 What it does (idempotent: a second run with the same source is a no-op):
 
@@ -34,7 +34,7 @@ import sysconfig
 from dataclasses import dataclass
 from pathlib import Path
 
-from .files import atomic_path, write_text
+from common.files import atomic_path, write_text
 
 ROOT = Path(__file__).resolve().parent.parent
 UPSTREAM_COMMIT = "797142c"          # mees/calvin_env commit of shared/third_party/calvin_env
@@ -48,7 +48,7 @@ CALVIN_FILES = {
     "new_playtable.yaml": "calvin_models/conf/annotations/new_playtable.yaml",
     "new_playtable_validation.yaml": "calvin_models/conf/annotations/new_playtable_validation.yaml",
 }
-INSTALL_HINT = ("run `python -m sims.calvin_install` (part of `make setup`), or set CALVIN_ENV to a clone "
+INSTALL_HINT = ("run `python -m sims.calvin.install` (part of `make setup`), or set CALVIN_ENV to a clone "
                 "of mees/calvin_env with its data/")
 
 
@@ -220,7 +220,7 @@ def install(src: Path, dest: Path, force: bool = False, calvin_src: Path | None 
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sims.calvin_install", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m sims.calvin.install", description=__doc__.split("\n\n")[0])
     ap.add_argument("--src", type=Path, default=None,
                     help="calvin_env checkout with data/ (default: shared/third_party/calvin_env)")
     ap.add_argument("--calvin-src", type=Path, default=None, help="mees/calvin files (default: <src>/../calvin)")

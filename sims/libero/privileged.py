@@ -60,7 +60,7 @@ def task_layout(suite: str, task: int) -> tuple[tuple[int, ...], int, tuple[int,
     non-robot joint. Why not every object: over `wide` placements the distractors move too, and 50
     demos per task are few enough that a control fed their poses memorises demos by them (validation
     loss no better than the blind control's, issue 14)."""
-    from .env import LiberoEnv
+    from sims.libero.env import LiberoEnv
     env = LiberoEnv(suite, task, render=False)
     try:
         model = env.sim.model

@@ -25,7 +25,7 @@ VIEW_ORDER = tuple(c[2] for c in CAMERAS)
 HDF5_IMAGE_KEY = dict(zip(VIEW_ORDER, HDF5_IMAGE_KEYS))   # short name -> obs/<key> in LIBERO's HDF5 files
 MOVABLE_CAMERA = "agentview"  # only this camera moves with a view; the wrist camera never does
 
-# Placement seeds (sampled / wide scenes, sims/placement.py): demo try k uses seed k, below this;
+# Placement seeds (sampled / wide scenes, sims/libero/placement.py): demo try k uses seed k, below this;
 # evaluation seeds start here, so an evaluation never starts from a training demo's scene.
 EVAL_SEED_START = 100_000
 

@@ -1,12 +1,12 @@
-"""A scripted expert for the 8 CALVIN env-D tasks of `sims.calvin`, from privileged PyBullet state.
+"""A scripted expert for the 8 CALVIN env-D tasks of `sims.calvin.env`, from privileged PyBullet state.
 
     env = CalvinEnv("open_drawer", render=False)
-    ok, steps, demo, reason = run_episode(env, seed=3)      # demo: a sims.demos.Demo with record=True
+    ok, steps, demo, reason = run_episode(env, seed=3)      # demo: a formats.demos.Demo with record=True
 
     expert = CalvinExpert(env); obs = env.reset(3); expert.reset()
     while not done: obs, success, done = env.step(expert.act(obs))
 
-    python -m sims.calvin_expert [--tasks open_drawer,turn_on_led] [--episodes 50] [--json out.json]
+    python -m sims.calvin.expert [--tasks open_drawer,turn_on_led] [--episodes 50] [--json out.json]
 
 Every skill is a generator yielding one CALVIN rel action (7,) per step, closed loop: each step it
 re-reads the fixture's joint (so its handle's current world position) and the robot. Fixture features
@@ -42,8 +42,8 @@ import time
 
 import numpy as np
 
-from .calvin import GRIPPER_CLOSE, GRIPPER_OPEN, TASKS, CalvinEnv
-from .files import write_json
+from sims.calvin.env import GRIPPER_CLOSE, GRIPPER_OPEN, TASKS, CalvinEnv
+from common.files import write_json
 
 # ---- env D fixture geometry (table frame = world; joint at 0) ---------------------------------------
 # Collision shapes of calvin_table_D (global scaling 0.8), probed with PyBullet ray tests; they differ
@@ -225,7 +225,7 @@ class CalvinExpert:
 
     # ---- skills -----------------------------------------------------------------------------
     def _open_drawer(self):
-        from .calvin import DRAWER
+        from sims.calvin.env import DRAWER
         yaw = _wrap(self.orn0[2] - math.pi / 2)       # fingers close along y, across the handle block
         start = self.scene0[DRAWER]
         mid_y = (DRAWER_HANDLE_Y[0] + DRAWER_HANDLE_Y[1]) / 2
@@ -261,7 +261,7 @@ class CalvinExpert:
         return float(cands[int(np.argmax(np.round(gap, 3)))])
 
     def _close_drawer(self):
-        from .calvin import DRAWER
+        from sims.calvin.env import DRAWER
         start = self.scene0[DRAWER]
         front = lambda: self._feature(  # noqa: E731
             [DRAWER_HANDLE_X, DRAWER_HANDLE_Y[0], 0.0], "drawer_link", DRAWER)[1]
@@ -279,7 +279,7 @@ class CalvinExpert:
         yield from self.move([x, self.tcp[1] - 0.05, z], GRIPPER_CLOSE, None, tol=0.01)
 
     def _slide(self, direction: float):
-        from .calvin import SLIDER
+        from sims.calvin.env import SLIDER
         start = self.scene0[SLIDER]
         handle_x = lambda: self._feature([SLIDE_HANDLE_X, 0, 0], "slide_link", SLIDER)[0]  # noqa: E731
         y = SLIDE_HANDLE_FRONT[0] + 0.024 - (TIP_Y[0] + TIP_Y[1]) / 2   # fingers across the handle's front 2.3 cm
@@ -305,7 +305,7 @@ class CalvinExpert:
         yield from self._slide(-1)
 
     def _switch(self, up: bool):
-        from .calvin import LIGHTBULB, SWITCH
+        from sims.calvin.env import LIGHTBULB, SWITCH
         d = self._axis("switch_link", SWITCH)          # the bar's slot direction (up and back, 60 deg)
         bar = lambda: self._feature(  # noqa: E731
             [SWITCH_BAR_X, SWITCH_BAR_FRONT_Y, SWITCH_BAR_Z[0]], "switch_link", SWITCH)
@@ -347,7 +347,7 @@ class CalvinExpert:
         yield from self._switch(up=False)
 
     def _press_button(self):
-        from .calvin import LED
+        from sims.calvin.env import LED
         start = int(round(self.scene0[LED]))
         top = BUTTON_TOP
         cy = -(TIP_Y[0] + TIP_Y[1]) / 2
@@ -372,14 +372,14 @@ class CalvinExpert:
 
 def run_episode(env: CalvinEnv, seed, noise: float = 0.0, rng: np.random.Generator | None = None,
                 record: bool = False, max_steps: int | None = None):
-    """One expert rollout from `env.reset(seed)` (a seed, or a state: sims.calvin.initial_state).
-    Returns (success, steps, Demo or None, reason) like sims.expert.run_episode.
+    """One expert rollout from `env.reset(seed)` (a seed, or a state: sims.calvin.env.initial_state).
+    Returns (success, steps, Demo or None, reason) like sims.libero.expert.run_episode.
 
     `noise`: std of Gaussian noise added to the executed xyz/euler actions (the recorded label stays
-    the expert's, DART-style). `record`: keep the rollout as a `sims.demos.Demo` (sims.record.calvin_demo:
+    the expert's, DART-style). `record`: keep the rollout as a `formats.demos.Demo` (sims.calvin.record.calvin_demo:
     actions, 47-D states, both cameras, CALVIN proprio), returned when the episode succeeds.
     """
-    from .record import CalvinRecorder
+    from sims.calvin.record import CalvinRecorder
     if rng is None:
         rng = np.random.default_rng(int(seed) if isinstance(seed, (int, np.integer)) else 0)
     obs = env.reset(seed)
@@ -438,7 +438,7 @@ def coverage(tasks=TASKS, episodes: int = 50, first_seed: int = 0, verbose: bool
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sims.calvin_expert", description="CALVIN expert coverage")
+    ap = argparse.ArgumentParser(prog="python -m sims.calvin.expert", description="CALVIN expert coverage")
     ap.add_argument("--tasks", default=",".join(TASKS))
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--first-seed", type=int, default=0)

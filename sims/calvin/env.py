@@ -1,4 +1,4 @@
-"""CALVIN (environment D, mees/calvin_env on PyBullet) behind the interface of `sims.env.LiberoEnv`.
+"""CALVIN (environment D, mees/calvin_env on PyBullet) behind the interface of `sims.libero.env.LiberoEnv`.
 
     env = CalvinEnv("open_drawer", view="unseen_left", image_size=200)
     obs = env.reset(seed=3)              # seeded scene of env D in which the task's precondition holds
@@ -74,9 +74,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .calvin_install import CalvinNotInstalled, CalvinPaths, require
-from .conventions import ACTION_DIM
-from .views import CALVIN_UNSEEN, CameraInfo, View, mat_to_quat, resolve_views
+from sims.calvin.install import CalvinNotInstalled, CalvinPaths, require
+from common.conventions import ACTION_DIM
+from sims.views import CALVIN_UNSEEN, CameraInfo, View, mat_to_quat, resolve_views
 
 TASKS = ("open_drawer", "close_drawer", "turn_on_lightbulb", "turn_off_lightbulb",
          "turn_on_led", "turn_off_led", "move_slider_left", "move_slider_right")
@@ -142,11 +142,11 @@ class CalvinTask:
     family: str = FAMILY
 
     def file_attrs(self, image_size: int | None = None) -> dict:
-        """The `data` attributes of this task's demo file (sims/demos.py), LIBERO's keys with CALVIN's values."""
+        """The `data` attributes of this task's demo file (formats/demos.py), LIBERO's keys with CALVIN's values."""
         import json
         env_kwargs = {"scene": "calvin_scene_D", "robot": "panda_longer_finger", "image_size": image_size,
                       "wrist_render_size": WRIST_RENDER_SIZE, "control_freq": 30, "action": "rel_actions",
-                      "state": f"{STATE_DIM}-D: robot_obs 15, scene_obs 24, fingers 2, target pose 6 (sims/calvin.py)"}
+                      "state": f"{STATE_DIM}-D: robot_obs 15, scene_obs 24, fingers 2, target pose 6 (sims/calvin/env.py)"}
         return {"env_name": "calvin_scene_D",
                 "problem_info": json.dumps({"problem_name": f"calvin_{self.name}", "domain_name": "calvin",
                                             "language_instruction": self.language}),
@@ -226,7 +226,7 @@ def object_poses(env: "CalvinEnv") -> dict[str, list[float]]:
 
 
 def task_layout(suite: str, task: int) -> tuple[tuple[int, ...], int, tuple[int, ...]]:
-    """The privileged object state of the POLICY=state control (sims/privileged.py's task_layout for
+    """The privileged object state of the POLICY=state control (sims/libero/privileged.py's task_layout for
     CALVIN): the 24 scene_obs values of the 47-D state, the state length, and where each block's xyz
     starts in that object state. The same for every task; no simulator is built."""
     return tuple(range(SCENE_OBS.start, SCENE_OBS.stop)), STATE_DIM, tuple(6 + 6 * i for i in range(len(BLOCKS)))
@@ -288,7 +288,7 @@ def _robot_class():
     return CalvinRobot
 
 
-def __getattr__(name: str):   # hydra instantiates `sims.calvin._CalvinRobot` (built lazily: needs calvin_env)
+def __getattr__(name: str):   # hydra instantiates `sims.calvin.env._CalvinRobot` (built lazily: needs calvin_env)
     if name == "_CalvinRobot":
         cls = _robot_class()
         globals()[name] = cls
@@ -704,7 +704,7 @@ class CalvinEnv:
 
     def _roles(self, seg: np.ndarray) -> np.ndarray:
         """PyBullet's segmentation (uid + (link + 1) << 24, -1 for nothing) -> role codes."""
-        from .geometry import ROLE_CODE
+        from sims.geometry import ROLE_CODE
         seg = np.asarray(seg, dtype=np.int64)
         uid, link = np.where(seg >= 0, seg & ((1 << 24) - 1), -1), np.where(seg >= 0, (seg >> 24) - 1, -2)
         roles = np.zeros(seg.shape, dtype=np.uint8)
@@ -720,7 +720,7 @@ class CalvinEnv:
         """Depth (metres) and roles of the static and gripper cameras at `size` px, TinyRenderer with
         its segmentation mask (PyBullet's images are upright: no flip)."""
         import dataclasses
-        from .geometry import Geometry, finish_depth, gl_depth_to_metric
+        from sims.geometry import Geometry, finish_depth, gl_depth_to_metric
         p, flags = self._p, self._p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX
         d, cam = self._static_default, self._gripper_cam
         wrist_view, wrist_proj = self._wrist_matrices(cam_pose)

@@ -1,7 +1,7 @@
 """What a LIBERO task asks for and where things are: goal predicates from the BDDL file, and the
 geometry of scene entities (objects, fixtures, region sites) read from the live MuJoCo model.
 
-    scene = Scene(env)                       # env: sims.env.LiberoEnv, after reset()
+    scene = Scene(env)                       # env: sims.libero.env.LiberoEnv, after reset()
     scene.goals                              # [Goal('in', 'alphabet_soup_1', 'basket_1_contain_region')]
     box = scene.shape('alphabet_soup_1')     # world-frame points of its collision geoms -> Shape
     box.lo, box.hi, box.center_xy, box.axes  # AABB, footprint centre, horizontal principal axes
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .gl import configure_gl
+from sims.gl import configure_gl
 
 configure_gl()  # before MuJoCo is imported
 import mujoco  # noqa: E402

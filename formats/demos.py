@@ -12,7 +12,7 @@ Layout (one file per task, `<task_name>_demo.hdf5`)::
         obs/ee_pos (T, 3)  obs/ee_ori (T, 3)
 
 Images are stored in the file's `macros_image_convention` ("opengl" = upside down, as LIBERO ships
-them); `Demo` always holds them upright (`sims.conventions.upright`).
+them); `Demo` always holds them upright (`common.conventions.upright`).
 
 Re-rendered views live next to the demo files, one file per (view, task):
 `<demo dir>/views/<view name>/<task_name>_demo.hdf5` with `data/demo_<i>/obs/agentview_rgb` only
@@ -28,8 +28,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, upright
-from .files import atomic_path
+from common.conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, upright
+from common.files import atomic_path
 
 DEMO_SUFFIX = "_demo.hdf5"
 
@@ -212,7 +212,7 @@ class _Aborted(Exception):
 
 
 class AtomicH5:
-    """An HDF5 file written through `sims.files.atomic_path` (under its temp name), renamed into place
+    """An HDF5 file written through `common.files.atomic_path` (under its temp name), renamed into place
     only by `commit()`; `abort()` removes it."""
 
     def __init__(self, path: str | Path):

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .conventions import ACTION_DIM, CAMERA_NAMES, MOVABLE_CAMERA, SETTLE_ACTION, VIEW_ORDER, proprio_from_parts, upright
-from .gl import configure_gl
-from .suites import Task, get_suite, get_task
-from .views import CameraInfo, View, mat_to_quat, optical_axis_pivot, resolve_views
+from common.conventions import ACTION_DIM, CAMERA_NAMES, MOVABLE_CAMERA, SETTLE_ACTION, VIEW_ORDER, proprio_from_parts, upright
+from sims.gl import configure_gl
+from sims.suites import Task, get_suite, get_task
+from sims.views import CameraInfo, View, mat_to_quat, optical_axis_pivot, resolve_views
 
 DEFAULT_SETTLE_STEPS = 10  # zero-motion, gripper-open steps after set_init_state (OpenVLA convention)
 
@@ -243,7 +243,7 @@ class LiberoEnv:
     def _geom_roles(self) -> np.ndarray:
         """Role code of every geom of the current model (a hard reset builds a new model)."""
         import mujoco
-        from .geometry import ROLE_CODE, interest_roles
+        from sims.geometry import ROLE_CODE, interest_roles
         m = self.sim.model._model
         if self._roles is not None and self._roles[0] is m:
             return self._roles[1]
@@ -270,7 +270,7 @@ class LiberoEnv:
         import dataclasses
 
         import mujoco
-        from .geometry import Geometry, finish_depth, gl_depth_to_metric
+        from sims.geometry import Geometry, finish_depth, gl_depth_to_metric
         model = self.sim.model
         extent = float(model._model.stat.extent)
         near, far = model._model.vis.map.znear * extent, model._model.vis.map.zfar * extent

@@ -59,12 +59,12 @@ from unittest import mock
 
 import numpy as np
 
-from .privileged import ROBOT_PREFIXES
+from sims.libero.privileged import ROBOT_PREFIXES
 
 if TYPE_CHECKING:
-    from .bddl_goals import Scene
+    from sims.libero.bddl_goals import Scene
 
-# mujoco, robosuite and sims.bddl_goals are imported inside the functions: importing mujoco fixes its
+# mujoco, robosuite and sims.libero.bddl_goals are imported inside the functions: importing mujoco fixes its
 # GL backend, which LiberoEnv chooses (sims.gl.configure_gl) when the first env is built.
 
 PLACEMENTS = ("fixed", "sampled", "wide")
@@ -159,10 +159,10 @@ def sample_placement(env, placement: str, seed: int, *, half_width: float = DEFA
 def reset(env, placement: str, seed: int, *, half_width: float = DEFAULT_HALF_WIDTH) -> tuple[dict, Placement]:
     """Draw the layout and reset the env to it (settle steps included): (obs, Placement).
 
-    env.reset runs with numpy's RNG seeded by `seed` (sims.expert.reset_env), which re-draws the
+    env.reset runs with numpy's RNG seeded by `seed` (sims.libero.expert.reset_env), which re-draws the
     fixture poses the layout was placed against (they are not in the flat state).
     """
-    from .expert import reset_env
+    from sims.libero.expert import reset_env
     p = sample_placement(env, placement, seed, half_width=half_width)
     obs = reset_env(env, p.seed if placement == "fixed" else p.state, p.seed)
     return obs, p
@@ -249,7 +249,7 @@ class _Layout:
 
     @classmethod
     def read(cls, env) -> "_Layout":
-        from .bddl_goals import Scene
+        from sims.libero.bddl_goals import Scene
         inner = env._env.env
         scene = Scene(env)
         objects = inner.objects_dict

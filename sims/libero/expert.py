@@ -6,7 +6,7 @@
     expert = Expert(env); obs = env.reset(3); expert.reset()
     while not done: obs, success, done = env.step(expert.act(obs))
 
-Design: the goal predicates (sims.bddl_goals) are ordered (open, then pick-and-place, then close,
+Design: the goal predicates (sims.libero.bddl_goals) are ordered (open, then pick-and-place, then close,
 then switch on/off) and each becomes a skill written as a Python generator that yields one 7-D
 OSC_POSE delta action per step and re-reads the live scene after every step (closed loop, so action
 noise is corrected). Pick-and-place: the grasp comes from the object's collision geometry (AABB and
@@ -20,7 +20,7 @@ back and regrasped from another rim side; a sub-goal that still fails after the 
 episode with a reason. A region with a roof low over it (a microwave's cavity) is entered from its
 open side, the object held by its handle; a hinged door is closed by pushing it along its arc.
 
-Action convention (sims.conventions): xyz in [-1, 1] (x 0.05 m commanded; the arm moves about
+Action convention (common.conventions): xyz in [-1, 1] (x 0.05 m commanded; the arm moves about
 1 cm per step at 1.0), axis-angle in [-1, 1] (x 0.5 rad), gripper -1 open / +1 close.
 """
 from __future__ import annotations
@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bddl_goals import Goal, Scene, order_goals
-from .conventions import GRIPPER_OPEN
+from sims.libero.bddl_goals import Goal, Scene, order_goals
+from common.conventions import GRIPPER_OPEN
 
 GRIP_CLOSE = 1.0
 
@@ -483,7 +483,7 @@ class Expert:
         sc = self.scene
         s = sc.body_shape(self._owner(goal), j.body)
         bar = s.points[s.points[:, 2] > s.lo[2] + 0.55 * s.height]
-        from .bddl_goals import Shape
+        from sims.libero.bddl_goals import Shape
         bar_shape = Shape(bar, bar.min(0), bar.max(0))
         long_ax, _, _ = bar_shape.axes()
         short_ax = np.array([-long_ax[1], long_ax[0]])
@@ -1155,7 +1155,7 @@ def run_episode(env, init_state: int, noise: float = 0.0, rng: np.random.Generat
     action is the expert's own (DART, Laskey et al. 2017): the noise pushes the robot off the expert's
     path and the expert's correction is the label, so behaviour cloning sees how to recover.
     """
-    from .record import Recorder
+    from sims.libero.record import Recorder
 
     rng = rng if rng is not None else np.random.default_rng(init_state)
     reset_seed = int(rng.integers(2**31 - 1))
