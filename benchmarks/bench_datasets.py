@@ -24,6 +24,7 @@ import numpy as np
 from policy.preprocess import resize_frames
 from formats.demos import Demo, DemoWriter, demo_path
 from formats.lerobot import ImportOptions, LeRobotDataset, export_demos, import_dataset, plan_import
+from sims import suites
 from sims.suites import list_tasks
 
 
@@ -90,7 +91,7 @@ def main(argv=None) -> None:
             for r in range(a.repeats):
                 opts = ImportOptions(workers=a.workers)
                 out = tmp / f"imp_{enc}_{r}"
-                plan = plan_import(LeRobotDataset(src), "bench", lambda s: out, "object", None, opts)
+                plan = plan_import(LeRobotDataset(src), "bench", lambda s: out, "object", None, opts, catalogue=suites)
                 res = import_dataset(plan, resize_frames, opts, progress=False)
                 if best is None or res.wall_s < best.wall_s:
                     best = res

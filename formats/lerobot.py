@@ -47,13 +47,14 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
+from typing import Protocol
 
 import h5py
 import numpy as np
 
 from common.conventions import ACTION_DIM, PROPRIO_DIM, upright
-from formats.demos import Demo, DemoFile, DemoWriter, demo_path, view_path
 from common.files import atomic_path
+from formats.demos import Demo, DemoFile, DemoWriter, demo_path, view_path
 
 SUPPORTED_VERSIONS = ("v3.0",)
 CODEBASE_VERSION = "v3.0"
@@ -451,16 +452,24 @@ def normalize_instruction(text: str) -> str:
     return " ".join(str(text).strip().strip('"').strip().rstrip(".").lower().split())
 
 
-def match_tasks(instructions: list[str], suite: str | None) -> dict[str, "object"]:
-    """instruction -> LIBERO Task (sims.suites.Task). `suite` None: the suites LeRobot's LIBERO
-    conversions hold (spatial, object, goal, long), then 90. An instruction of no LIBERO task is an error
-    listing close matches; one matching several tasks of the chosen suites is an error too."""
-    from sims.suites import get_suite, list_tasks
+class TaskCatalogue(Protocol):
+    """Where an import finds the simulator's tasks: `sims.suites` is one (the module itself). Passed in, so
+    that this format layer imports nothing of the simulators above it."""
+
+    def get_suite(self, name: str): ...
+    def list_tasks(self, suite: str) -> list: ...
+    def parse_tasks(self, suite: str, spec: str) -> list: ...
+
+
+def match_tasks(instructions: list[str], suite: str | None, catalogue: TaskCatalogue) -> dict[str, "object"]:
+    """instruction -> LIBERO Task (from `catalogue`, e.g. sims.suites). `suite` None: the suites LeRobot's
+    LIBERO conversions hold (spatial, object, goal, long), then 90. An instruction of no LIBERO task is an
+    error listing close matches; one matching several tasks of the chosen suites is an error too."""
     order = list(MAIN_SUITES) + ["90"]
-    chosen = [get_suite(suite).name] if suite else order
+    chosen = [catalogue.get_suite(suite).name] if suite else order
     every: dict[str, list] = {}
     for s in order:
-        for t in list_tasks(s):
+        for t in catalogue.list_tasks(s):
             every.setdefault(normalize_instruction(t.language), []).append(t)
     index = {k: [t for t in v if t.suite in chosen] for k, v in every.items()}
     index = {k: v for k, v in index.items() if v}
@@ -547,11 +556,12 @@ def file_source(path: Path) -> str | None:
 
 
 def plan_import(ds: LeRobotDataset, source: str, out_dir: Callable[[str], Path], suite: str | None = None,
-                tasks_spec: str | None = None, opts: ImportOptions | None = None, check_files: bool = True) -> ImportPlan:
+                tasks_spec: str | None = None, opts: ImportOptions | None = None, check_files: bool = True, *,
+                catalogue: TaskCatalogue) -> ImportPlan:
     """Which episodes go to which LIBERO demo file; every check that needs no decoding (keys, shapes,
     tasks, files, video lengths, existing outputs) runs here, before anything is written.
-    `check_files` False: metadata only (a Hub dataset whose data files are not fetched yet)."""
-    from sims.suites import parse_tasks
+    `check_files` False: metadata only (a Hub dataset whose data files are not fetched yet). `catalogue`:
+    the tasks to match the dataset's instructions against (`sims.suites`)."""
     opts = opts or ImportOptions()
     if opts.rotate not in (0, 180):
         raise ValueError(f"--rotate {opts.rotate}: valid: 0, 180")
@@ -562,12 +572,12 @@ def plan_import(ds: LeRobotDataset, source: str, out_dir: Callable[[str], Path],
     ds.check_feature(opts.action_key, "action", ACTION_DIM)
     if tasks_spec not in (None, "", "all") and not suite:
         raise ValueError("TASKS= needs SUITE= (task indices and names are per suite)")
-    wanted = None if tasks_spec in (None, "", "all") else {t.name for t in parse_tasks(suite, tasks_spec)}
+    wanted = None if tasks_spec in (None, "", "all") else {t.name for t in catalogue.parse_tasks(suite, tasks_spec)}
     if any(e.task is None for e in ds.episodes):
         raise ValueError(f"{ds.root}: the tasks of {sum(e.task is None for e in ds.episodes)} episode(s) are not read "
                          f"yet (no 'tasks' column in {EPISODES_DIR}; they are in {', '.join(ds.task_data_files()[:3])})")
     texts = sorted({e.task for e in ds.episodes})
-    tasks = match_tasks(texts, suite)
+    tasks = match_tasks(texts, suite, catalogue)
     chosen, task_of, other = [], {}, 0
     for e in ds.episodes:
         t = tasks[e.task]

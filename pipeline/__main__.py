@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown stage {stage!r}; valid: {', '.join(STAGES)}", file=sys.stderr)
         return 2
     module = importlib.import_module(STAGES[stage][0])
-    from sims.pool import WorkerDied   # light: no torch, no simulator
+    from sims.threads import WorkerDied   # light: no torch, no simulator
     try:
         module.main(rest)
     except (ValueError, FileNotFoundError, KeyError, OverflowError, FloatingPointError, WorkerDied) as e:

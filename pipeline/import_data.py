@@ -17,6 +17,7 @@ from pathlib import Path
 
 from formats.lerobot import (ACTION_KEY, CAMERA_KEY, STATE_KEY, WRIST_KEY, ImportOptions, LeRobotDataset, hub_snapshot,
                           import_dataset, is_hub_id, plan_import)
+from sims import suites
 from sims.suites import get_suite
 
 from .config import parse
@@ -58,7 +59,7 @@ def open_source(src: str, suite: str | None, tasks: str, opts: ImportOptions):
     if need:   # the tasks are only in the data files: fetch those, then read the tasks from them
         root = hub_snapshot(src, ["meta/*", *need], f"{len(need)} data file(s) (the episodes' tasks)")
         ds = LeRobotDataset(root)
-    plan = plan_import(ds, src, lambda s: Path("/nonexistent"), suite, tasks, ImportOptions(**{**vars(opts), "overwrite": True}),
+    plan = plan_import(ds, src, lambda s: Path("/nonexistent"), suite, tasks, ImportOptions(**{**vars(opts), "overwrite": True}), catalogue=suites,
                        check_files=False)
     files = {e.data_file.relative_to(root).as_posix() for e in plan.episodes}
     files |= {e.videos[k][0].relative_to(root).as_posix() for e in plan.episodes for k in (opts.camera, opts.wrist) if k in e.videos}
@@ -78,7 +79,7 @@ def run(cfg: ImportConfig, progress: bool = True):
                          image_size=cfg.image_size, rotate=cfg.rotate, workers=cfg.workers, overwrite=cfg.overwrite)
     ds, source = open_source(cfg.src, suite, cfg.tasks, opts)
     out_dir = (lambda s: Path(cfg.data)) if cfg.data else (lambda s: demos_dir(s, cfg.artifacts))
-    plan = plan_import(ds, source, out_dir, suite, cfg.tasks, opts)
+    plan = plan_import(ds, source, out_dir, suite, cfg.tasks, opts, catalogue=suites)
     for p in plan.skipped_complete:
         print(f"{p}: complete (imported from this dataset), skipped")
     if plan.other_suites:

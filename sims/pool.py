@@ -33,13 +33,9 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 from sims import suites as _suites
-from sims.threads import simulator_process, torch_thread_count
+from sims.threads import WorkerDied, simulator_process, torch_thread_count
 
 LIVENESS_POLL_S = 1.0   # how often a waiting driver checks that its worker process is still alive
-
-
-class WorkerDied(RuntimeError):
-    """A simulator worker process ended while the driver waited for its reply."""
 
 
 # name -> environment class ("module:callable" taking (suite, task, **build options))

@@ -26,6 +26,11 @@ WAIT = "OMP_WAIT_POLICY"
 CHOSEN = "GEOAWARE_OMP_WAIT"   # set beside WAIT when this module chose it: "passive", or "spin" (run_alone)
 
 
+class WorkerDied(RuntimeError):
+    """A worker process (a SimPool simulator worker, or a function run alone in its own process) ended
+    while the caller waited for its reply."""
+
+
 def passive_openmp() -> None:
     """OMP_WAIT_POLICY=PASSIVE (before torch is imported), unless the user set OMP_WAIT_POLICY or this
     process was started by `run_alone`."""
@@ -54,7 +59,6 @@ def run_alone(fn, *args, **kwargs):
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
 
-    from sims.pool import WorkerDied
     saved = dict(os.environ)
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
         try:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from formats.demos import Demo, DemoFile, DemoWriter, demo_path
+from sims import suites
 from sims.suites import list_tasks
 
 S = 48          # demo image size of the round trips
@@ -59,7 +60,7 @@ def run_import(src, out, suite="object", tasks_spec=None, size=S, **kw):
     from policy.preprocess import resize_frames
     from formats.lerobot import ImportOptions, LeRobotDataset, import_dataset, plan_import
     opts = ImportOptions(image_size=size, **kw)
-    plan = plan_import(LeRobotDataset(src), str(src), lambda s: Path(out), suite, tasks_spec, opts)
+    plan = plan_import(LeRobotDataset(src), str(src), lambda s: Path(out), suite, tasks_spec, opts, catalogue=suites)
     return plan, import_dataset(plan, resize_frames, opts, progress=False)
 
 

@@ -6,7 +6,7 @@ import os
 import pytest
 
 from sims import threads
-from sims.pool import WorkerDied
+from sims.threads import WorkerDied
 
 
 @pytest.fixture()
