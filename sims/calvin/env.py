@@ -76,6 +76,7 @@ import numpy as np
 
 from sims.calvin.install import CalvinNotInstalled, CalvinPaths, require
 from common.conventions import ACTION_DIM
+from sims.protocols import ViewedEnv
 from sims.views import CALVIN_UNSEEN, CameraInfo, View, mat_to_quat, resolve_views
 
 TASKS = ("open_drawer", "close_drawer", "turn_on_lightbulb", "turn_off_lightbulb",
@@ -393,8 +394,9 @@ class _Kinematics:
         return tcp[0], tcp[1], (cam[0], cam[1])
 
 
-class CalvinEnv:
-    """One CALVIN env-D task: seeded reset, step, oracle success, two cameras, movable static camera."""
+class CalvinEnv(ViewedEnv):
+    """One CALVIN env-D task (sims.protocols.SimEnv): seeded reset, step, oracle success, two cameras,
+    movable static camera (`set_view`)."""
 
     def __init__(self, task: str | int = "open_drawer", view: str | View = "original", image_size: int = IMAGE_SIZE,
                  render: bool = True, max_steps: int | None = MAX_STEPS, settle_steps: int = 0,
@@ -447,22 +449,11 @@ class CalvinEnv:
         self.info: dict | None = None
 
     # ---- views ------------------------------------------------------------------------------
-    @staticmethod
-    def _as_view(view: str | View) -> View:
-        views = calvin_views(view)
-        if len(views) != 1:
-            raise ValueError(f"expected one view, got {len(views)} from {view!r}")
-        return views[0]
+    def _views(self, view: str | View) -> list[View]:
+        return calvin_views(view)
 
-    @property
-    def view(self) -> View:
-        return self._view
-
-    def set_view(self, view: str | View) -> None:
-        """Move the static camera; takes effect now and for every later reset."""
-        self._view = self._as_view(view)
-        if self._env is not None:
-            self._apply_view()
+    def _camera_built(self) -> bool:
+        return self._env is not None
 
     def _read_static_default(self) -> _StaticDefault:
         cam = self._static_cam

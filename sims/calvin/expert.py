@@ -44,6 +44,7 @@ import numpy as np
 
 from sims.calvin.env import GRIPPER_CLOSE, GRIPPER_OPEN, TASKS, CalvinEnv
 from common.files import write_json
+from sims.protocols import ExpertFailure, PlanExpert
 
 # ---- env D fixture geometry (table frame = world; joint at 0) ---------------------------------------
 # Collision shapes of calvin_table_D (global scaling 0.8), probed with PyBullet ray tests; they differ
@@ -74,15 +75,11 @@ STALL = 0.0008            # TCP moved less than this over 3 steps: it is as clos
 POS_STEP, ORN_STEP = 0.02, 0.05   # metres / radians per unit action (calvin_env's max_rel_pos, max_rel_orn)
 
 
-class ExpertFailure(Exception):
-    """The expert gave up (the message says where)."""
-
-
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-class CalvinExpert:
+class CalvinExpert(PlanExpert):
     """Closed-loop scripted policy for one CalvinEnv. Call `reset()` after every `env.reset()`."""
 
     def __init__(self, env: CalvinEnv):
@@ -104,20 +101,11 @@ class CalvinExpert:
         self._plan = getattr(self, "_" + e.task.name)()
 
     def act(self, obs: dict | None = None) -> np.ndarray:
-        """Next action (7,): xyz / euler deltas in [-1, 1], gripper +1 open / -1 close."""
+        """Next action (7,): xyz / euler deltas in [-1, 1], gripper +1 open / -1 close (sims.protocols.PlanExpert)."""
         if self._plan is None:
             self.reset()
         self.t += 1
-        try:
-            action = next(self._plan)
-        except StopIteration:
-            self._plan = iter(())
-            action = self._hold()
-        except ExpertFailure as exc:
-            self.failure = str(exc)
-            self._plan = iter(())
-            action = self._hold()
-        return np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        return super().act(obs)
 
     # ---- robot and scene --------------------------------------------------------------------
     @property

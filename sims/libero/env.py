@@ -22,6 +22,7 @@ import numpy as np
 
 from common.conventions import ACTION_DIM, CAMERA_NAMES, MOVABLE_CAMERA, SETTLE_ACTION, VIEW_ORDER, proprio_from_parts, upright
 from sims.gl import configure_gl
+from sims.protocols import ViewedEnv
 from sims.suites import Task, get_suite, get_task
 from sims.views import CameraInfo, View, mat_to_quat, optical_axis_pivot, resolve_views
 
@@ -44,7 +45,9 @@ class CameraDefault:
     pivot: np.ndarray
 
 
-class LiberoEnv:
+class LiberoEnv(ViewedEnv):
+    """One LIBERO task (sims.protocols.SimEnv); `set_view` moves the agentview camera."""
+
     def __init__(self, suite: str, task: int | str | Task, view: str | View = "original",
                  image_size: int = 128, render: bool = True, settle_steps: int = DEFAULT_SETTLE_STEPS,
                  max_steps: int | None = None, hard_reset: bool = True, geometry: int = 0, rgb: bool = True):
@@ -79,23 +82,11 @@ class LiberoEnv:
                                use_camera_obs=False, has_renderer=False, has_offscreen_renderer=render)
 
     # ---- views ------------------------------------------------------------------------------
-    def _as_view(self, view: str | View) -> View:
-        if isinstance(view, View):
-            return view
-        views = resolve_views(view, self.family)
-        if len(views) != 1:
-            raise ValueError(f"expected one view, got {len(views)} from {view!r}")
-        return views[0]
+    def _views(self, view: str | View) -> list[View]:
+        return [view] if isinstance(view, View) else resolve_views(view, self.family)
 
-    @property
-    def view(self) -> View:
-        return self._view
-
-    def set_view(self, view: str | View) -> None:
-        """Move the agentview camera; takes effect now and survives every later reset."""
-        self._view = self._as_view(view)
-        if self._camera_default is not None:
-            self._apply_view()
+    def _camera_built(self) -> bool:
+        return self._camera_default is not None
 
     @property
     def sim(self):

@@ -31,6 +31,7 @@ import numpy as np
 
 from sims.libero.bddl_goals import Goal, Scene, order_goals
 from common.conventions import GRIPPER_OPEN
+from sims.protocols import ExpertFailure, PlanExpert
 
 GRIP_CLOSE = 1.0
 
@@ -55,10 +56,6 @@ PUSH_LEAN = 0.8
 # Pushing a dish from inside: the finger tips are commanded this far (m) below its floor, so the hand
 # presses down and does not ride up the inner slope of the rim.
 PUSH_PRESS = 0.015
-
-
-class ExpertFailure(Exception):
-    """The expert gave up on a sub-goal (the message says which and why)."""
 
 
 # ---- small rotation helpers ------------------------------------------------------------------
@@ -111,8 +108,9 @@ class Grasp:
     side: np.ndarray | None = None   # rim: unit xy direction from the container's centre to the grasp
 
 
-class Expert:
-    """Closed-loop scripted policy for one LiberoEnv. Call `reset()` after every `env.reset()`."""
+class Expert(PlanExpert):
+    """Closed-loop scripted policy for one LiberoEnv (sims.protocols.Expert). Call `reset()` after every
+    `env.reset()`."""
 
     def __init__(self, env, max_retries: int = 3):
         self.env = env
@@ -136,25 +134,6 @@ class Expert:
         self._failed_sides: dict[str, list[np.ndarray]] = {}   # rim sides whose carry stalled, per object
         self.log: list[tuple[int, str]] = []
         self._plan = self._run()
-
-    def act(self, obs: dict | None = None) -> np.ndarray:
-        """Next action (7,) in [-1, 1]. After the plan ends (or fails) it holds still."""
-        if self._plan is None:
-            self.reset()
-        try:
-            action = next(self._plan)
-        except StopIteration:
-            self._plan = iter(())
-            action = self._hold()
-        except ExpertFailure as e:
-            self.failure = str(e)
-            self._plan = iter(())
-            action = self._hold()
-        except Exception as e:  # noqa: BLE001 - a bug in one plan must not kill a long generation run
-            self.failure = f"expert error in {self.phase}: {type(e).__name__}: {e}"
-            self._plan = iter(())
-            action = self._hold()
-        return np.clip(np.asarray(action, np.float64), -1.0, 1.0)
 
     def _with_implicit_opens(self, goals: list[Goal]) -> list[Goal]:
         """Put an `open` sub-goal before placing something into a closed drawer region."""
