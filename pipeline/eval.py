@@ -314,7 +314,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
     starts = check_held_out(cfg, ckpt, tasks)
     views, view_independent = eval_views(cfg, ckpt, tasks)
     from policy.device import select_device
-    from policy.geoaware import PolicyConfig
+    from policy.trunk_policy import PolicyConfig
     device = select_device(cfg.device)
     max_steps = cfg.max_steps or suite.max_steps
     out.mkdir(parents=True, exist_ok=True)

@@ -14,7 +14,7 @@ SpatialProjection, SpatialSoftmax`, copied there from LIBERO's rgb_modules.py; `
   `beta, gamma = split(Linear(lang), [C, C])` (beta first), `h = (1 + gamma) * h + beta`.
   `lang` is the 512-d output of the language MLP (`language_projector(task_emb)`, the very tensor that
   is also the trunk's language token; `ResnetEncoder(language_dim=lang_repr_dim=512)`), not the raw
-  384-d MiniLM embedding; here: `GeoAwarePolicy.lang(lang)`. On in the LIBERO config (`film: true`).
+  384-d MiniLM embedding; here: `TrunkPolicy.lang(lang)`. On in the LIBERO config (`film: true`).
 - SpatialProjection: 1x1 conv (with bias) 128 -> 256 keypoint maps (num_kp = out_dim // 2), softmax
   over the H*W cells with temperature 1 (nothing learned), expected (x, y) on linspace(-1, 1) grids,
   `cat([x_1..x_K], [y_1..y_K])`, then Linear(512, 512). Convs, FiLM and projection keep PyTorch's
@@ -47,7 +47,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .backbones.vggt import IMAGENET_MEAN, IMAGENET_STD, VGGT_1B
-from .geoaware import GeoAwarePolicy, PolicyConfig
+from .trunk_policy import PolicyConfig, TrunkPolicy
 
 AUGS = ("none", "shift")
 SHIFT_PAD = 4                             # DrQ's random shift: pad 4 (replicate), random crop back
@@ -170,10 +170,10 @@ def random_shift(x: torch.Tensor, pad: int = SHIFT_PAD) -> torch.Tensor:
     return padded[n, rows[:, :, None], cols[:, None, :]].permute(0, 3, 1, 2)  # [N, C, H, W]
 
 
-class BakuPolicy(GeoAwarePolicy):
-    """BAKU: the shared BAKU encoder per camera view -> [B, V, 512] into the GeoAware trunk (the trunk,
+class BakuPolicy(TrunkPolicy):
+    """BAKU: the shared BAKU encoder per camera view -> [B, V, 512] into the shared trunk (the trunk,
     language/proprio encoders and heads are BAKU's already). HEAD=vqbet gives VQ-BeT BAKU.
-    Its settings: `cfg.baku`, a dict of BakuConfig fields (a dict, as `head_options`: geoaware.py
+    Its settings: `cfg.baku`, a dict of BakuConfig fields (a dict, as `head_options`: trunk_policy.py
     cannot import this module, which imports it)."""
 
     obs_keys = ("images",)

@@ -103,7 +103,7 @@ def peek_checkpoint(path: str | Path) -> dict:
 def build_from_checkpoint(ckpt: dict):
     """The policy network (an nn.Module) with the checkpoint's weights, in eval mode, on the CPU."""
     from .factory import build_policy
-    from .geoaware import PolicyConfig
+    from .trunk_policy import PolicyConfig
     model = build_policy(PolicyConfig.from_dict(ckpt["policy_config"]))
     model.load_state_dict(ckpt["model"])
     return model.eval()

@@ -4,7 +4,9 @@ from __future__ import annotations
 from torch import nn
 
 from .baku import BakuPolicy, Evo0BakuPolicy
-from .geoaware import BlindPolicy, GeoAwarePolicy, PolicyConfig, StatePolicy
+from .controls import BlindPolicy, StatePolicy
+from .geoaware import GeoAwarePolicy
+from .trunk_policy import PolicyConfig
 
 # baku (HEAD=vqbet: VQ-BeT BAKU) and evo0 are the paper's baselines (policy/baku.py); state and blind
 # are controls, never baselines: privileged object poses instead of images, and nothing

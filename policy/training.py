@@ -41,7 +41,7 @@ from common.files import pyplot, save_figure, write_json, write_text
 from .checkpoint import load_checkpoint, save_checkpoint
 from .device import select_device
 from .factory import POLICIES, build_policy
-from .geoaware import PolicyConfig
+from .trunk_policy import PolicyConfig
 from .heads import HEADS
 from .train_config import TrainConfig, finished_run
 

@@ -44,8 +44,8 @@ from common.conventions import ACTION_DIM
 
 @dataclass
 class VQBeTHeadConfig:
-    d_in: int = 256              # trunk width (set by GeoAwarePolicy)
-    hidden: int = 256            # code/offset MLP width (set by GeoAwarePolicy)
+    d_in: int = 256              # trunk width (set by TrunkPolicy)
+    hidden: int = 256            # code/offset MLP width (set by TrunkPolicy)
     chunk: int = 10              # K
     action_dim: int = ACTION_DIM
     n_codebooks: int = 2         # residual VQ depth ("groups")

@@ -110,7 +110,7 @@ def small_policy(**kw):
     """A GeoAware policy sized for vggt-tiny tokens (4 layers x 128 channels), no dropout, seed 0, eval mode."""
     import torch
     from policy.factory import build_policy
-    from policy.geoaware import PolicyConfig
+    from policy.trunk_policy import PolicyConfig
     cfg = PolicyConfig(**kw)
     cfg.projector.in_dim, cfg.projector.num_layers = 128, 4
     cfg.trunk.dropout = 0.0

@@ -5,7 +5,7 @@ from torch import nn
 
 from policy.baku import (PATCH_START, BakuConfig, BakuEncoder, BakuPolicy, Evo0BakuPolicy, SpatialSoftmax,
                          random_shift)
-from policy.geoaware import PolicyConfig
+from policy.trunk_policy import PolicyConfig
 
 S, V, C_TINY = 32, 2, 128      # image size, views, vggt-tiny token channels
 P_TINY = PATCH_START + 4       # tokens per frame: camera + 4 registers + a 2 x 2 patch grid

@@ -75,7 +75,8 @@ def test_state_policy_trains_without_tokens_and_normalises_its_input(tiny_store,
 
 
 def test_fine_offsets_resolve_millimetres_that_the_coarse_copy_hardly_shows():
-    from policy.geoaware import PolicyConfig, StatePolicy
+    from policy.controls import StatePolicy
+    from policy.trunk_policy import PolicyConfig
     torch.manual_seed(0)
     coarse, fine = (StatePolicy(PolicyConfig(name="state", state_dim=7, state_pos_offsets=[0], state_fine_scale=s))
                     for s in (0.0, 0.01))

@@ -180,7 +180,7 @@ def test_torchrun_two_ranks_train_with_ddp(tiny_store, tmp_path):
     assert ck["ddp"]["world"] == 2 and len(sums) == 2 and sums[0] == sums[1]
     from policy.checkpoint import build_from_checkpoint
     from policy.factory import build_policy
-    from policy.geoaware import PolicyConfig
+    from policy.trunk_policy import PolicyConfig
     from policy.training import weights_checksum
     assert weights_checksum(build_from_checkpoint(ck)) == pytest.approx(sums[0], rel=1e-12)
     torch.manual_seed(0)                                              # the weights every rank started from

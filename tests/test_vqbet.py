@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from policy.factory import build_policy
-from policy.geoaware import PolicyConfig
+from policy.trunk_policy import PolicyConfig
 from policy.heads import HEADS, MLPHead, MLPHeadConfig
 from policy.vqbet import VQBeTHead, VQBeTHeadConfig, hold_last_valid
 

@@ -1,0 +1,111 @@
+"""The trunk every policy here shares (BAKU's design): [lang, observation tokens, proprio, ACTION] -> GPT
+trunk -> action head, and the one policy config. GeoAware, the BAKU baselines and the controls are
+siblings that extend `TrunkPolicy`, each with its own observation encoder.
+
+Token order into the trunk: [lang, observations (one per view), proprio, ACTION]; with the causal mask the
+ACTION token (last) attends to everything and nothing attends to it. Its output feeds the head.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from common.conventions import ACTION_DIM
+
+from .encoders import EncoderConfig, lang_encoder, proprio_encoder
+from .heads import HEADS
+from .projector import ProjectorConfig
+from .trunk import GPTTrunk, TrunkConfig
+
+
+@dataclass
+class PolicyConfig:
+    name: str = "geoaware"
+    head: str = "mlp"
+    chunk: int = 10
+    action_dim: int = ACTION_DIM
+    num_views: int = 2
+    projector: ProjectorConfig = field(default_factory=ProjectorConfig)
+    encoders: EncoderConfig = field(default_factory=EncoderConfig)
+    trunk: TrunkConfig = field(default_factory=TrunkConfig)
+    head_hidden: int = 256
+    head_options: dict = field(default_factory=dict)   # extra fields of the head's config (e.g. VQ-BeT's)
+    state_dim: int = 0       # POLICY=state only: width of the privileged object state
+    state_pos_offsets: list = field(default_factory=list)  # POLICY=state: where free objects' xyz start in it
+    state_fine_scale: float = 0.0   # POLICY=state: > 0 adds tanh(offset to the hand / scale) (0: checkpoints before it)
+    baku: dict = field(default_factory=dict)   # POLICY=baku / evo0: fields of policy.baku.BakuConfig
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyConfig":
+        d = dict(d)
+        return cls(projector=ProjectorConfig(**d.pop("projector")), encoders=EncoderConfig(**d.pop("encoders")),
+                   trunk=TrunkConfig(**d.pop("trunk")), **d)
+
+
+class TrunkPolicy(nn.Module):
+    """What every trunk-based policy shares: language and proprio encoders, a learned ACTION token, the
+    GPT trunk and the action head. A policy says what it observes (`obs_keys`) and how its observation
+    becomes trunk tokens (`build_observation_encoder`, `observation`): GeoAware (policy/geoaware.py) from
+    backbone tokens, BAKU and Evo-0 BAKU (policy/baku.py) from images, the controls (policy/controls.py)
+    from privileged state or nothing."""
+
+    # The batch entries this policy observes besides "lang" and "proprio"; a checkpoint's policy tells the
+    # trainer which store arrays to read and the rollout policy what to compute live (tokens: the backbone).
+    obs_keys: tuple[str, ...] = ()
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        if cfg.head not in HEADS:
+            raise ValueError(f"unknown head {cfg.head!r}; valid: {', '.join(HEADS)}")
+        if cfg.projector.d_repr != cfg.encoders.d_repr or cfg.trunk.d_in != cfg.encoders.d_repr:
+            raise ValueError("projector, encoders and trunk input must share d_repr")
+        self.cfg = cfg
+        self.build_observation_encoder(cfg)
+        self.lang = lang_encoder(cfg.encoders)
+        self.proprio = proprio_encoder(cfg.encoders)
+        self.action_token = nn.Parameter(torch.zeros(1, 1, cfg.encoders.d_repr))
+        nn.init.normal_(self.action_token, std=0.02)
+        self.trunk = GPTTrunk(cfg.trunk)
+        head_cfg_cls, head_cls = HEADS[cfg.head]
+        self.head = head_cls(head_cfg_cls(d_in=cfg.trunk.width, hidden=cfg.head_hidden, chunk=cfg.chunk,
+                                          action_dim=cfg.action_dim, **cfg.head_options))
+        # proprio normalisation (z-score), statistics of the training split; saved with the weights
+        self.register_buffer("proprio_mean", torch.zeros(cfg.encoders.proprio_dim))
+        self.register_buffer("proprio_std", torch.ones(cfg.encoders.proprio_dim))
+
+    def build_observation_encoder(self, cfg: PolicyConfig) -> None:
+        """Build the modules that turn `obs_keys` into trunk tokens (called first: the order of the
+        parameters' initialisation is the same in every policy)."""
+        raise NotImplementedError
+
+    def observation(self, obs: dict, lang: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """The observed entries of a batch -> trunk tokens [B, n_obs, D_repr]."""
+        raise NotImplementedError
+
+    def set_normalization(self, proprio_mean, proprio_std, **extra) -> None:
+        self.proprio_mean.copy_(torch.as_tensor(proprio_mean, dtype=torch.float32))
+        self.proprio_std.copy_(torch.as_tensor(proprio_std, dtype=torch.float32).clamp(min=1e-6))
+
+    def sequence(self, batch: dict) -> torch.Tensor:
+        """[B, 2 + n_obs + 1, D_repr] trunk input: [lang, obs tokens (one per view), proprio, ACTION]."""
+        lang, proprio = batch["lang"], batch["proprio"]
+        B = proprio.shape[0]
+        views = self.observation({k: batch[k] for k in self.obs_keys}, lang, proprio)   # [B, n_obs, D]
+        p = self.proprio((proprio - self.proprio_mean) / self.proprio_std)
+        return torch.cat([self.lang(lang)[:, None], views, p[:, None], self.action_token.expand(B, 1, -1)], dim=1)
+
+    def encode(self, batch: dict) -> torch.Tensor:
+        return self.trunk(self.sequence(batch))[:, -1]                      # ACTION output [B, width]
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        return self.head.loss(self.encode(batch), batch["actions"], batch["mask"])
+
+    @torch.no_grad()
+    def predict(self, batch: dict) -> torch.Tensor:
+        """Action chunk [B, K, 7] from a batch holding `obs_keys`, "lang" [B, 384] and "proprio" [B, 8]."""
+        return self.head.predict(self.encode(batch))
