@@ -33,7 +33,7 @@ from common.conventions import EVAL_SEED_START, VIEW_ORDER
 from common.files import atomic_path, file_stats, write_json
 from sims.pool import EnvSpec, SimPool, reset_episode, step_episode
 from sims.suites import (N_FIXED_INIT_STATES, Task, check_placement as check_suite_placement, default_placement,
-                         get_suite, parse_tasks, simulator)
+                         Simulator, Suite, get_suite, parse_tasks, simulator)
 from sims.threads import torch_threads
 from sims.views import View, resolve_views
 
@@ -178,21 +178,20 @@ def check_held_out(cfg: EvalConfig, ckpt: dict, tasks: list[Task]) -> str:
     return (f"{cfg.placement} placements, seeds {first}..{last}, disjoint from every training demo's placement seed: "
             f"no episode starts where a training demo started")
 
-def trained_tasks(cfg: EvalConfig, suite: str, ckpt: dict, ckpt_path: Path) -> list[Task]:
-    """The requested tasks (default: every task the policy was trained on); refuses untrained ones, and
-    a policy of another simulator (LIBERO on CALVIN or the reverse) in one line."""
+def trained_tasks(cfg: EvalConfig, suite: Suite, sim: Simulator, ckpt: dict, ckpt_path: Path) -> list[Task]:
+    """The requested tasks of `suite` (default: every task the policy was trained on); refuses untrained
+    ones, and a policy of another simulator than `sim` (LIBERO on CALVIN or the reverse) in one line."""
     trained_on = ckpt.get("suite")
     try:
         theirs = simulator(trained_on)
     except ValueError:
         theirs = None
-    ours = simulator(suite)
-    if theirs is not None and theirs.name != ours.name:
-        raise ValueError(f"{ckpt_path} is a {theirs.title} policy (suite {trained_on!r}); it cannot run in {ours.title} "
-                         f"(SUITE={suite}): other robot, cameras and action space; pass a checkpoint trained on "
-                         f"SUITE={suite} (make train SUITE={suite}) or SUITE={trained_on}")
-    if trained_on != suite:
-        raise ValueError(f"{ckpt_path} was trained on suite {ckpt.get('suite')!r}, not {suite!r}")
+    if theirs is not None and theirs.name != sim.name:
+        raise ValueError(f"{ckpt_path} is a {theirs.title} policy (suite {trained_on!r}); it cannot run in {sim.title} "
+                         f"(SUITE={suite.name}): other robot, cameras and action space; pass a checkpoint trained on "
+                         f"SUITE={suite.name} (make train SUITE={suite.name}) or SUITE={trained_on}")
+    if trained_on != suite.name:
+        raise ValueError(f"{ckpt_path} was trained on suite {ckpt.get('suite')!r}, not {suite.name!r}")
     trained = {t["name"] for t in ckpt["tasks"]}
     tasks = [t for t in parse_tasks(suite, cfg.tasks) if cfg.tasks not in ("all", "") or t.name in trained]
     missing = [t.name for t in tasks if t.name not in trained]
@@ -298,7 +297,8 @@ class Rollouts:
 def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = None) -> Path:
     """Run the evaluation; returns the results folder. `env_factory` ('module:Class') builds the
     environments in the workers (tests substitute one that fails on purpose)."""
-    suite = get_suite(cfg.suite)
+    suite = get_suite(cfg.suite)     # resolved once: the suite and its simulator go down as objects
+    sim = simulator(suite)
     cfg = resolved(cfg)
     check_config(cfg)
     ckpt_path = Path(cfg.ckpt) if cfg.ckpt else find_ckpt(suite.name, cfg.artifacts)
@@ -310,7 +310,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
         return out
     check_exec(cfg)
     ckpt = load_checkpoint(ckpt_path)
-    tasks = trained_tasks(cfg, suite.name, ckpt, ckpt_path)
+    tasks = trained_tasks(cfg, suite, sim, ckpt, ckpt_path)
     starts = check_held_out(cfg, ckpt, tasks)
     views, view_independent = eval_views(cfg, ckpt, tasks)
     from policy.device import select_device
@@ -338,7 +338,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, env_factory: str | None = N
     if todo:   # the policy (and its backbone) is built only when there are episodes to run
         policy = make_policy(cfg, ckpt, ckpt_path, device)
         # the camera resolution the training demos were recorded at (the live frames go through the same resize)
-        size = ckpt.get("store_fingerprint", {}).get("source_image_size") or simulator(suite).render_size
+        size = ckpt.get("store_fingerprint", {}).get("source_image_size") or sim.render_size
         render = policy.needs_images or cfg.video   # the state control needs no images (10x faster steps)
         options = policy.env_options(cfg.video)   # the oracle backbone's geometry (sims/geometry.py)
         spec_of = lambda task: EnvSpec(suite.name, task.index, image_size=size, render=render,  # noqa: E731

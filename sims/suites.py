@@ -189,7 +189,7 @@ def _benchmark(suite: str):
         return benchmark.get_benchmark_dict()[get_suite(suite).libero_name]()
 
 
-def list_tasks(suite: str) -> list[Task]:
+def list_tasks(suite: str | Suite) -> list[Task]:
     """The suite's tasks, in its order (LIBERO's Task, or CALVIN's CalvinTask)."""
     s = get_suite(suite)
     return load(simulator(s).tasks)(s.name)
@@ -207,7 +207,7 @@ def _libero_tasks(suite: str) -> list[Task]:
     return out
 
 
-def get_task(suite: str, task: int | str) -> Task:
+def get_task(suite: str | Suite, task: int | str) -> Task:
     """A task by index (int or digit string) or by name."""
     tasks = list_tasks(suite)
     key = str(task).strip()
@@ -224,7 +224,7 @@ def get_task(suite: str, task: int | str) -> Task:
     raise ValueError(f"unknown task {task!r} in suite {get_suite(suite).name!r}; valid: 0..{len(tasks) - 1} or a name ({names})")
 
 
-def parse_tasks(suite: str, spec: str | None) -> list[Task]:
+def parse_tasks(suite: str | Suite, spec: str | None) -> list[Task]:
     """'0,3' / 'all' / None (= all) / task names -> tasks."""
     if spec is None or str(spec).strip() in ("", "all"):
         return list_tasks(suite)
