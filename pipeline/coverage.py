@@ -1,5 +1,5 @@
 """`make coverage SUITE=object [TASKS=0,3] [EPISODES=50] [FIRST=0] [WORKERS=2] [PLACEMENT=..]`: how often the
-scripted expert (sims/libero/expert.py; CALVIN: sims/calvin/expert.py) solves each task, over the fixed init states
+scripted expert (sims/libero/expert/; CALVIN: sims/calvin/expert.py) solves each task, over the fixed init states
 FIRST..FIRST+EPISODES-1 (PLACEMENT=sampled|wide, and CALVIN: the placement seeds of that range), without noise.
 
 Prints a Markdown table (task, success rate, mean steps of the successful episodes, main failure

@@ -1,5 +1,5 @@
 """The one environment interface and the one scripted-expert interface, which every simulator implements
-(LIBERO: sims/libero/env.py `LiberoEnv`, sims/libero/expert.py `Expert`; CALVIN: sims/calvin/env.py
+(LIBERO: sims/libero/env.py `LiberoEnv`, sims/libero/expert/ `Expert`; CALVIN: sims/calvin/env.py
 `CalvinEnv`, sims/calvin/expert.py `CalvinExpert`), and the code they share.
 
 A new simulator is a subpackage whose environment implements `SimEnv` (its class may extend `ViewedEnv`

@@ -253,7 +253,7 @@ def _stub_expert():
 
 
 def test_drawer_push_rotation_leans_the_hand_toward_the_push():
-    from sims.libero.expert import PUSH_LEAN
+    from sims.libero.expert.motion import PUSH_LEAN
     ex = _stub_expert()
     m = np.array([1.0, 0.0])
     R = ex._lean_rot(m, PUSH_LEAN)

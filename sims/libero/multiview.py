@@ -18,7 +18,7 @@ view pivot, where the default optical axis meets the table) of a named evaluatio
 angles from the camera poses themselves, so it holds for offset views too.
 
 States come from a scene drawn with the wide placement (sims/libero/placement.py) and from the scripted
-expert's episode from it (sims/libero/expert.py), every `stride` steps, so the arm, grasped objects and open
+expert's episode from it (sims/libero/expert/), every `stride` steps, so the arm, grasped objects and open
 drawers appear. Everything is a function of (task, seed): `episode_sets`.
 """
 from __future__ import annotations
