@@ -6,7 +6,8 @@ import numpy as np
 
 from common.conventions import GRIPPER_OPEN
 from sims.libero.bddl_goals import Goal
-from sims.libero.expert.motion import FINGER_BELOW_EEF, GRIP_CLOSE, Motion, PUSH_LEAN, _axis_angle_to_mat, _wrap_half_pi
+from sims.libero.expert.motion import (FINGER_BELOW_EEF, GRIP_CLOSE, PALM_A, PUSH_LEAN, Motion, _axis_angle_to_mat,
+                                       _wrap_half_pi)
 from sims.protocols import ExpertFailure
 
 

@@ -6,7 +6,8 @@ import numpy as np
 
 from common.conventions import GRIPPER_OPEN
 from sims.libero.bddl_goals import Goal
-from sims.libero.expert.motion import FINGER_A, FINGER_B, FINGER_BELOW_EEF, GRIP_CLOSE, Grasp, MAX_OPENING, Motion, PALM_ABOVE_EEF, PUSH_PRESS, _rot_z, _wrap_half_pi
+from sims.libero.expert.motion import (FINGER_A, FINGER_B, FINGER_BELOW_EEF, GRIP_CLOSE, MAX_OPENING, PALM_A, PALM_ABOVE_EEF, PALM_B,
+                                       PUSH_PRESS, Grasp, Motion, _rot_z, _wrap_half_pi)
 from sims.protocols import ExpertFailure
 
 
