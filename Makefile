@@ -154,7 +154,7 @@ $(STAMP): requirements.txt pyproject.toml
 	@touch $(STAMP)
 
 test: setup
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=15 tests
 
 # the fast tier: pure logic, no simulator, no child process, nothing of tens of seconds (markers: tests/conftest.py)
 test-fast: setup

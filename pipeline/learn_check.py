@@ -60,8 +60,20 @@ from .config import parse
 from .paths import learn_check_root, relative, run_dir
 from .stats import paired_difference, unpaired_difference, wilson
 
-BANNER = ("RANDOM WEIGHTS: the vision policy's backbone is vggt-tiny with random weights (no pretrained VGGT "
-          "here); its numbers test the pipeline, not the method.")
+BACKBONE_POLICIES = ("geoaware", "evo0")   # the policies whose features come from --backbone
+
+
+def banner(backbone: str, policies) -> str:
+    """What the check's backbone is, for the log and the report's first line: RANDOM WEIGHTS where a policy
+    runs on a random-weight backbone (its numbers then test the pipeline, not the method)."""
+    used = [p for p in policies if p in BACKBONE_POLICIES]
+    if not used:
+        return "No policy of this check runs on a VGGT backbone (--backbone is unused)."
+    name = str(backbone)
+    if name == "vggt-tiny" or name.startswith("random:"):
+        return (f"RANDOM WEIGHTS: the backbone of {', '.join(used)} is {name} with random weights (no pretrained "
+                "VGGT here); its numbers test the pipeline, not the method.")
+    return f"The backbone of {', '.join(used)}: {name} (weights from that file, frozen)."
 CONTROLS = ("state", "blind")
 # Success targets on the original view (issues 14, 15). The random-weight vision policy has none: its
 # numbers are reported with their intervals, whatever they are. The oracle's target is relative: within
@@ -314,7 +326,7 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     policies = check_config(cfg)
     root = learn_check_root(cfg.artifacts) / (cfg.protocol if cfg.suite == "object" else f"{cfg.suite}_{cfg.protocol}")
     root.mkdir(parents=True, exist_ok=True)
-    print(f"learn-check: {BANNER}\nlearn-check: {cfg.suite}, protocol {cfg.protocol}, everything under {root}")
+    print(f"learn-check: {banner(cfg.backbone, policies)}\nlearn-check: {cfg.suite}, protocol {cfg.protocol}, everything under {root}")
     stages = Stages("learn-check", root, cfg.protocol, cfg.suite)
     stages.demos(cfg.tasks, cfg.n, cfg.noise, cfg.workers)
     reused = reused_controls(cfg, policies, root) if cfg.controls_from else {}   # checked before anything is built
@@ -486,7 +498,7 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     meta = {p: json.loads(eval_json(out).read_text())["meta"] for p, out in evals.items()}
     starts = next(iter(meta.values()))["starts"]
     lines = [f"# Learning check (protocol `{cfg.protocol}`): does the loop learn, and does the policy see?", "",
-             f"**{BANNER}** The state control is a DIAGNOSTIC on privileged simulator state and the blind control "
+             f"**{banner(cfg.backbone, evals)}** The state control is a DIAGNOSTIC on privileged simulator state and the blind control "
              "sees nothing: controls, never baselines."
              + (" The oracle row is the GeoAware policy on the oracle backbone, privileged simulator geometry "
                 "(world points, depth, segmentation roles) as tokens: the geometry ceiling of the token path, a "

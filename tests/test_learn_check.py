@@ -292,3 +292,12 @@ def test_fit_diagnostic_sets_training_placements_against_held_out_with_an_unpair
         check_config(LearnCheckConfig(fit_episodes=51))
     with pytest.raises(ValueError, match="fit_episodes needs a seeded protocol"):
         check_config(LearnCheckConfig(protocol="fixed", fit_episodes=5))
+
+
+def test_banner_says_random_weights_only_where_a_policy_runs_on_them():
+    from pipeline.learn_check import banner
+    assert banner("vggt-tiny", ["state", "blind", "geoaware"]).startswith("RANDOM WEIGHTS: the backbone of geoaware is vggt-tiny")
+    assert banner("random:vggt-s", ["evo0"]).startswith("RANDOM WEIGHTS: the backbone of evo0 is random:vggt-s")
+    assert "RANDOM" not in banner("vggt-tiny", ["state", "blind", "oracle"])
+    pre = banner("artifacts/backbones/vggt-s-sim/aggregator.safetensors", ["geoaware", "evo0"])
+    assert "RANDOM" not in pre and "vggt-s-sim/aggregator.safetensors" in pre and "geoaware, evo0" in pre
