@@ -74,6 +74,9 @@ OUT ?=
 FORMAT ?=
 CODEC ?=
 PROJ_NORM ?=
+INIT ?=
+OUT_PROJ ?=
+DECAY_ALL ?=
 SUITES ?=
 CONFIG ?=
 NAME ?=
@@ -113,7 +116,7 @@ help:
 	@echo "make coverage SUITE=object [EPISODES=50] [PLACEMENT=fixed|sampled|wide FIRST=0]   expert success rate per task"
 	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path|oracle|none] [LAYERS=even4|last1] [DTYPE=fp16|bf16|int8] [IMAGES=1 [POLICY_IMAGE_SIZE=128]] [SHARD=i/n]"
 	@echo "make features-verify [STORE=path | SUITE=object]   completeness, size, fidelity of feature stores"
-	@echo "make train SUITE=object [POLICY=geoaware|baku|evo0|state|blind] [HEAD=mlp|vqbet [VQ_STEPS=5000] [HEAD_OPTIONS=k=v,..]] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N] [PROJ_NORM=none|layernorm]"
+	@echo "make train SUITE=object [POLICY=geoaware|baku|evo0|state|blind] [HEAD=mlp|vqbet [VQ_STEPS=5000] [HEAD_OPTIONS=k=v,..]] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N] [PROJ_NORM=none|layernorm] [INIT=default|orthogonal] [OUT_PROJ=0|1] [DECAY_ALL=0|1] (baku/evo0 default to upstream BAKU's: orthogonal, 1, 1, loss=nll)"
 	@echo "make analyze SUITE=object CKPT=a.pt[,b.pt] [VIEWS=original,unseen] [FRAMES=200] [SEED=0] [REFERENCE=auto|none|vggt-1b|vggt-tiny]   view invariance of embeddings"
 	@echo "make experiment PLAN=paper|layers SUITE=object [SEEDS=0] [BACKBONE=..] [STEPS=..] [SHARD=i/n] [DRY=1]   a grid of runs, resumable, then the report"
 	@echo "make ablation SUITE=object [LAYERS=even4,last4,all] [DTYPE=int8]   the layer ablation (disk checked first)"
@@ -195,7 +198,7 @@ features: setup
 features-verify: setup
 	$(PY) -m pipeline features-verify $(call opt,store,$(STORE)) $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,backbone,$(BACKBONE))
 
-TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,policy,$(POLICY)) $(call opt,head,$(HEAD)) $(call opt,head-options,$(HEAD_OPTIONS)) $(call opt,vq-steps,$(VQ_STEPS)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run-name,$(RUN)) $(call opt,aug,$(AUG)) $(call opt,proj-norm,$(PROJ_NORM))
+TRAIN_ARGS = $(call opt,suite,$(SUITE)) $(call opt,store,$(STORE)) $(call opt,policy,$(POLICY)) $(call opt,head,$(HEAD)) $(call opt,head-options,$(HEAD_OPTIONS)) $(call opt,vq-steps,$(VQ_STEPS)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,seed,$(SEED)) $(call opt,resume,$(RESUME)) $(call opt,run-name,$(RUN)) $(call opt,aug,$(AUG)) $(call opt,proj-norm,$(PROJ_NORM)) $(call opt,init,$(INIT)) $(call opt,out-proj,$(OUT_PROJ)) $(call opt,decay-all,$(DECAY_ALL))
 train: setup
 ifeq ($(NPROC),1)
 	$(PY) -m pipeline train $(TRAIN_ARGS)

@@ -124,7 +124,7 @@ class LearnCheckConfig:
     state_steps: Optional[int] = field(default=None, metadata={"help": "training steps of each control (default: --steps; at 4000 the state control solved 70% of the held-out wide placements after the reset fix, at 8000 95%; README)"})
     proj_norm: str = field(default="none", metadata={"help": "token normalisation before the projector's conv of the token policies (geoaware, oracle): none (the paper's) or layernorm (per layer, as VGGT's own heads)"})
     batch: int = field(default=64, metadata={"help": "training batch"})
-    loss: str = field(default="l1", metadata={"help": "MLP head loss of every policy: l1 (ACT's; README, learning check) or mse (BAKU's, make train's default)"})
+    loss: str = field(default="l1", metadata={"help": "MLP head loss of every policy (one loss for every trunk in a check): l1 (ACT's; README, learning check), mse, or nll (upstream BAKU's Gaussian NLL, 50 x MSE + a constant; make train's default for baku/evo0)"})
     lr: float = field(default=1e-4, metadata={"help": "learning rate"})
     views: str = field(default="original,unseen_left", metadata={"help": "evaluation views"})
     episodes: int = field(default=20, metadata={"help": "evaluation episodes per task and view"})

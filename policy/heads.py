@@ -1,9 +1,12 @@
 """Action heads. `mlp`: deterministic regression of an action chunk (BAKU): width -> 256 -> 256 ->
-K x 7, tanh (LIBERO actions lie in [-1, 1]); loss = MSE over the chunk (BAKU's; `loss=l1`: mean absolute
-error, ACT's choice: where the demos disagree it fits their median, not their mean), masked past the
-episode end."""
+K x 7, tanh (LIBERO actions lie in [-1, 1]); loss over the chunk, masked past the episode end: `mse`;
+`nll`, upstream BAKU's (`DeterministicHead`: the negative log-likelihood of a normal of std 0.1 about the
+prediction, averaged: 50 x the squared error + log(0.1) + log(2 pi) / 2 per element, so its gradient is
+50 x MSE's); `l1`, the mean absolute error (ACT's choice: where the demos disagree it fits their median,
+not their mean)."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -18,10 +21,12 @@ class MLPHeadConfig:
     hidden: int = 256
     chunk: int = 10
     action_dim: int = ACTION_DIM
-    loss: str = "mse"          # mse (BAKU) or l1 (ACT)
+    loss: str = "mse"          # mse, nll (upstream BAKU's: Gaussian NLL, std NLL_STD) or l1 (ACT)
 
 
-MLP_LOSSES = ("mse", "l1")
+MLP_LOSSES = ("mse", "nll", "l1")
+NLL_STD = 0.1                  # BAKU's DeterministicHead: std 0.1 about the predicted action
+NLL_CONST = math.log(NLL_STD) + 0.5 * math.log(2 * math.pi)
 
 
 class MLPHead(nn.Module):
@@ -37,9 +42,14 @@ class MLPHead(nn.Module):
         return self.net(h).view(-1, self.cfg.chunk, self.cfg.action_dim)
 
     def loss(self, h: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        """Masked MSE (or L1): padded chunk positions (mask False) contribute nothing."""
+        """Masked MSE (or NLL, or L1): padded chunk positions (mask False) contribute nothing."""
         diff = self(h) - target
-        err = (diff ** 2 if self.cfg.loss == "mse" else diff.abs()).mean(-1)          # [B, K]
+        if self.cfg.loss == "l1":
+            err = diff.abs().mean(-1)                                                  # [B, K]
+        elif self.cfg.loss == "nll":
+            err = (0.5 * (diff / NLL_STD) ** 2 + NLL_CONST).mean(-1)
+        else:
+            err = (diff ** 2).mean(-1)
         m = mask.to(err.dtype)
         loss = (err * m).sum() / m.sum().clamp(min=1.0)
         return loss, {self.cfg.loss: loss.detach()}

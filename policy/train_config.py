@@ -9,11 +9,16 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Optional
 
 from .checkpoint import peek_checkpoint
 
 # Settings that do not change what a finished run holds: a rerun that differs only in these is the same run.
 RERUN_FREE = ("resume", "device", "threads", "tensorboard")
+# Policies whose defaults follow upstream BAKU (siddhanthaldar/BAKU): orthogonal init, an output Linear after
+# the trunk, weight decay on every parameter, and (MLP head, no loss= given) its Gaussian NLL. Every other
+# policy keeps the project's choices; each knob can be set either way for any policy.
+UPSTREAM_BAKU = ("baku", "evo0")
 
 
 @dataclass
@@ -24,11 +29,14 @@ class TrainConfig:
     steps: int = field(default=150_000, metadata={"help": "optimiser steps"})
     batch: int = field(default=64, metadata={"help": "batch size (per rank)"})
     lr: float = field(default=1e-4, metadata={"help": "AdamW learning rate"})
-    weight_decay: float = field(default=1e-4, metadata={"help": "AdamW weight decay (2-D+ weights only)"})
+    weight_decay: float = field(default=1e-4, metadata={"help": "AdamW weight decay (2-D+ weights only, unless decay_all)"})
+    decay_all: Optional[bool] = field(default=None, metadata={"help": "weight decay on every parameter, biases and norms too (upstream BAKU's); default: on for baku/evo0, off otherwise"})
+    init: str = field(default="auto", metadata={"help": "weight init of the trunk, head and language/proprio encoders: default (PyTorch's, ACTION token N(0, 0.02)) or orthogonal (upstream BAKU's; ACTION token N(0, 1)); auto: orthogonal for baku/evo0"})
+    out_proj: Optional[bool] = field(default=None, metadata={"help": "a Linear(width, width) after the trunk's final LayerNorm (upstream BAKU's GPT head); default: on for baku/evo0, off otherwise"})
     warmup: int = field(default=0, metadata={"help": "linear warm-up steps"})
     cosine: bool = field(default=False, metadata={"help": "cosine decay to 0 after warm-up"})
     clip: float = field(default=0.0, metadata={"help": "gradient-norm clipping (0 = off)"})
-    head_options: str = field(default="", metadata={"help": "head settings, key=value,... (e.g. VQ-BeT's primary_weight=5,offset_weight=100)"})
+    head_options: str = field(default="", metadata={"help": "head settings, key=value,... (e.g. VQ-BeT's primary_weight=5,offset_weight=100; the MLP head's loss=mse|nll|l1, default nll for baku/evo0, mse otherwise)"})
     vq_steps: int = field(default=5000, metadata={"help": "VQ-BeT stage 1: VQ-VAE steps on the training action chunks"})
     vq_lr: float = field(default=1e-3, metadata={"help": "VQ-BeT stage 1: Adam learning rate (reference: 1e-3)"})
     vq_batch: int = field(default=512, metadata={"help": "VQ-BeT stage 1: chunks per step"})
@@ -51,6 +59,18 @@ class TrainConfig:
     tensorboard: bool = field(default=False, metadata={"help": "also log to TensorBoard (needs tensorboard installed)"})
     threads: int = field(default=16, metadata={"help": "reader threads"})
 
+    def __post_init__(self):
+        """Resolve the per-policy defaults (UPSTREAM_BAKU): what a run records is what it trained with."""
+        upstream = self.policy in UPSTREAM_BAKU
+        if self.init == "auto":
+            self.init = "orthogonal" if upstream else "default"
+        if self.out_proj is None:
+            self.out_proj = upstream
+        if self.decay_all is None:
+            self.decay_all = upstream
+        if upstream and self.head == "mlp" and "loss=" not in self.head_options.replace(" ", ""):
+            self.head_options = ",".join(filter(None, [self.head_options.strip(), "loss=nll"]))
+
     def validate(self) -> None:
         from .factory import POLICIES
         from .heads import HEADS
@@ -67,6 +87,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.init not in ("default", "orthogonal"):
+            raise ValueError(f"init must be default, orthogonal or auto, got {self.init!r}")
 
 
 def finished_step(cfg: TrainConfig, store_path: str | Path, run_dir: str | Path) -> int | None:

@@ -107,8 +107,9 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
 
 
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
-    decay = [p for p in model.parameters() if p.requires_grad and p.dim() >= 2]
-    no_decay = [p for p in model.parameters() if p.requires_grad and p.dim() < 2]
+    """AdamW; weight decay on 2-D+ weights only, or on every parameter with `decay_all` (upstream BAKU's)."""
+    decay = [p for p in model.parameters() if p.requires_grad and (cfg.decay_all or p.dim() >= 2)]
+    no_decay = [p for p in model.parameters() if p.requires_grad and not cfg.decay_all and p.dim() < 2]
     return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                               {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
 
@@ -168,6 +169,8 @@ def policy_config(cfg: TrainConfig, store: FeatureStore) -> PolicyConfig:
     if "images" in POLICIES[cfg.policy].obs_keys:
         pc.baku = {"image_size": store.image_size, "aug": cfg.aug}
     pc.trunk.dropout = cfg.dropout               # every policy has the trunk (BAKU on an image-only store too)
+    pc.trunk.out_proj = bool(cfg.out_proj)
+    pc.init = cfg.init
     if not getattr(store, "has_tokens", True):   # an image-only store: the projector is unused
         return pc
     pc.projector.in_dim, pc.projector.num_layers = store.C, store.L

@@ -17,6 +17,7 @@ class TrunkConfig:
     heads: int = 4
     dropout: float = 0.1
     max_tokens: int = 16
+    out_proj: bool = False   # a Linear(width, width, no bias) after the final LayerNorm (upstream BAKU's lm_head)
 
 
 class CausalSelfAttention(nn.Module):
@@ -59,6 +60,8 @@ class GPTTrunk(nn.Module):
         self.drop = nn.Dropout(cfg.dropout)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.layers))
         self.ln_f = nn.LayerNorm(cfg.width)
+        if cfg.out_proj:
+            self.out = nn.Linear(cfg.width, cfg.width, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         N = x.shape[1]
@@ -67,4 +70,5 @@ class GPTTrunk(nn.Module):
         h = self.drop(self.inp(x) + self.pos[:, :N])
         for blk in self.blocks:
             h = blk(h)
-        return self.ln_f(h)
+        h = self.ln_f(h)
+        return self.out(h) if self.cfg.out_proj else h

@@ -19,6 +19,20 @@ from .heads import HEADS
 from .projector import ProjectorConfig
 from .trunk import GPTTrunk, TrunkConfig
 
+# "default": PyTorch's init, GPT-2's for the trunk's positions, the ACTION token N(0, 0.02).
+# "orthogonal": upstream BAKU's (`utils.weight_init`, applied to the GPT, the action head and the language
+# and proprio projectors): every Linear orthogonal with bias 0; the ACTION token N(0, 1) (`torch.randn`).
+# The observation encoder keeps its own init either way (BAKU's image encoder keeps PyTorch's).
+INITS = ("default", "orthogonal")
+
+
+def orthogonal_init(module: nn.Module) -> None:
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.orthogonal_(m.weight)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
 
 @dataclass
 class PolicyConfig:
@@ -36,6 +50,7 @@ class PolicyConfig:
     state_pos_offsets: list = field(default_factory=list)  # POLICY=state: where free objects' xyz start in it
     state_fine_scale: float = 0.0   # POLICY=state: > 0 adds tanh(offset to the hand / scale) (0: checkpoints before it)
     baku: dict = field(default_factory=dict)   # POLICY=baku / evo0: fields of policy.baku.BakuConfig
+    init: str = "default"    # "orthogonal": upstream BAKU's (INITS)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -62,6 +77,8 @@ class TrunkPolicy(nn.Module):
         super().__init__()
         if cfg.head not in HEADS:
             raise ValueError(f"unknown head {cfg.head!r}; valid: {', '.join(HEADS)}")
+        if cfg.init not in INITS:
+            raise ValueError(f"unknown init {cfg.init!r}; valid: {', '.join(INITS)}")
         if cfg.projector.d_repr != cfg.encoders.d_repr or cfg.trunk.d_in != cfg.encoders.d_repr:
             raise ValueError("projector, encoders and trunk input must share d_repr")
         self.cfg = cfg
@@ -77,6 +94,11 @@ class TrunkPolicy(nn.Module):
         # proprio normalisation (z-score), statistics of the training split; saved with the weights
         self.register_buffer("proprio_mean", torch.zeros(cfg.encoders.proprio_dim))
         self.register_buffer("proprio_std", torch.ones(cfg.encoders.proprio_dim))
+        if cfg.init == "orthogonal":   # after every module is built: the default path's draws are unchanged
+            for part in (self.trunk, self.head, self.lang, self.proprio):
+                orthogonal_init(part)
+            with torch.no_grad():
+                self.action_token.normal_(0.0, 1.0)
 
     def build_observation_encoder(self, cfg: PolicyConfig) -> None:
         """Build the modules that turn `obs_keys` into trunk tokens (called first: the order of the

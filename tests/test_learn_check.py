@@ -169,7 +169,7 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
 
 def test_learn_check_refuses_an_unknown_loss_and_names_runs_by_it():
     from pipeline.learn_check import LearnCheckConfig, check_config, head_tag
-    with pytest.raises(ValueError, match="unknown loss 'huber'; valid: mse, l1"):
+    with pytest.raises(ValueError, match="unknown loss 'huber'; valid: mse, nll, l1"):
         check_config(LearnCheckConfig(loss="huber"))
     with pytest.raises(ValueError, match="random_weight_episodes must be >= 1, got 0"):
         check_config(LearnCheckConfig(random_weight_episodes=0))

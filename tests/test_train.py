@@ -57,7 +57,7 @@ def test_l1_head_fits_the_median_where_mse_fits_the_mean():
     their mean (0.3), L1 at their median (0.9, one of the demos' actions), which is why ACT uses it."""
     from policy.training import parse_head_options
     assert parse_head_options("mlp", "loss=l1") == {"loss": "l1"}
-    with pytest.raises(ValueError, match="valid: mse, l1"):
+    with pytest.raises(ValueError, match="valid: mse, nll, l1"):
         MLPHead(MLPHeadConfig(d_in=4, hidden=8, chunk=1, loss="huber"))
     target = torch.tensor([0.9, -0.9, 0.9]).view(3, 1, 1).expand(3, 1, 7)
     mask = torch.ones(3, 1, dtype=torch.bool)
