@@ -63,30 +63,53 @@ from .stats import paired_difference, unpaired_difference, wilson
 BACKBONE_POLICIES = ("geoaware", "evo0")   # the policies whose features come from --backbone
 
 
+def is_random_backbone(backbone: str) -> bool:
+    return str(backbone) == "vggt-tiny" or str(backbone).startswith("random:")
+
+
 def banner(backbone: str, policies) -> str:
     """What the check's backbone is, for the log and the report's first line: RANDOM WEIGHTS where a policy
     runs on a random-weight backbone (its numbers then test the pipeline, not the method)."""
     used = [p for p in policies if p in BACKBONE_POLICIES]
+    floor = (" geoaware_random is the same architecture at random init (the method's floor, RANDOM WEIGHTS)."
+             if "geoaware_random" in policies else "")
     if not used:
-        return "No policy of this check runs on a VGGT backbone (--backbone is unused)."
+        return ("No policy of this check runs on the VGGT backbone." + floor) if floor else \
+            "No policy of this check runs on a VGGT backbone (--backbone is unused)."
     name = str(backbone)
-    if name == "vggt-tiny" or name.startswith("random:"):
+    if is_random_backbone(name):
         return (f"RANDOM WEIGHTS: the backbone of {', '.join(used)} is {name} with random weights (no pretrained "
                 "VGGT here); its numbers test the pipeline, not the method.")
-    return f"The backbone of {', '.join(used)}: {name} (weights from that file, frozen)."
+    return f"The backbone of {', '.join(used)}: {name} (weights from that file, frozen)." + floor
 CONTROLS = ("state", "blind")
 # Success targets on the original view (issues 14, 15). The random-weight vision policy has none: its
 # numbers are reported with their intervals, whatever they are. The oracle's target is relative: within
 # ORACLE_GAP of the state control (and above the blind control), issue 37.
 TARGETS = {"state": 0.80, "baku": 0.50}
 ORACLE_GAP = 0.15
-RANDOM_WEIGHT_POLICIES = ("geoaware", "evo0")   # their VGGT is vggt-tiny with random weights
-POLICIES = ("state", "blind", "geoaware", "oracle", "baku", "evo0")
-TRAINS_AS = {"oracle": "geoaware"}   # the oracle row is the GeoAware policy on the oracle backbone's store
+POLICIES = ("state", "blind", "geoaware", "geoaware_random", "oracle", "baku", "evo0")
+# the oracle row is the GeoAware policy on the oracle backbone's store; geoaware_random the GeoAware policy on
+# the random-init twin of --backbone (same architecture, random weights: the method's floor)
+TRAINS_AS = {"oracle": "geoaware", "geoaware_random": "geoaware"}
+
+
+def random_weight_policies(cfg) -> tuple[str, ...]:
+    """The policies whose VGGT has random weights in this check (no success target; RW_EPISODES applies)."""
+    return ("geoaware_random",) + (BACKBONE_POLICIES if is_random_backbone(cfg.backbone) else ())
+
+
+def policy_label(policy: str, backbone: str) -> str:
+    if policy == "geoaware":
+        return (f"GeoAware (vision, random-weight {backbone})" if is_random_backbone(backbone)
+                else f"GeoAware (vision, pretrained {Path(str(backbone)).parent.name or backbone})")
+    if policy == "evo0" and not is_random_backbone(backbone):
+        return f"Evo-0 BAKU (BAKU's encoder + pretrained {Path(str(backbone)).parent.name} final-layer tokens, cross-attention)"
+    return POLICY_LABEL[policy]
 FRAME_POLICIES = ("baku", "evo0")   # train their own image encoder: BAKU's steps, batch and frame size
 POLICY_LABEL = {"geoaware": "GeoAware (vision, random-weight vggt-tiny)",
                 "baku": "BAKU (ResNet-18 + FiLM trained from scratch on frames)",
                 "evo0": "Evo-0 BAKU (BAKU's encoder + random-weight vggt-tiny final-layer tokens, cross-attention)",
+                "geoaware_random": "GeoAware on the backbone's random-init twin (RANDOM WEIGHTS: the method's floor)",
                 "oracle": "oracle (GeoAware on the oracle backbone: privileged simulator geometry, the geometry ceiling, DIAGNOSTIC)",
                 "state": "state control (privileged poses of the task's objects, DIAGNOSTIC)",
                 "blind": "blind control (no observation)"}
@@ -112,7 +135,7 @@ class LearnCheckConfig:
     tasks: Optional[str] = field(default=None, metadata={"help": "tasks (default: object 0,1; calvin open_drawer,move_slider_left)"})
     n: int = field(default=50, metadata={"help": "scripted demos per task (50: after the reset fix, with the 8,000-step controls, the state control solved 90% of the held-out wide placements with 50; README)"})
     noise: Optional[float] = field(default=None, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label; default: object 0.1, calvin 0)"})
-    policies: str = field(default="state,blind,geoaware", metadata={"help": "comma-separated: state and blind (controls, quick: no tokens read), geoaware, oracle (GeoAware on the oracle backbone: the geometry ceiling, DIAGNOSTIC), baku, evo0"})
+    policies: str = field(default="state,blind,geoaware", metadata={"help": "comma-separated: state and blind (controls, quick: no tokens read), geoaware, geoaware_random (GeoAware on the random-init twin of a pretrained --backbone: the method's floor), oracle (GeoAware on the oracle backbone: the geometry ceiling, DIAGNOSTIC), baku, evo0"})
     steps: int = field(default=8000, metadata={"help": "training steps of every policy, unless --state-steps / --baku-steps override them (8000: the controls' budget since the reset fix; every trunk-based policy gets the same)"})
     baku_steps: Optional[int] = field(default=None, metadata={"help": "training steps of BAKU and Evo-0 BAKU (default: --steps; BAKU at 64 px and batch 32: 10000 steps in 69 min on 2 cores, 30% of the held-out wide placements; README)"})
     baku_batch: Optional[int] = field(default=None, metadata={"help": "training batch of BAKU and Evo-0 BAKU (default: --batch; their encoder trains: the costly step)"})
@@ -185,9 +208,9 @@ class Stages:
         self("demos", lambda: generate(DemosConfig(suite=self.suite, tasks=tasks, n=n, noise=noise, workers=workers,
                                                    placement=self.placement, artifacts=str(self.root))))
 
-    def features(self, tasks: str, backbone: str, progress: bool) -> Path:
+    def features(self, tasks: str, backbone: str, progress: bool, name: str = "features") -> Path:
         from .features import FeaturesConfig, run
-        return self("features", lambda: run(FeaturesConfig(suite=self.suite, tasks=tasks, backbone=backbone,
+        return self(name, lambda: run(FeaturesConfig(suite=self.suite, tasks=tasks, backbone=backbone,
                                                            artifacts=str(self.root)), progress=progress).path)
 
     def frames(self, tasks: str, size: int, progress: bool) -> Path:
@@ -231,7 +254,7 @@ def episodes_of(cfg: LearnCheckConfig, policy: str) -> int:
     """Evaluation episodes per task and view: for the random-weight vision policies at most
     `random_weight_episodes`, their first seeds (a seed is the same scene for every policy, so they pair
     with the controls' same episodes)."""
-    if policy not in RANDOM_WEIGHT_POLICIES or cfg.random_weight_episodes is None:
+    if policy not in random_weight_policies(cfg) or cfg.random_weight_episodes is None:
         return cfg.episodes
     return min(cfg.random_weight_episodes, cfg.episodes)
 
@@ -275,10 +298,13 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     policies = [p.strip() for p in cfg.policies.split(",") if p.strip()]
     if not policies or any(p not in POLICIES for p in policies):
         raise ValueError(f"policies {cfg.policies!r}: valid entries are {', '.join(POLICIES)}")
+    if "geoaware_random" in policies and is_random_backbone(cfg.backbone):
+        raise ValueError(f"policy geoaware_random (the random-init twin of --backbone) needs a pretrained --backbone "
+                         f"file; {cfg.backbone!r} has random weights already (that is the geoaware row)")
     return policies
 
 
-TOKEN_POLICIES = ("geoaware", "oracle")   # read backbone tokens through the projector (--proj-norm applies)
+TOKEN_POLICIES = ("geoaware", "geoaware_random", "oracle")   # read backbone tokens through the projector (--proj-norm applies)
 FRAME_NAME_BATCH = 32   # frame-policy run names carry `_b<batch>` when it differs from this (their folders' convention)
 
 
@@ -338,6 +364,9 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
         stores["evo0"] = stages.fused(cfg.tasks, cfg.backbone, cfg.baku_image_size, progress)
     if "oracle" in policies:
         stores["oracle"] = stages.oracle(cfg.tasks, progress)
+    if "geoaware_random" in policies:
+        from policy.backbones.loading import random_twin
+        stores["geoaware_random"] = stages.features(cfg.tasks, random_twin(cfg.backbone), progress, "features random init")
     runs, evals, fits = {}, {}, {}
     for policy in policies:
         if policy in reused:   # an earlier check's control on the same demos (checked): not trained again
@@ -446,20 +475,26 @@ def paired(a: dict, b: dict) -> tuple[float, float, float, int]:
     return d, lo, hi, len(keys)
 
 
-def verdicts(res: dict, views: list[str]) -> list[str]:
+def verdicts(res: dict, views: list[str], backbone: str = "vggt-tiny") -> list[str]:
     """Lines computed from the numbers: does each vision policy beat blind; does the protocol discriminate."""
     lines = []
     for policy in (p for p in res if p not in CONTROLS):
         if "blind" not in res:
-            lines.append(f"* {POLICY_LABEL[policy]}: no blind control in this run, so no verdict on vision.")
+            lines.append(f"* {policy_label(policy, backbone)}: no blind control in this run, so no verdict on vision.")
             continue
         for v in views:
             d, lo, hi, n = paired(res[policy][v], res["blind"][v])
             seen = "its geometry tokens" if policy == "oracle" else "its images"
             word = f"BEATS the blind control: it uses {seen}" if lo > 0 else \
                 "does NOT beat the blind control (the paired interval includes 0 or lies below it)"
-            lines.append(f"* {POLICY_LABEL[policy]} on `{v}`: {100 * d:+.1f} points vs blind over {n} paired episodes "
+            lines.append(f"* {policy_label(policy, backbone)} on `{v}`: {100 * d:+.1f} points vs blind over {n} paired episodes "
                          f"(95% interval {100 * lo:+.1f} to {100 * hi:+.1f}): {word}.")
+    if "geoaware" in res and "geoaware_random" in res:
+        for v in views:
+            d, lo, hi, n = paired(res["geoaware"][v], res["geoaware_random"][v])
+            word = "the pretraining helps" if lo > 0 else "no paired evidence that the pretraining helps (the interval includes 0 or lies below it)"
+            lines.append(f"* GeoAware on the pretrained backbone - on its random-init twin, `{v}`: {100 * d:+.1f} points over {n} paired "
+                         f"episodes (95% interval {100 * lo:+.1f} to {100 * hi:+.1f}): {word}.")
     if "oracle" in res and "state" in res:
         v = views[0]
         d, lo, hi, n = paired(res["oracle"][v], res["state"][v])
@@ -477,14 +512,14 @@ def verdicts(res: dict, views: list[str]) -> list[str]:
     return lines
 
 
-def view_drops(res: dict, views: list[str]) -> list[str]:
+def view_drops(res: dict, views: list[str], backbone: str = "vggt-tiny") -> list[str]:
     """Per vision policy and unseen view: success on views[0] minus success there, on the same (task,
     episode) pairs, with the paired interval. The controls render nothing: no drop to report."""
     lines = []
     for policy in (p for p in res if p not in CONTROLS):
         for v in views[1:]:
             d, lo, hi, n = paired(res[policy][views[0]], res[policy][v])
-            lines.append(f"* {POLICY_LABEL[policy]}: `{views[0]}` - `{v}` = {100 * d:+.1f} points over {n} paired "
+            lines.append(f"* {policy_label(policy, backbone)}: `{views[0]}` - `{v}` = {100 * d:+.1f} points over {n} paired "
                          f"episodes (95% interval {100 * lo:+.1f} to {100 * hi:+.1f})")
     return lines
 
@@ -519,10 +554,10 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
         note = " (renders nothing: one evaluation, every view)" if meta[policy].get("view_independent") else ""
         for t in [*tasks, None]:
             cells = [cell(res[policy][v], t)[0] for v in views]
-            label = f"**{POLICY_LABEL[policy]}**{note}" if t is None else POLICY_LABEL[policy]
+            label = f"**{policy_label(policy, cfg.backbone)}**{note}" if t is None else policy_label(policy, cfg.backbone)
             lines.append(f"| {label} | {'**all**' if t is None else t} | " + " | ".join(cells) + " |")
         summary["policies"][policy] = policy_summary(policy, res[policy], views, runs[policy], evals[policy], root)
-    lines += ["", "Verdicts (computed from the episodes above):", "", *verdicts(res, views), ""]
+    lines += ["", "Verdicts (computed from the episodes above):", "", *verdicts(res, views, cfg.backbone), ""]
     for policy, s in summary["policies"].items():
         target = TARGETS.get(policy)
         r = train_recipe(cfg, policy)
@@ -533,19 +568,19 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
         if policy in TOKEN_POLICIES:
             recipe += f", projector token norm {cfg.proj_norm}"
         s["batch"] = batch
-        lines.append(f"* {POLICY_LABEL[policy]}: {s['steps']} steps, batch {batch}{recipe}, MLP head ({cfg.loss.upper()} loss), train loss {s['train_loss_first']:.4f} -> "
+        lines.append(f"* {policy_label(policy, cfg.backbone)}: {s['steps']} steps, batch {batch}{recipe}, MLP head ({cfg.loss.upper()} loss), train loss {s['train_loss_first']:.4f} -> "
                      f"{s['train_loss_last']:.4f}" + (f", validation {s['val_loss_last']:.4f}" if s["val_loss_last"] else "")
                      + (f"; target >= {100 * target:.0f}% on `{views[0]}`: {'met' if s['success'][views[0]] >= target else 'NOT met'}"
-                        if target is not None else "; no target (random weights)" if policy in RANDOM_WEIGHT_POLICIES
+                        if target is not None else "; no target (random weights)" if policy in random_weight_policies(cfg)
                         else f"; target: above blind, within {100 * ORACLE_GAP:.0f} points of the state control (verdicts)"
                         if policy == "oracle" else "")
                      + f"; run `{s['run']}`")
-    fit_lines = fit_diagnostic(res, fits or {}, views[0], summary, root)
+    fit_lines = fit_diagnostic(res, fits or {}, views[0], summary, root, cfg.backbone)
     if fit_lines:
         fit_starts = json.loads((next(iter(fits.values())) / "eval.json").read_text())["meta"]["starts"]
         lines += ["", f"Fit diagnostic (`{views[0]}`, the training demos' own scenes: {fit_starts}) against the "
                   "held-out episodes above, unpaired 95% interval:", "", *fit_lines]
-    drops = view_drops(res, views)
+    drops = view_drops(res, views, cfg.backbone)
     if drops:
         lines += ["", f"Unseen-view drop (`{views[0]}` minus each other view, same tasks and episodes, paired 95% interval):", "",
                   *drops]
@@ -560,13 +595,13 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     lines += ["Digests (two runs with equal digests trained on equal data; tokens and frames not included): demos "
               + ", ".join(f"{t[:40]} `{d}`" for t, d in summary["digests"]["demos"].items())
               + f"; store inputs `{summary['digests']['store']}`.", ""]
-    summary["verdicts"] = verdicts(res, views)
+    summary["verdicts"] = verdicts(res, views, cfg.backbone)
     summary["view_drops"] = drops
     write_json(root / "summary.json", summary)
     return write_text(root / "report.md", "\n".join(lines))
 
 
-def fit_diagnostic(res: dict, fits: dict, view: str, summary: dict, root: Path) -> list[str]:
+def fit_diagnostic(res: dict, fits: dict, view: str, summary: dict, root: Path, backbone: str = "vggt-tiny") -> list[str]:
     """Per policy with a fit evaluation: success on its training demos' placements vs held-out (unpaired:
     different scenes). High fit and low held-out: it generalises poorly; both low: it under-fits."""
     lines = []
@@ -577,7 +612,7 @@ def fit_diagnostic(res: dict, fits: dict, view: str, summary: dict, root: Path) 
         summary["policies"][policy]["fit"] = {"success": k1 / n1, "episodes": n1, "ci": list(wilson(k1, n1)),
                                               "minus_held_out": d, "minus_held_out_ci": [lo, hi], "eval": relative(out, root)}
         per_task = ", ".join(f"{t} {cell(fit, t)[0]}" for t in sorted({t for t, _ in fit}))
-        lines.append(f"* {POLICY_LABEL[policy]}: training placements {cell(fit)[0]} vs held-out {cell(held)[0]}: "
+        lines.append(f"* {policy_label(policy, backbone)}: training placements {cell(fit)[0]} vs held-out {cell(held)[0]}: "
                      f"{100 * d:+.1f} points (95% interval {100 * lo:+.1f} to {100 * hi:+.1f}); per task: {per_task}")
     return lines
 

@@ -301,3 +301,31 @@ def test_banner_says_random_weights_only_where_a_policy_runs_on_them():
     assert "RANDOM" not in banner("vggt-tiny", ["state", "blind", "oracle"])
     pre = banner("artifacts/backbones/vggt-s-sim/aggregator.safetensors", ["geoaware", "evo0"])
     assert "RANDOM" not in pre and "vggt-s-sim/aggregator.safetensors" in pre and "geoaware, evo0" in pre
+
+
+def test_geoaware_random_is_the_random_init_twin_of_a_pretrained_backbone(tmp_path):
+    """geoaware_random trains on `random:<config of --backbone>`: refused on a random backbone; its verdict
+    pairs GeoAware with it; the labels and RANDOM WEIGHTS follow the backbone."""
+    from pipeline.learn_check import LearnCheckConfig, check_config, policy_label, random_weight_policies, verdicts
+    from policy.backbones.loading import load_backbone, random_twin
+    from safetensors.torch import save_file
+    with pytest.raises(ValueError, match="geoaware_random .* needs a pretrained --backbone"):
+        check_config(LearnCheckConfig(policies="blind,geoaware,geoaware_random"))
+    model = load_backbone("random:vggt-s", device="cpu")
+    f = tmp_path / "vggt-s-sim" / "aggregator.safetensors"
+    f.parent.mkdir()
+    save_file({f"aggregator.{k}": v.contiguous() for k, v in model.aggregator.state_dict().items()}, str(f))
+    assert random_twin(f) == "random:vggt-s" and random_twin("vggt-tiny") == "random:vggt-tiny"
+    with pytest.raises(FileNotFoundError, match="needs the pretrained file"):
+        random_twin(tmp_path / "missing.safetensors")
+    cfg = LearnCheckConfig(policies="blind,geoaware,geoaware_random", backbone=str(f))
+    assert check_config(cfg) == ["blind", "geoaware", "geoaware_random"]
+    assert random_weight_policies(cfg) == ("geoaware_random",)
+    assert policy_label("geoaware", str(f)) == "GeoAware (vision, pretrained vggt-s-sim)"
+    assert "random-weight vggt-tiny" in policy_label("geoaware", "vggt-tiny")
+    keys = [("t", i) for i in range(20)]
+    res = {"blind": {"original": {k: False for k in keys}},
+           "geoaware": {"original": {k: i < 12 for i, k in enumerate(keys)}},
+           "geoaware_random": {"original": {k: i < 2 for i, k in enumerate(keys)}}}
+    line = next(x for x in verdicts(res, ["original"], str(f)) if "pretrained backbone - on its random-init twin" in x)
+    assert "+50.0 points over 20 paired episodes" in line and "the pretraining helps" in line

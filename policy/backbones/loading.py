@@ -201,6 +201,21 @@ def guess_config(state: dict[str, torch.Tensor]) -> VGGTConfig:
     raise ValueError(f"checkpoint embed dim {dim} matches no known config ({known}); pass config=VGGTConfig(...)")
 
 
+def random_twin(source: str | os.PathLike) -> str:
+    """'random:<config>' for a checkpoint file: the same architecture at random init (seed 0), the floor a
+    pretrained backbone is measured against. A random source is its own twin."""
+    name = str(source)
+    if name == "vggt-tiny" or name.startswith("random:"):
+        return "random:vggt-tiny" if name == "vggt-tiny" else name
+    if is_oracle_source(name):
+        raise ValueError("the oracle backbone has no weights, so no random-init twin")
+    path = resolve_vggt_1b() if name == "vggt-1b" else Path(source).expanduser()
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint file at {path}: a random-init twin needs the pretrained file "
+                                f"(e.g. artifacts/backbones/<name>/aggregator.safetensors)")
+    return f"random:{guess_config(read_checkpoint(path)).name}"
+
+
 def check_layout(state: dict[str, torch.Tensor], model: VGGTBackbone, origin: str) -> None:
     """Raise CheckpointMismatchError listing missing, unexpected and shape-mismatched keys."""
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
