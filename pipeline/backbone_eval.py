@@ -31,7 +31,7 @@ import numpy as np
 from common.files import atomic_path, write_json
 
 from .config import parse
-from .paths import artifacts_root
+from .paths import artifacts_root, relative
 from .pretrain import HELD_OUT, data_dir, parse_held_out
 
 DEFAULT_VIEWS = "unseen_left,unseen_right,unseen_high"
@@ -267,7 +267,7 @@ def run(cfg: BackboneEvalConfig) -> Path:
     depths["trivial"] = triv["depth"].numpy()
     result["oracle"] = {**probe_error(scenes["oracle"], scenes["xy"], train_idx, test_idx),
                         "note": "the oracle backbone's tokens (simulator geometry, privileged) through the same probe"}
-    result["meta"] = {"backbone": str(folder), "config": spec.config, "steps": spec.steps, "data_digest": spec.data_digest,
+    result["meta"] = {"backbone": relative(folder, cfg.artifacts), "config": spec.config, "steps": spec.steps, "data_digest": spec.data_digest,
                       "scenes": N, "probe_train": len(train_idx), "probe_test": len(test_idx), "views": cfg.views,
                       "held_out": cfg.held_out, "seconds": round(time.perf_counter() - t0, 1),
                       "units": "depth and translation in scene units (mean point distance 1, as VGGT), probe in cm"}
