@@ -103,3 +103,10 @@ def test_plan_expert_turns_a_bug_into_a_failure():
     ex.act()
     ex.act()
     assert ex.failure == "expert error in carry: KeyError: 'rim'"
+
+
+def test_the_calvin_installer_finds_the_repository_root():
+    """sims/calvin/install.py looks for shared/third_party beside or inside the repository: its ROOT must be
+    the repository (a move of the file once left it at sims/, and every CALVIN test skipped silently)."""
+    from sims.calvin.install import ROOT
+    assert (ROOT / "pyproject.toml").is_file() and (ROOT / "sims" / "calvin" / "install.py").is_file()

@@ -36,7 +36,7 @@ from pathlib import Path
 
 from common.files import atomic_path, write_text
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]   # the repository (this file: sims/calvin/install.py)
 UPSTREAM_COMMIT = "797142c"          # mees/calvin_env commit of shared/third_party/calvin_env
 STAMP = "INSTALL.json"
 PTH_NAME = "calvin_env.pth"
