@@ -32,11 +32,14 @@ class Geometry:
     camera-frame z, OpenCV convention), clipped to MAX_DEPTH_M; `roles` [S, S] uint8 codes of ROLES;
     `camera`: its intrinsics and pose at this size (CameraInfo: upright pixels, K, world_from_camera);
     `geoms` [S, S] int32 (LIBERO, when asked for: the multi-view pretraining sets of sims/libero/multiview.py):
-    the MuJoCo geom id under each pixel, -1 where none."""
+    the MuJoCo geom id under each pixel, -1 where none; `hand` (3,) the world position (metres) of the
+    gripper's grasp point at that moment (LIBERO: the end-effector site, the proprio's eef position;
+    CALVIN: the TCP), the same for every camera of the moment."""
     depth: np.ndarray
     roles: np.ndarray
     camera: CameraInfo
     geoms: np.ndarray | None = None
+    hand: np.ndarray | None = None
 
     def __post_init__(self):
         s = self.depth.shape

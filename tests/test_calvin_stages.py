@@ -270,7 +270,7 @@ def test_oracle_backbone_on_calvin_stored_equals_live_and_evaluates(demos, root)
     store_path = run(FeaturesConfig(suite="calvin", backbone="oracle", image_size=SIZE, artifacts=str(root)),
                      progress=False).path
     store = FeatureStore(store_path)
-    assert store_path.name == f"oracle-v2_{SIZE}px_fp16.zarr" and (store.V, store.L, store.P, store.C) == (2, 1, 16, 25)
+    assert store_path.name == f"oracle-v3_{SIZE}px_fp16.zarr" and (store.V, store.L, store.P, store.C) == (2, 1, 16, 37)
     ck = train(TrainStageConfig(suite="calvin", store=str(store_path), steps=2, batch=4, val_every=100, ckpt_every=100,
                                 log_every=1, threads=2, run_name="oracle_calvin", artifacts=str(root)), progress=False)
     policy = RolloutPolicy(load_checkpoint(ck), torch.device("cpu"))

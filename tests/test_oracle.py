@@ -91,7 +91,41 @@ def test_moving_an_object_moves_its_oracle_points_by_the_same_amount(env):
     pooled = after[0, 0].mean(0)[view] - before[0, 0].mean(0)[view]
     np.testing.assert_allclose(pooled, [0.3, -0.2, 0.0], atol=0.03)
     np.testing.assert_allclose(after[0, 0].mean(0)[view], role_centroid(after, 0, "target"), atol=0.02)
+    # version 3: the target's offset from the hand, in both views (the wrist camera sees the can too?
+    # where it does not, the channels are 0); the hand is the proprio's end-effector position
+    hand = [CHANNELS.index(f"hand_target_{a}") for a in "xyz"]
+    fine = [CHANNELS.index(f"fine_target_{a}") for a in "xyz"]
+    eef = env.render_geometry(moved, SIZE)[0].hand
+    np.testing.assert_allclose(after[0, 0, 0, hand], after[0, 0, 0, view] - eef / 0.1, atol=1e-5)
+    np.testing.assert_allclose(after[0, 0, 0, hand] - before[0, 0, 0, hand], [0.3, -0.2, 0.0], atol=0.03)
+    np.testing.assert_allclose(after[0, 0, 0, fine], np.tanh(after[0, 0, 0, hand] / 0.1), atol=1e-6)
     env.render_geometry(state, SIZE)
+
+
+def test_moving_the_hand_moves_the_oracles_hand_offsets_by_the_same_amount(env):
+    """The offset channels are the centroid minus the grasp point: a hand 2 cm further in y (a new Geometry
+    of the same render) lowers every view's target offset by 0.2 dm exactly and leaves the rest unchanged;
+    the fine channel is tanh(offset / 1 cm): it resolves millimetres where the hand is near the target."""
+    from dataclasses import replace as dc_replace
+
+    from policy.backbones.oracle import CHANNELS, FINE_SCALE_M, oracle_tokens
+    views = env.render_geometry(env.sim_state(), SIZE)
+    np.testing.assert_allclose(views[0].hand, views[1].hand)
+    np.testing.assert_allclose(views[0].hand, env.sim.data.site_xpos[env._env.env.robots[0].eef_site_id])
+    before = oracle_tokens(views)
+    after = oracle_tokens([dc_replace(g, hand=g.hand + np.array([0.0, 0.02, 0.0])) for g in views])
+    hand = [CHANNELS.index(f"hand_target_{a}") for a in "xyz"]
+    seen = before[:, 0, 0, CHANNELS.index("view_target_area")] > 0
+    assert seen[0]
+    np.testing.assert_allclose((after - before)[seen][:, 0][:, :, hand], np.broadcast_to([0.0, -0.2, 0.0], (seen.sum(), 81, 3)),
+                               atol=1e-5)
+    others = [i for i, c in enumerate(CHANNELS) if not c.startswith(("hand_", "fine_"))]
+    assert np.array_equal(after[..., others], before[..., others])
+    d = np.array([0.004, -0.002, 0.0])                    # 4 mm and -2 mm away: tanh(0.4), tanh(-0.2)
+    g = views[0]
+    centroid = before[0, 0, 0, [CHANNELS.index(f"view_target_{a}") for a in "xyz"]] * 0.1
+    near = oracle_tokens([dc_replace(g, hand=centroid - d)])[0, 0, 0, [CHANNELS.index(f"fine_target_{a}") for a in "xyz"]]
+    np.testing.assert_allclose(near, np.tanh(d / FINE_SCALE_M), atol=1e-4)
 
 
 def test_moving_the_camera_leaves_world_points_of_a_surface_unchanged(env):
@@ -122,18 +156,18 @@ def test_moving_the_camera_leaves_world_points_of_a_surface_unchanged(env):
 
 
 def test_tokens_layout_and_channels():
-    """[V, 1, P, C] with P = 9 x 9 patches at 126 px, C = the 25 documented channels; u, v span the image;
+    """[V, 1, P, C] with P = 9 x 9 patches at 126 px, C = the 37 documented channels; u, v span the image;
     role fractions sum to 1 per patch; the view channels hold the role's centroid and area in every token
-    (0 for a role the view does not show)."""
+    (0 for a role the view does not show), the hand channels its offset from the grasp point."""
     from policy.backbones.oracle import CHANNELS, OracleBackbone, oracle_tokens
     from sims.geometry import Geometry
     from sims.views import CameraInfo
     cam = CameraInfo("c", SIZE, SIZE, 45.0, np.array([0.0, 0, 1]), np.array([1.0, 0, 0, 0]))  # looks down -z
     roles = np.zeros((SIZE, SIZE), np.uint8)
     roles[:14, :14] = 2                          # the top-left patch is all target
-    g = Geometry(np.full((SIZE, SIZE), 0.5, np.float32), roles, cam)
+    g = Geometry(np.full((SIZE, SIZE), 0.5, np.float32), roles, cam, hand=np.array([0.0, 0.0, 0.45]))
     t = oracle_tokens([g, g])
-    assert t.shape == (2, 1, 81, 25) and len(CHANNELS) == 25 == OracleBackbone().out_dim
+    assert t.shape == (2, 1, 81, 37) and len(CHANNELS) == 37 == OracleBackbone().out_dim
     tok = t[0, 0]
     frac = tok[:, CHANNELS.index("frac_scene"):CHANNELS.index("frac_other") + 1]
     np.testing.assert_allclose(frac.sum(1), 1.0, atol=1e-6)
@@ -146,10 +180,17 @@ def test_tokens_layout_and_channels():
     np.testing.assert_allclose(view_t[:, 2], 5.0, atol=1e-5)                       # every token: z of the target
     np.testing.assert_allclose(view_t[:, 3], 1 / 81, atol=1e-7)                    # one patch of 81
     np.testing.assert_allclose(view_t[:, :2], view_t[0, :2][None].repeat(81, 0))   # broadcast
-    assert tok[:, CHANNELS.index("view_container_x"):].max() == 0 == tok[:, CHANNELS.index("view_container_x"):].min()
-    bad = Geometry(np.zeros((128, 128), np.float32), np.zeros((128, 128), np.uint8), replace(cam, width=128, height=128))
+    container = [i for i, c in enumerate(CHANNELS) if "_container_" in c and c.startswith(("view_", "hand_", "fine_"))]
+    assert len(container) == 10 and tok[:, container].max() == 0 == tok[:, container].min()
+    off = tok[:, [CHANNELS.index(f"hand_target_{a}") for a in "xyz"]]
+    np.testing.assert_allclose(off, view_t[:, :3] - np.array([0.0, 0.0, 4.5]), atol=1e-5)      # centroid - hand, dm
+    np.testing.assert_allclose(tok[:, [CHANNELS.index(f"fine_target_{a}") for a in "xyz"]], np.tanh(off / 0.1), atol=1e-6)
+    bad = Geometry(np.zeros((128, 128), np.float32), np.zeros((128, 128), np.uint8), replace(cam, width=128, height=128),
+                   hand=np.zeros(3))
     with pytest.raises(ValueError, match="multiple of the patch size 14"):
         oracle_tokens([bad])
+    with pytest.raises(ValueError, match="no hand position"):
+        oracle_tokens([replace(g, hand=None)])
 
 
 @pytest.fixture(scope="module")
@@ -178,7 +219,7 @@ def test_stored_tokens_equal_the_live_path_exactly(oracle_store, oracle_ckpt, ca
     from sims.libero.env import LiberoEnv
     store = FeatureStore(oracle_store)
     fp = store.fingerprint
-    assert fp["backbone"]["weights"] == "oracle:v2" and (store.V, store.L, store.P, store.C) == (2, 1, 81, 25)
+    assert fp["backbone"]["weights"] == "oracle:v3" and (store.V, store.L, store.P, store.C) == (2, 1, 81, 37)
     assert oracle_store.name == "oracle.zarr" and fp["tokens_per_view"] == 81
     policy = RolloutPolicy(load_checkpoint(oracle_ckpt), torch.device("cpu"))
     assert policy.oracle and policy.env_options() == (("geometry", 126), ("rgb", False))

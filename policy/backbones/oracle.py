@@ -5,7 +5,7 @@ render and the camera (sims/geometry.py: `Geometry`, from the same simulator sta
 emits one token per 14 x 14 patch of the policy's view (LIBERO 126 px: 9 x 9 = 81 tokens; CALVIN
 196 px: 14 x 14), one layer, no camera or register tokens (patch_start_idx 0), so the store, the
 sampler, the projector (per-layer conv over tokens, pooling, MLP) and the live evaluation are the
-ones the VGGT tokens go through. Channels of each token (`CHANNELS`, C = 25):
+ones the VGGT tokens go through. Channels of each token (`CHANNELS`, C = 37):
 
   0-2   world_x/y/z     the world point (decimetres, clipped to +-WORLD_CLIP_DM) under the patch's
                         centre pixel: its depth lifted through the intrinsics, then the camera pose;
@@ -19,6 +19,10 @@ ones the VGGT tokens go through. Channels of each token (`CHANNELS`, C = 25):
                         sum of frac x point / sum of frac) and its visible area (fraction of the view's
                         pixels), the same in every token of the view; 0 where the target is not visible;
   21-24 view_container_x/y/z, view_container_area   the same for the container.
+  25-30 hand_target_x/y/z, hand_container_x/y/z   (version 3) each centroid's offset from the gripper's grasp
+                        point (Geometry.hand: LIBERO's end-effector site, CALVIN's TCP), dm, in every token;
+  31-36 fine_target_x/y/z, fine_container_x/y/z   tanh(that offset / FINE_SCALE_M): 1 cm resolution, the state
+                        control's fine channels (policy/controls.py); 0 where the role is not visible.
 
 Why these: world coordinates do not depend on the camera, so a policy on them has a perfect 3-D
 prior (the **geometry ceiling**): what is left of its unseen-view drop is occlusion, the framing of
@@ -30,6 +34,12 @@ ReLU conv and average pool divides by it. Version 1 (channels 0-16) stopped ther
 the target to ~1 cm (docs/learn-check/wide_oracle_n50/notes.md); version 2 adds each view's centroids
 and areas, broadcast to every token so that the average pool returns them unchanged (VGGT's camera
 token plays that view-level role). Depth and (u, v) keep what the camera sees, as VGGT's tokens would.
+Version 2's policy reached the can and then, in most failed episodes, held still beside it with the gripper
+open: the grasp decision depends on the target's offset from the hand at millimetres, which v2 leaves to
+the trunk (a world centroid minus the z-scored proprio, then a sharp threshold) and which the state control
+is given as tanh(offset / 1 cm); version 3 gives the oracle the same relation, from the visible centroid
+(docs/learn-check/wide_oracle2_n50/notes.md). The target's offset from the hand is what a geometric
+backbone that sees the gripper and the object provides (both are in the view, in one 3-D frame).
 
 It is privileged simulator information, like the state control: every report labels it so.
 """
@@ -42,15 +52,18 @@ import numpy as np
 from sims.geometry import ROLE_CODE, ROLES, Geometry
 
 ORACLE = "oracle"
-VERSION = 2
+VERSION = 3
 WEIGHTS_ID = f"oracle:v{VERSION}"      # what a store or a checkpoint records as the backbone's weights
 PATCH = 14
 UNIT_M = 0.1                           # world coordinates in decimetres
 WORLD_CLIP_DM = 20.0                   # +-2 m: far walls and the floor beyond the workspace saturate
 WEIGHTED_ROLES = ("target", "container")
+FINE_SCALE_M = 0.01                    # the fine channels' scale: the state control's default (TrainConfig.state_fine_scale)
 CHANNELS = ("world_x", "world_y", "world_z", "depth", "u", "v", *(f"frac_{r}" for r in ROLES),
             *(f"{r}_{a}" for r in WEIGHTED_ROLES for a in "xyz"),
-            *(f"view_{r}_{a}" for r in WEIGHTED_ROLES for a in ("x", "y", "z", "area")))
+            *(f"view_{r}_{a}" for r in WEIGHTED_ROLES for a in ("x", "y", "z", "area")),
+            *(f"hand_{r}_{a}" for r in WEIGHTED_ROLES for a in "xyz"),
+            *(f"fine_{r}_{a}" for r in WEIGHTED_ROLES for a in "xyz"))
 LAYER_NAMES = ("even4", "last4", "last1", "all", "0")   # the oracle has one layer: every preset is layer 0
 
 
@@ -73,6 +86,9 @@ def oracle_tokens(views: Sequence[Geometry]) -> np.ndarray:
         if g.depth.shape != (S, S) or S % PATCH:
             raise ValueError(f"oracle: geometry of {g.camera.name} is {g.depth.shape}; expected a square multiple "
                              f"of the patch size {PATCH} (LIBERO 126, CALVIN 196)")
+        if g.hand is None:
+            raise ValueError(f"oracle: geometry of {g.camera.name} has no hand position (Geometry.hand): the "
+                             f"simulator must report its gripper's grasp point with the geometry")
         h = S // PATCH
         pts = np.clip(g.world_points() / UNIT_M, -WORLD_CLIP_DM, WORLD_CLIP_DM)          # [S, S, 3] dm
         c = PATCH // 2
@@ -84,13 +100,17 @@ def oracle_tokens(views: Sequence[Geometry]) -> np.ndarray:
         frac = onehot.reshape(h, PATCH, h, PATCH, -1).mean(axis=(1, 3))                 # [h, h, R]
         weighted = [(pts * onehot[..., ROLE_CODE[r], None]).reshape(h, PATCH, h, PATCH, 3).mean(axis=(1, 3))
                     for r in WEIGHTED_ROLES]
-        view = []
+        view, coarse, fine = [], [], []
+        hand_dm = np.asarray(g.hand, dtype=np.float64) / UNIT_M
         for r in WEIGHTED_ROLES:                       # per view: the centroid (the division pooling cannot do)
             mask = onehot[..., ROLE_CODE[r]]
             area = mask.mean()
             centroid = (pts * mask[..., None]).sum(axis=(0, 1)) / mask.sum() if area > 0 else np.zeros(3)
             view.append(np.broadcast_to(np.append(centroid, area), (h, h, 4)))
-        tok = np.concatenate([centre, depth, uv, frac, *weighted, *view], axis=-1)      # [h, h, C]
+            offset = centroid - hand_dm if area > 0 else np.zeros(3)                    # dm, from the hand
+            coarse.append(np.broadcast_to(offset, (h, h, 3)))
+            fine.append(np.broadcast_to(np.tanh(offset * UNIT_M / FINE_SCALE_M), (h, h, 3)))
+        tok = np.concatenate([centre, depth, uv, frac, *weighted, *view, *coarse, *fine], axis=-1)   # [h, h, C]
         out.append(tok.reshape(1, h * h, len(CHANNELS)))
     return np.stack(out).astype(np.float32)
 

@@ -684,14 +684,15 @@ class CalvinEnv(ViewedEnv):
             obs["agentview"] = self._render_static()
             obs["wrist"] = self._render_wrist(cam_pose)
         if self.geometry_size:
-            obs["geometry"] = self._geometry(self.geometry_size, cam_pose)
+            obs["geometry"] = self._geometry(self.geometry_size, cam_pose, state[:3])
         return obs
 
     # ---- geometry (sims/geometry.py) -----------------------------------------------------------
     def render_geometry(self, state: np.ndarray, size: int) -> list:
         """Geometry of both cameras (static, gripper) for a stored state, no physics step."""
         self._set_state(state)
-        return self._geometry(size, self._read()[1])
+        now, cam_pose = self._read()
+        return self._geometry(size, cam_pose, now[:3])
 
     def _roles(self, seg: np.ndarray) -> np.ndarray:
         """PyBullet's segmentation (uid + (link + 1) << 24, -1 for nothing) -> role codes."""
@@ -707,9 +708,9 @@ class CalvinEnv(ViewedEnv):
         roles[(uid == self.table_uid) & (link == links[target])] = ROLE_CODE["target"]
         return roles
 
-    def _geometry(self, size: int, cam_pose: tuple) -> list:
+    def _geometry(self, size: int, cam_pose: tuple, hand: np.ndarray) -> list:
         """Depth (metres) and roles of the static and gripper cameras at `size` px, TinyRenderer with
-        its segmentation mask (PyBullet's images are upright: no flip)."""
+        its segmentation mask (PyBullet's images are upright: no flip); `hand`: the TCP position (state[:3])."""
         import dataclasses
         from sims.geometry import Geometry, finish_depth, gl_depth_to_metric
         p, flags = self._p, self._p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX
@@ -726,7 +727,7 @@ class CalvinEnv(ViewedEnv):
                     CameraInfo("gripper", size, size, float(cam.fov), wrist_pos, mat_to_quat(wrist_R)))
             info = dataclasses.replace(info, width=size, height=size)
             out.append(Geometry(finish_depth(gl_depth_to_metric(z, near, far)), self._roles(np.reshape(img[4], (size, size))),
-                                info))
+                                info, hand=np.array(hand, dtype=np.float64)))
         return out
 
     # privileged scene facts (the scripted expert, tests)

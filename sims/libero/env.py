@@ -266,6 +266,8 @@ class LiberoEnv(ViewedEnv):
         extent = float(model._model.stat.extent)
         near, far = model._model.vis.map.znear * extent, model._model.vis.map.zfar * extent
         roles_of = self._geom_roles()
+        robot = self._env.env.robots[0]
+        hand = np.array(self.sim.data.site_xpos[robot.eef_site_id], dtype=np.float64)   # = proprio's eef position
         self._make_current()
         out = []
         for cam in cameras:
@@ -276,7 +278,7 @@ class LiberoEnv(ViewedEnv):
             info = dataclasses.replace(self.camera(cam), width=size, height=size)
             ids = np.where(kind == int(mujoco.mjtObj.mjOBJ_GEOM), ids, -1).astype(np.int32) if geoms else None
             out.append(Geometry(finish_depth(gl_depth_to_metric(z, near, far)), np.ascontiguousarray(roles), info,
-                                None if ids is None else np.ascontiguousarray(ids)))
+                                None if ids is None else np.ascontiguousarray(ids), hand))
         return out
 
     def close(self) -> None:
