@@ -45,7 +45,7 @@ from .paths import demos_dir, store_path, suite_stores
 
 NO_BACKBONE = "none"     # --backbone none: an image-only store (needs --images 1)
 # Request-record fields newer than some stores: what such a store was built with.
-REQUEST_DEFAULTS = {"images": None}
+REQUEST_DEFAULTS = {"images": None, "weights": None}
 
 
 @dataclass
@@ -192,10 +192,21 @@ def request_record(cfg: FeaturesConfig, data: Path) -> dict:
     `images` is the stored frame size (None: no frames)."""
     files = list_demo_files(data)
     tok = wants_tokens(cfg)
-    return {"backbone": str(cfg.backbone) if tok else NO_BACKBONE, "layers": str(cfg.layers) if tok else None,
+    return {"backbone": str(cfg.backbone) if tok else NO_BACKBONE, "weights": backbone_identity(cfg) if tok else None,
+            "layers": str(cfg.layers) if tok else None,
             "dtype": cfg.dtype if tok else None, "image_size": cfg.image_size if tok else None,
             "images": cfg.policy_image_size if cfg.images else None,
             "tasks": str(cfg.tasks), "data": str(data.resolve()), "files": {f.name: file_stats(f) for f in files}}
+
+
+def backbone_identity(cfg: FeaturesConfig) -> str | dict | None:
+    """What the backbone's name alone does not say, cheaply: the oracle's version (its channels change with
+    the code: a store of an older oracle is not this request's) or a weights file's size and time."""
+    from policy.backbones.oracle import WEIGHTS_ID, is_oracle_source
+    if is_oracle_source(cfg.backbone):
+        return WEIGHTS_ID
+    path = Path(str(cfg.backbone))
+    return file_stats(path) if path.is_file() else None
 
 
 def recorded_request(store: FeatureStore) -> dict | None:

@@ -236,6 +236,17 @@ def test_stored_tokens_equal_the_live_path_exactly(oracle_store, oracle_ckpt, ca
             np.testing.assert_array_equal(live, raw[j].astype(np.float32))
 
 
+def test_a_store_of_another_oracle_version_is_not_this_request(oracle_store, cache_demo_dir, monkeypatch):
+    """The stage's "complete, nothing to do" check includes the oracle's version: after the channels change
+    (v2 -> v3 did), the old store is rebuilt instead of served (it was, to a learning check, once)."""
+    import policy.backbones.oracle as O
+    from pipeline.features import FeaturesConfig, finished_store
+    cfg = FeaturesConfig(suite="object", data=str(cache_demo_dir), backbone="oracle", out=str(oracle_store))
+    assert finished_store(cfg, "object", cache_demo_dir) is not None
+    monkeypatch.setattr(O, "WEIGHTS_ID", "oracle:v999")
+    assert finished_store(cfg, "object", cache_demo_dir) is None
+
+
 def test_oracle_refusals(oracle_ckpt, tiny_ckpt, tiny_store, cache_demo_dir):
     """BACKBONE=oracle on another backbone's checkpoint or store, a real backbone on an oracle checkpoint,
     a layer the oracle does not have, demos without states, an observation without geometry: one line each."""
