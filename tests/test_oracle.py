@@ -240,8 +240,8 @@ def test_a_store_of_another_oracle_version_is_not_this_request(oracle_store, cac
     """The stage's "complete, nothing to do" check includes the oracle's version: after the channels change
     (v2 -> v3 did), the old store is rebuilt instead of served (it was, to a learning check, once)."""
     import policy.backbones.oracle as O
-    from pipeline.features import FeaturesConfig, finished_store
-    cfg = FeaturesConfig(suite="object", data=str(cache_demo_dir), backbone="oracle", out=str(oracle_store))
+    from pipeline.features import FeaturesConfig, finished_store, resolved
+    cfg = resolved(FeaturesConfig(suite="object", data=str(cache_demo_dir), backbone="oracle", out=str(oracle_store)))
     assert finished_store(cfg, "object", cache_demo_dir) is not None
     monkeypatch.setattr(O, "WEIGHTS_ID", "oracle:v999")
     assert finished_store(cfg, "object", cache_demo_dir) is None
