@@ -178,8 +178,10 @@ class PretrainConfig(PretrainDataConfig):
     batch: int = field(default=4, metadata={"help": "sets per step"})
     lr: float = field(default=3e-4, metadata={"help": "peak learning rate (AdamW; warm-up then cosine to 10%)"})
     seg_weight: float = field(default=1.0, metadata={"help": "weight of the segmentation loss (0: without the head's objective)"})
+    depth_head: str = field(default="dpt", metadata={"help": "depth head: dpt (a smaller DPT, as VGGT's) or patch (a per-patch MLP, the first runs')"})
     precision: str = field(default="fp32", metadata={"help": "fp32 or bf16 (autocast; `make bench-pretrain` measures both)"})
     freeze_aggregator: bool = field(default=False, metadata={"help": "train the heads only on the frozen random init (the baseline of make backbone-eval)"})
+    init_from: str = field(default="", metadata={"help": "start from this aggregator file (a run's aggregator.safetensors) instead of the random init: fine-tune it, or with --freeze-aggregator 1 train new heads on it"})
     threads: int = field(default=0, metadata={"help": "torch threads (0 = torch's default)"})
     device: str = field(default="auto", metadata={"help": "auto (CUDA when there is one), cpu, cuda"})
     save_every: int = field(default=100, metadata={"help": "steps between two saved training states"})
@@ -206,8 +208,8 @@ def pretrain(cfg: PretrainConfig) -> Path:
     times["data_s"] = time.perf_counter() - t0
     sets = load_sets(folder, cfg.views)
     spec = PretrainSpec(config=cfg.config, steps=cfg.steps, batch=cfg.batch, views=cfg.views, lr=cfg.lr,
-                        seg_weight=cfg.seg_weight, seed=cfg.seed, precision=cfg.precision,
-                        freeze_aggregator=cfg.freeze_aggregator, save_every=cfg.save_every, val_every=cfg.val_every)
+                        seg_weight=cfg.seg_weight, depth_head=cfg.depth_head, seed=cfg.seed, precision=cfg.precision,
+                        freeze_aggregator=cfg.freeze_aggregator, init_from=cfg.init_from, save_every=cfg.save_every, val_every=cfg.val_every)
     out = run_dir(cfg)
     print(f"pretrain-backbone: {cfg.config}, {len(sets)} sets of {cfg.views} views from {folder}, {cfg.steps} steps "
           f"at batch {cfg.batch} -> {out}")

@@ -44,6 +44,7 @@ class PretrainSpec:
     warmup: int = 100
     clip: float = 1.0
     seg_weight: float = 1.0
+    depth_head: str = "dpt"     # pretraining.DEPTH_HEADS; runs before the option have "patch" (load_pretrained)
     seed: int = 0
     precision: str = "fp32"
     freeze_aggregator: bool = False
@@ -52,6 +53,7 @@ class PretrainSpec:
     save_every: int = 100
     log_every: int = 10
     init_seed: int = 0
+    init_from: str = ""         # an aggregator file (.safetensors, VGGT-1B key names) to start from instead of the seeded random init
     data_digest: str = ""
     n_classes: int = 0
     categories: list = field(default_factory=list)
@@ -153,8 +155,18 @@ def build_model(spec: PretrainSpec) -> PretrainModel:
     from .loading import random_state_dict
     cfg = CONFIGS[spec.config]
     torch.manual_seed(spec.init_seed)
-    model = PretrainModel(cfg, spec.n_classes, freeze_aggregator=spec.freeze_aggregator)
-    model.load_aggregator(random_state_dict(cfg, spec.init_seed))
+    model = PretrainModel(cfg, spec.n_classes, freeze_aggregator=spec.freeze_aggregator, depth_head=spec.depth_head)
+    if spec.init_from:      # fine-tune, or (with freeze_aggregator) train new heads on a pretrained aggregator
+        from safetensors.torch import load_file
+        path = Path(spec.init_from)
+        if not path.is_file():
+            raise FileNotFoundError(f"init_from {path}: no such aggregator file (an aggregator.safetensors of a run)")
+        try:
+            model.load_aggregator(load_file(str(path)))
+        except RuntimeError as e:
+            raise ValueError(f"init_from {path}: not a {spec.config} aggregator ({str(e).splitlines()[0]})") from None
+    else:
+        model.load_aggregator(random_state_dict(cfg, spec.init_seed))
     return model
 
 
@@ -176,8 +188,10 @@ class Pretrainer:
 
     def check_resumable(self, saved: dict) -> None:
         mine, theirs = asdict(self.spec), saved["spec"]
-        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "freeze_aggregator", "data_digest", "init_seed"):
-            if mine[key] != theirs.get(key):
+        old = {"depth_head": "patch", "init_from": ""}      # what runs before these options had
+        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "depth_head", "freeze_aggregator", "data_digest",
+                    "init_seed", "init_from"):
+            if mine[key] != theirs.get(key, old.get(key)):
                 raise ValueError(f"{self.out / STATE}: {key} {theirs.get(key)!r} of the run there differs from "
                                  f"{mine[key]!r}; pass the same options, or another NAME=")
 
@@ -294,8 +308,8 @@ def load_pretrained(folder: str | Path) -> tuple[PretrainModel, PretrainSpec]:
         raise FileNotFoundError(f"{folder}: no finished pretraining run ({WEIGHTS} and {HEADS}); "
                                 f"run `make pretrain-backbone` (it resumes) first")
     saved = torch.load(folder / HEADS, map_location="cpu", weights_only=False)
-    spec = PretrainSpec(**saved["spec"])
-    model = PretrainModel(CONFIGS[spec.config], spec.n_classes, freeze_aggregator=True)
+    spec = PretrainSpec(**{"depth_head": "patch", **saved["spec"]})     # runs before the option: the patch head
+    model = PretrainModel(CONFIGS[spec.config], spec.n_classes, freeze_aggregator=True, depth_head=spec.depth_head)
     model.load_aggregator(load_file(str(folder / WEIGHTS)))
     missing = model.load_state_dict(saved["heads"], strict=False)
     if missing.unexpected_keys or any(not k.startswith("aggregator.") for k in missing.missing_keys):

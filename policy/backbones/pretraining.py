@@ -12,9 +12,11 @@ Facts: ../shared/docs/pretraining.md (VGGT paper and release). What is kept and 
   the frames, then `CAMERA_ITERS` refinement steps, each adding an MLP's correction given the current
   estimate (VGGT: 4 adaLN blocks, 4 iterations); every iteration supervised, iteration i of n weighed
   0.6 ** (n - 1 - i). Output: the 9-d `absT_quaR_FoV` encoding (t, quaternion x y z w, fov_h, fov_w).
-* **Depth head** (lighter than VGGT's DPT): the patch tokens of the 4 stored layers concatenated, an
-  MLP to a 14 x 14 x 2 patch of (log depth, confidence), pixel-shuffled to full size, then a residual
-  3 x 3 conv pair that also sees the image; depth = exp, confidence = 1 + exp (as VGGT).
+* **Depth head** (`depth_head`): `dpt` (default), a smaller DPT as VGGT's: the 4 stored layers reassembled at
+  4x, 2x, 1x and 1/2x the patch grid, fused coarse to fine with residual conv units (48 channels, VGGT 256),
+  upsampled to the image, two convs that also see the image; or `patch` (the first runs'): the patch tokens
+  of the 4 layers concatenated, an MLP to a 14 x 14 x 2 patch of (log depth, confidence), pixel-shuffled to
+  full size, a residual 3 x 3 conv pair. Depth = exp, confidence = 1 + exp (as VGGT).
 * **Segmentation head** (the stand-in for DINOv2's semantics): a linear map of each last-layer patch
   token to the class fractions of its 14 x 14 pixels (sims/libero/multiview.categories), soft cross-entropy.
 * **Losses**: total = 5 x camera + depth + seg_weight x segmentation. Camera: L1 on T, R and
@@ -180,6 +182,76 @@ class DepthHead(nn.Module):
         return torch.exp(y[:, :, 0].clamp(max=10.0)), 1 + torch.exp(y[:, :, 1].clamp(max=10.0))
 
 
+class ResidualConvUnit(nn.Module):
+    """DPT's residual unit: x + conv(relu(conv(relu(x))))."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c, c, 3, padding=1)
+        self.conv2 = nn.Conv2d(c, c, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+
+
+class FusionBlock(nn.Module):
+    """DPT's feature fusion: (the coarser path, upsampled) + RCU(skip), RCU, then a 1 x 1 conv."""
+
+    def __init__(self, c: int, skip: bool):
+        super().__init__()
+        self.skip = ResidualConvUnit(c) if skip else None
+        self.unit = ResidualConvUnit(c)
+        self.out = nn.Conv2d(c, c, 1)
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor | None, size: tuple[int, int]) -> torch.Tensor:
+        if skip is not None:
+            x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=True) + self.skip(skip)
+        x = F.interpolate(self.unit(x), size=size, mode="bilinear", align_corners=True)
+        return self.out(x)
+
+
+class DPTHead(nn.Module):
+    """A smaller DPT (VGGT's dense head, Ranftl et al.): the patch tokens of the 4 stored layers, each
+    LayerNormed and projected, reassembled as maps at 4x, 2x, 1x and 1/2x the patch grid (earliest layer
+    finest), fused coarse to fine with residual conv units, then upsampled to the image, where two convs
+    that also see the image give (log depth, confidence). Where the patch head (`DepthHead`) predicts
+    each 14 x 14 patch from its own token alone, neighbouring patches meet here at every scale."""
+
+    SCALES = (4.0, 2.0, 1.0, 0.5)
+
+    def __init__(self, cfg: VGGTConfig, n_layers: int, features: int = 48, widths=(48, 96, 192, 192), out: int = 16):
+        super().__init__()
+        if n_layers != len(self.SCALES):
+            raise ValueError(f"DPTHead reads {len(self.SCALES)} layers; the config stores {n_layers}")
+        d = 2 * cfg.embed_dim
+        self.norm = nn.LayerNorm(d)
+        self.proj = nn.ModuleList(nn.Conv2d(d, w, 1) for w in widths)
+        self.resize = nn.ModuleList([nn.ConvTranspose2d(widths[0], widths[0], 4, stride=4),
+                                     nn.ConvTranspose2d(widths[1], widths[1], 2, stride=2), nn.Identity(),
+                                     nn.Conv2d(widths[3], widths[3], 3, stride=2, padding=1)])
+        self.rn = nn.ModuleList(nn.Conv2d(w, features, 3, padding=1, bias=False) for w in widths)
+        self.fuse = nn.ModuleList([FusionBlock(features, skip=i < 3) for i in range(4)])   # [0] finest
+        self.head1 = nn.Conv2d(features, out, 3, padding=1)
+        self.head2 = nn.Sequential(nn.Conv2d(out + 3, out, 3, padding=1), nn.ReLU(), nn.Conv2d(out, 2, 1))
+
+    def forward(self, patch_tokens: torch.Tensor, images: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """patch_tokens [B, S, L, h*w, 2C], images [B, S, 3, H, W] -> depth, confidence [B, S, H, W]."""
+        B, S, L = patch_tokens.shape[:3]
+        H, W = images.shape[-2:]
+        x = self.norm(patch_tokens).reshape(B * S, L, h, w, -1).permute(0, 1, 4, 2, 3)   # [BS, L, 2C, h, w]
+        maps = [self.rn[i](self.resize[i](self.proj[i](x[:, i]))) for i in range(L)]
+        y = self.fuse[3](maps[3], None, maps[2].shape[-2:])
+        y = self.fuse[2](y, maps[2], maps[1].shape[-2:])
+        y = self.fuse[1](y, maps[1], maps[0].shape[-2:])
+        y = self.fuse[0](y, maps[0], (2 * maps[0].shape[-2], 2 * maps[0].shape[-1]))
+        y = F.interpolate(self.head1(y), size=(H, W), mode="bilinear", align_corners=True)
+        y = self.head2(torch.cat([F.relu(y), images.reshape(B * S, 3, H, W) - 0.5], dim=1)).reshape(B, S, 2, H, W)
+        return torch.exp(y[:, :, 0].clamp(max=10.0)), 1 + torch.exp(y[:, :, 1].clamp(max=10.0))
+
+
+DEPTH_HEADS = {"patch": DepthHead, "dpt": DPTHead}
+
+
 class SegHead(nn.Module):
     def __init__(self, cfg: VGGTConfig, n_classes: int):
         super().__init__()
@@ -193,13 +265,15 @@ class PretrainModel(nn.Module):
     """The aggregator (trainable) and the pretraining-only heads (dropped when the backbone is frozen).
     `freeze_aggregator`: train the heads only (the random-init baseline of `make backbone-eval`)."""
 
-    def __init__(self, cfg: VGGTConfig, n_classes: int, freeze_aggregator: bool = False):
+    def __init__(self, cfg: VGGTConfig, n_classes: int, freeze_aggregator: bool = False, depth_head: str = "dpt"):
         super().__init__()
+        if depth_head not in DEPTH_HEADS:
+            raise ValueError(f"unknown depth head {depth_head!r}; valid: {', '.join(DEPTH_HEADS)}")
         self.cfg = cfg
         self.aggregator = Aggregator(cfg)
         self.layers = tuple(sorted(set(cfg.even4) | {cfg.depth - 1}))
         self.camera_head = CameraHead(cfg)
-        self.depth_head = DepthHead(cfg, len(cfg.even4))
+        self.depth_head = DEPTH_HEADS[depth_head](cfg, len(cfg.even4))
         self.seg_head = SegHead(cfg, n_classes)
         self.n_classes = n_classes
         self.freeze_aggregator = freeze_aggregator
