@@ -183,6 +183,39 @@ def test_resume_is_exact_and_the_saved_aggregator_loads_as_a_backbone(sets_dir, 
         load_backbone(a / "aggregator.safetensors", "even4", device="cpu", config="vggt-s")
 
 
+def test_init_from_starts_at_that_aggregator_and_old_runs_load_their_patch_head(sets_dir, tmp_path):
+    """--init-from: a heads-only run on a saved aggregator keeps it bit for bit (the aggregator is frozen)
+    and trains its own depth head; a run saved before the depth_head option (its spec lacks the key) loads
+    with the patch head it was trained with; a missing or foreign file is refused in one line."""
+    from safetensors.torch import load_file
+
+    from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, load_pretrained, load_sets
+    from policy.backbones.pretraining import DepthHead, DPTHead
+    sets = load_sets(sets_dir, 4)
+    base = tmp_path / "base"
+    Pretrainer(PretrainSpec(config="vggt-tiny", steps=3, batch=2, val_sets=0, depth_head="patch", save_every=1000),
+               sets, base, progress=False).run()
+    agg = base / "aggregator.safetensors"
+    heads = tmp_path / "heads"
+    Pretrainer(PretrainSpec(config="vggt-tiny", steps=3, batch=2, val_sets=0, freeze_aggregator=True, init_from=str(agg),
+                            save_every=1000), sets, heads, progress=False).run()
+    a, b = load_file(str(agg)), load_file(str(heads / "aggregator.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    model, spec = load_pretrained(heads)
+    assert spec.depth_head == "dpt" and isinstance(model.depth_head, DPTHead)
+    saved = torch.load(base / "heads.pt", weights_only=False)
+    del saved["spec"]["depth_head"]                          # as a run of before the option wrote it
+    torch.save(saved, base / "heads.pt")
+    model, spec = load_pretrained(base)
+    assert spec.depth_head == "patch" and isinstance(model.depth_head, DepthHead)
+    with pytest.raises(FileNotFoundError, match="no such aggregator file"):
+        Pretrainer(PretrainSpec(config="vggt-tiny", steps=1, val_sets=0, init_from=str(tmp_path / "none.safetensors")),
+                   sets, tmp_path / "x", progress=False).run()
+    with pytest.raises(ValueError, match="not a vggt-s aggregator"):
+        Pretrainer(PretrainSpec(config="vggt-s", steps=1, val_sets=0, init_from=str(agg)), sets, tmp_path / "y",
+                   progress=False).run()
+
+
 def test_backbone_eval_writes_every_row_and_key(sets_dir, tmp_path):
     """The stage end to end on 2 held-out scenes per task: backbone_eval.json has the model, random-init,
     trivial and oracle rows with the issue's keys, finite; the PNG exists."""
