@@ -139,8 +139,10 @@ def test_loss_falls_and_beats_the_trivial_predictor_on_a_tiny_set(sets_dir, tmp_
     from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, batch_tensors, load_pretrained, load_sets
     sets = load_sets(sets_dir, 4)
     a = tmp_path / "a"
+    # the patch depth head: the DPT head (the default) makes this test 2.5x slower; the head comparison is
+    # measured on the real data (docs/pretraining.md), the DPT head's training in the init-from test
     Pretrainer(PretrainSpec(config="vggt-tiny", steps=200, batch=4, lr=2e-3, warmup=5, val_sets=0, save_every=1000,
-                            log_every=1), sets, a, progress=False).run()
+                            log_every=1, depth_head="patch"), sets, a, progress=False).run()
     rows = [json.loads(ln) for ln in (a / "metrics.jsonl").read_text().splitlines()]
     first, last = np.mean([r["train_loss"] for r in rows[:3]]), np.mean([r["train_loss"] for r in rows[-10:]])
     assert last < 0.5 * first, (first, last)
