@@ -272,7 +272,7 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     from policy.heads import MLP_LOSSES
     if cfg.loss not in MLP_LOSSES:
         raise ValueError(f"unknown loss {cfg.loss!r}; valid: {', '.join(MLP_LOSSES)}")
-    from policy.baku import AUGS
+    from policy.configs import AUGS
     if cfg.baku_aug not in AUGS:
         raise ValueError(f"unknown baku_aug {cfg.baku_aug!r}; valid: {', '.join(AUGS)}")
     if cfg.baku_schedule not in SCHEDULES:

@@ -40,36 +40,18 @@ frozen (its tokens come precomputed in obs["tokens"]); everything else trains.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from .backbones.vggt import IMAGENET_MEAN, IMAGENET_STD, VGGT_1B
+# BakuConfig and the block table are defined in policy/configs.py (no torch: PolicyConfig holds a BakuConfig)
+from .configs import BLOCK_CHANNELS, BLOCKS, BakuConfig
 from .trunk_policy import PolicyConfig, TrunkPolicy
 
-AUGS = ("none", "shift")
 SHIFT_PAD = 4                             # DrQ's random shift: pad 4 (replicate), random crop back
 GROUPS = 8                                # GroupNorm groups (BAKU: 8 for 64 and 128 channels)
-BLOCKS = ((64, 64, 1), (64, 64, 1), (64, 128, 2), (128, 128, 1))   # (in, out, stride): layer1.0..layer2.1
-BLOCK_CHANNELS = tuple(c_out for _, c_out, _ in BLOCKS)
 PATCH_START = VGGT_1B.patch_start_idx     # camera token + 4 registers lead each frame's VGGT tokens
-
-
-@dataclass
-class BakuConfig:
-    image_size: int = 128         # square input H = W; the store holds the images at this size
-    film: bool = True             # FiLM the 4 ResNet blocks on the language feature
-    imagenet_norm: bool = False   # BAKU's LIBERO config feeds [0, 1] images (norm: false)
-    aug: str = "none"             # "shift": DrQ random shift by up to +-4 px, training mode only
-    fusion_heads: int = 4         # Evo-0: heads of the cross-attention (width 128)
-
-    def __post_init__(self):
-        if self.aug not in AUGS:
-            raise ValueError(f"BakuConfig.aug={self.aug!r}; valid: {', '.join(AUGS)}")
-        if BLOCK_CHANNELS[-1] % self.fusion_heads:
-            raise ValueError(f"BakuConfig.fusion_heads={self.fusion_heads} must divide {BLOCK_CHANNELS[-1]}")
 
 
 def group_norm(channels: int) -> nn.GroupNorm:
@@ -173,13 +155,14 @@ def random_shift(x: torch.Tensor, pad: int = SHIFT_PAD) -> torch.Tensor:
 class BakuPolicy(TrunkPolicy):
     """BAKU: the shared BAKU encoder per camera view -> [B, V, 512] into the shared trunk (the trunk,
     language/proprio encoders and heads are BAKU's already). HEAD=vqbet gives VQ-BeT BAKU.
-    Its settings: `cfg.baku`, a dict of BakuConfig fields (a dict, as `head_options`: trunk_policy.py
-    cannot import this module, which imports it)."""
+    Its settings: `cfg.baku`, a BakuConfig (defined in policy/configs.py)."""
 
     obs_keys = ("images",)
 
     def build_observation_encoder(self, cfg: PolicyConfig) -> None:
-        self.baku = BakuConfig(**cfg.baku)
+        if not isinstance(cfg.baku, BakuConfig):
+            raise ValueError(f"POLICY={cfg.name} needs PolicyConfig.baku, a BakuConfig; got {cfg.baku!r}")
+        self.baku = cfg.baku
         d = cfg.encoders.d_repr
         self.vision = BakuEncoder(out_dim=d, lang_dim=d, film=self.baku.film)
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)

@@ -7,7 +7,7 @@ not their mean)."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 
 import torch
 from torch import nn
@@ -61,3 +61,27 @@ class MLPHead(nn.Module):
 from .vqbet import VQBeTHead, VQBeTHeadConfig  # noqa: E402
 
 HEADS = {"mlp": (MLPHeadConfig, MLPHead), "vqbet": (VQBeTHeadConfig, VQBeTHead)}
+HeadConfig = MLPHeadConfig | VQBeTHeadConfig
+# Fields of every head config that TrunkPolicy sets from the policy config when it builds the head (trunk.width,
+# head_hidden, chunk, action_dim); the other fields are the head's options (PolicyConfig.head_config).
+HEAD_FIXED = ("d_in", "hidden", "chunk", "action_dim")
+
+
+def head_option_names(head: str) -> list[str]:
+    return [f.name for f in fields(HEADS[head][0]) if f.name not in HEAD_FIXED]
+
+
+def make_head_config(head: str, options: dict) -> HeadConfig:
+    """The config of head `head` with `options` (its fields but HEAD_FIXED) set, the rest at their defaults."""
+    if head not in HEADS:
+        raise ValueError(f"unknown head {head!r}; valid: {', '.join(HEADS)}")
+    valid = head_option_names(head)
+    for key in options:
+        if key not in valid:
+            raise ValueError(f"head option {key!r} for head {head!r}: valid: {', '.join(valid) or 'none'}")
+    return HEADS[head][0](**options)
+
+
+def head_config_options(cfg: HeadConfig) -> dict:
+    """A head config's options (its fields but HEAD_FIXED): what PolicyConfig.to_dict records."""
+    return {k: v for k, v in asdict(cfg).items() if k not in HEAD_FIXED}

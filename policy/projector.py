@@ -10,23 +10,10 @@ them as stored.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
-PROJ_NORMS = ("none", "layernorm")
-
-
-@dataclass
-class ProjectorConfig:
-    in_dim: int = 2048       # backbone channels (taken from the feature store)
-    num_layers: int = 4      # selected backbone layers (taken from the feature store)
-    d_conv: int = 256
-    conv_layers: int = 1
-    d_repr: int = 512
-    shared: bool = True      # one projector for all views (else one per view)
-    norm: str = "none"       # token normalisation before each layer's conv: none | layernorm
+from .configs import PROJ_NORMS, ProjectorConfig   # defined there (no torch: train_config.py reads its defaults)
 
 
 class LayerConv(nn.Module):

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Optional
 
 from .checkpoint import peek_checkpoint
+from .configs import BakuConfig, ProjectorConfig, TrunkConfig
 
 # Settings that do not change what a finished run holds: a rerun that differs only in these is the same run.
 RERUN_FREE = ("resume", "device", "threads", "tensorboard")
@@ -42,12 +43,15 @@ class TrainConfig:
     vq_batch: int = field(default=512, metadata={"help": "VQ-BeT stage 1: chunks per step"})
     chunk: int = field(default=10, metadata={"help": "action chunk length K"})
     state_fine_scale: float = field(default=0.01, metadata={"help": "POLICY=state: also tanh(object offset to the hand / this, m); 0 = off"})
-    d_conv: int = field(default=256, metadata={"help": "projector conv channels"})
-    conv_layers: int = field(default=1, metadata={"help": "projector conv layers per backbone layer"})
-    shared_projector: bool = field(default=True, metadata={"help": "one projector for both views"})
-    proj_norm: str = field(default="none", metadata={"help": "token normalisation before the projector's conv: none (the paper's) or layernorm (per layer, over channels, as VGGT's heads)"})
-    dropout: float = field(default=0.1, metadata={"help": "trunk dropout"})
-    aug: str = field(default="none", metadata={"help": "image augmentation of policies that see frames (baku, evo0): none or shift (random shift, DrQ)"})
+    # The model options below (d_conv, conv_layers, shared_projector, proj_norm, dropout, aug) are defined once,
+    # in the model configs (policy/configs.py: ProjectorConfig.d_conv / .conv_layers / .shared / .norm,
+    # TrunkConfig.dropout, BakuConfig.aug): these fields are their CLI names and take their defaults from there
+    d_conv: int = field(default=ProjectorConfig.d_conv, metadata={"help": "projector conv channels"})
+    conv_layers: int = field(default=ProjectorConfig.conv_layers, metadata={"help": "projector conv layers per backbone layer"})
+    shared_projector: bool = field(default=ProjectorConfig.shared, metadata={"help": "one projector for both views"})
+    proj_norm: str = field(default=ProjectorConfig.norm, metadata={"help": "token normalisation before the projector's conv: none (the paper's) or layernorm (per layer, over channels, as VGGT's heads)"})
+    dropout: float = field(default=TrunkConfig.dropout, metadata={"help": "trunk dropout"})
+    aug: str = field(default=BakuConfig.aug, metadata={"help": "image augmentation of policies that see frames (baku, evo0): none or shift (random shift, DrQ)"})
     val_frac: float = field(default=0.1, metadata={"help": "fraction of each task's demos held out for validation"})
     val_every: int = field(default=1000, metadata={"help": "validation every N steps"})
     val_batches: int = field(default=4, metadata={"help": "batches per validation"})

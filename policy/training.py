@@ -42,7 +42,8 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .device import select_device
 from .factory import POLICIES, build_policy
 from .trunk_policy import PolicyConfig
-from .heads import HEADS
+from .configs import BakuConfig
+from .heads import HEAD_FIXED, HEADS, make_head_config
 from .train_config import TrainConfig, finished_run
 
 
@@ -115,15 +116,14 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Opti
 
 
 def parse_head_options(head: str, spec: str) -> dict:
-    """'a=1,b=0.5' -> {'a': 1, 'b': 0.5}, each key a field of the head's config, cast to its type."""
-    cfg_cls = HEADS[head][0]
-    fields = {f.name: f for f in dataclasses.fields(cfg_cls)} if head in HEADS else {}
-    fixed = ("d_in", "hidden", "chunk", "action_dim")   # set from the policy config
+    """'a=1,b=0.5' (TrainConfig.head_options) -> {'a': 1, 'b': 0.5}, each key an option of the head's
+    config (a field but HEAD_FIXED), cast to its type; `make_head_config` turns it into the config."""
+    fields = {f.name: f for f in dataclasses.fields(HEADS[head][0])} if head in HEADS else {}
     out = {}
     for item in filter(None, (x.strip() for x in spec.split(","))):
         key, sep, value = item.partition("=")
-        if not sep or key not in fields or key in fixed:
-            valid = ", ".join(k for k in fields if k not in fixed) or "none"
+        if not sep or key not in fields or key in HEAD_FIXED:
+            valid = ", ".join(k for k in fields if k not in HEAD_FIXED) or "none"
             raise ValueError(f"head option {item!r} for head {head!r}: expected key=value with key one of: {valid}")
         typ = type(fields[key].default)
         out[key] = value.lower() in ("1", "true", "yes") if typ is bool else typ(value)
@@ -165,9 +165,9 @@ def policy_config(cfg: TrainConfig, store: FeatureStore) -> PolicyConfig:
         # free objects' positions common to every task (same offsets): also given relative to the hand
         pc.state_pos_offsets = state_pos_offsets(store)
         pc.state_fine_scale = cfg.state_fine_scale
-    pc.head_options = parse_head_options(cfg.head, cfg.head_options)
+    pc.head_config = make_head_config(cfg.head, parse_head_options(cfg.head, cfg.head_options))
     if "images" in POLICIES[cfg.policy].obs_keys:
-        pc.baku = {"image_size": store.image_size, "aug": cfg.aug}
+        pc.baku = BakuConfig(image_size=store.image_size, aug=cfg.aug)
     pc.trunk.dropout = cfg.dropout               # every policy has the trunk (BAKU on an image-only store too)
     pc.trunk.out_proj = bool(cfg.out_proj)
     pc.init = cfg.init

@@ -2,22 +2,11 @@
 GELU MLP, learned positions, input projection D_repr -> width."""
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-
-@dataclass
-class TrunkConfig:
-    d_in: int = 512
-    width: int = 256
-    layers: int = 8
-    heads: int = 4
-    dropout: float = 0.1
-    max_tokens: int = 16
-    out_proj: bool = False   # a Linear(width, width, no bias) after the final LayerNorm (upstream BAKU's lm_head)
+from .configs import TrunkConfig   # defined there (no torch: train_config.py reads its defaults)
 
 
 class CausalSelfAttention(nn.Module):

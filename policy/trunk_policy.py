@@ -2,20 +2,27 @@
 trunk -> action head, and the one policy config. GeoAware, the BAKU baselines and the controls are
 siblings that extend `TrunkPolicy`, each with its own observation encoder.
 
+`PolicyConfig` holds every setting as a typed config: the projector's, encoders', trunk's, the head's own
+(`head_config`: MLPHeadConfig or VQBeTHeadConfig, by `head`) and, for POLICY=baku / evo0, the BAKU image
+encoder's (`baku`: BakuConfig, None for the other policies). `to_dict` / `from_dict` are the checkpoint's
+`policy_config` (and save_pretrained's config.json); `from_dict` also reads those written before the typed
+configs (`head_options: {...}`, the head's options, and `baku: {...}`, BakuConfig's fields, `{}` for none).
+
 Token order into the trunk: [lang, observations (one per view), proprio, ACTION]; with the causal mask the
 ACTION token (last) attends to everything and nothing attends to it. Its output feeds the head.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import torch
 from torch import nn
 
 from common.conventions import ACTION_DIM
 
+from .configs import BAKU_POLICIES, BakuConfig
 from .encoders import EncoderConfig, lang_encoder, proprio_encoder
-from .heads import HEADS
+from .heads import HEADS, HeadConfig, head_config_options, make_head_config
 from .projector import ProjectorConfig
 from .trunk import GPTTrunk, TrunkConfig
 
@@ -45,21 +52,41 @@ class PolicyConfig:
     encoders: EncoderConfig = field(default_factory=EncoderConfig)
     trunk: TrunkConfig = field(default_factory=TrunkConfig)
     head_hidden: int = 256
-    head_options: dict = field(default_factory=dict)   # extra fields of the head's config (e.g. VQ-BeT's)
+    # the head's own config, HEADS[head][0] (None: its defaults); its HEAD_FIXED fields (d_in, hidden, chunk,
+    # action_dim) are not read: TrunkPolicy builds the head with trunk.width, head_hidden, chunk, action_dim
+    head_config: HeadConfig | None = None
     state_dim: int = 0       # POLICY=state only: width of the privileged object state
     state_pos_offsets: list = field(default_factory=list)  # POLICY=state: where free objects' xyz start in it
     state_fine_scale: float = 0.0   # POLICY=state: > 0 adds tanh(offset to the hand / scale) (0: checkpoints before it)
-    baku: dict = field(default_factory=dict)   # POLICY=baku / evo0: fields of policy.baku.BakuConfig
+    baku: BakuConfig | None = None  # POLICY=baku / evo0 (None: BakuConfig's defaults); None for the other policies
     init: str = "default"    # "orthogonal": upstream BAKU's (INITS)
 
+    def __post_init__(self):
+        if self.head_config is None and self.head in HEADS:   # an unknown head: TrunkPolicy says so
+            self.head_config = HEADS[self.head][0]()
+        if self.baku is None and self.name in BAKU_POLICIES:
+            self.baku = BakuConfig()
+
     def to_dict(self) -> dict:
-        return asdict(self)
+        """JSON-able; the head config without its HEAD_FIXED fields (set from this config's own)."""
+        d = asdict(self)
+        if self.head_config is not None:
+            d["head_config"] = head_config_options(self.head_config)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "PolicyConfig":
+        """`to_dict`'s dict, or one written before the typed configs: `head_options` (the head config's
+        options, e.g. {"loss": "nll"}) and `baku` ({} for none, else BakuConfig's fields), same model."""
         d = dict(d)
+        options = d.pop("head_config", None)
+        if options is None:
+            options = d.pop("head_options", None) or {}
+        head_config = make_head_config(d.get("head", cls.head), options)   # a bad key: one line naming the valid
+        baku = d.pop("baku", None)
         return cls(projector=ProjectorConfig(**d.pop("projector")), encoders=EncoderConfig(**d.pop("encoders")),
-                   trunk=TrunkConfig(**d.pop("trunk")), **d)
+                   trunk=TrunkConfig(**d.pop("trunk")), head_config=head_config,
+                   baku=BakuConfig(**baku) if baku else None, **d)
 
 
 class TrunkPolicy(nn.Module):
@@ -89,8 +116,12 @@ class TrunkPolicy(nn.Module):
         nn.init.normal_(self.action_token, std=0.02)
         self.trunk = GPTTrunk(cfg.trunk)
         head_cfg_cls, head_cls = HEADS[cfg.head]
-        self.head = head_cls(head_cfg_cls(d_in=cfg.trunk.width, hidden=cfg.head_hidden, chunk=cfg.chunk,
-                                          action_dim=cfg.action_dim, **cfg.head_options))
+        if not isinstance(cfg.head_config, head_cfg_cls):
+            raise ValueError(f"head {cfg.head!r} takes a {head_cfg_cls.__name__}, got head_config "
+                             f"{type(cfg.head_config).__name__}")
+        # a copy: the head's config may be changed at evaluation (VQ-BeT's sampling) without touching cfg
+        self.head = head_cls(replace(cfg.head_config, d_in=cfg.trunk.width, hidden=cfg.head_hidden, chunk=cfg.chunk,
+                                     action_dim=cfg.action_dim))
         # proprio normalisation (z-score), statistics of the training split; saved with the weights
         self.register_buffer("proprio_mean", torch.zeros(cfg.encoders.proprio_dim))
         self.register_buffer("proprio_std", torch.ones(cfg.encoders.proprio_dim))

@@ -6,6 +6,7 @@ from torch import nn
 from policy.baku import (PATCH_START, BakuConfig, BakuEncoder, BakuPolicy, Evo0BakuPolicy, SpatialSoftmax,
                          random_shift)
 from policy.trunk_policy import PolicyConfig
+from policy.vqbet import VQBeTHeadConfig
 
 S, V, C_TINY = 32, 2, 128      # image size, views, vggt-tiny token channels
 P_TINY = PATCH_START + 4       # tokens per frame: camera + 4 registers + a 2 x 2 patch grid
@@ -15,7 +16,7 @@ def make_cfg(name="baku", **baku) -> PolicyConfig:
     cfg = PolicyConfig(name=name)
     cfg.projector.in_dim, cfg.projector.num_layers = C_TINY, 1
     cfg.trunk.dropout = 0.0
-    cfg.baku = dict(image_size=S, **baku)        # BakuConfig fields
+    cfg.baku = BakuConfig(image_size=S, **baku)
     return cfg
 
 
@@ -135,7 +136,7 @@ def test_train_step_reaches_the_encoder_and_state_dict_round_trips(cls):
 def test_vqbet_head_makes_vqbet_baku():
     torch.manual_seed(0)
     cfg = make_cfg()
-    cfg.head = "vqbet"
+    cfg.head, cfg.head_config = "vqbet", VQBeTHeadConfig()
     policy, batch = BakuPolicy(cfg).train(), make_batch(B=4)
     policy.head.vqvae_loss(batch["actions"], batch["mask"])          # stage 1 (one EMA step), then freeze
     policy.head.freeze_vqvae()
@@ -181,4 +182,4 @@ def test_dropout_reaches_the_trunk_on_an_image_only_store():
     from policy.training import policy_config
     store = SimpleNamespace(V=2, image_size=64, has_tokens=False, has_images=True, state_dim=0, path="x")
     pc = policy_config(TrainConfig(policy="baku", dropout=0.25), store)
-    assert pc.trunk.dropout == 0.25 and pc.baku["image_size"] == 64
+    assert pc.trunk.dropout == 0.25 and pc.baku == BakuConfig(image_size=64)

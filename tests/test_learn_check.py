@@ -111,7 +111,7 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     assert set(summary["policies"]) == {"geoaware", "state", "blind"}
     for p in summary["policies"].values():                                             # the check's loss: L1
         assert p["run"].endswith("_mlp-l1_s0_3")
-        assert load_checkpoint(root / p["run"] / "last.pt")["policy_config"]["head_options"] == {"loss": "l1"}
+        assert load_checkpoint(root / p["run"] / "last.pt")["policy_config"]["head_config"] == {"loss": "l1"}
     assert "MLP head (L1 loss)" in text
     for name, p in summary["policies"].items():
         assert p["steps"] == 3 and set(p["success"]) == {"original", "unseen_left"}

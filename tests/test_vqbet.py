@@ -217,7 +217,7 @@ def test_stage2_needs_a_frozen_vqvae_and_checkpoints_keep_it():
 
 def test_geoaware_policy_with_the_vqbet_head():
     assert "vqbet" in HEADS
-    cfg = PolicyConfig(head="vqbet", head_options={"codebook_size": 8, "offset_weight": 50.0})
+    cfg = PolicyConfig(head="vqbet", head_config=VQBeTHeadConfig(codebook_size=8, offset_weight=50.0))
     cfg.projector.in_dim, cfg.projector.num_layers = 128, 4                  # vggt-tiny tokens, as tests/test_train.py
     cfg.trunk.dropout = 0.0
     assert PolicyConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg

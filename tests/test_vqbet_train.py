@@ -20,7 +20,7 @@ def test_two_stages_report_held_out_reconstruction(tiny_store, tmp_path):
     ckpt = vq_run(tiny_store, tmp_path / "vq")
     ck = load_checkpoint(ckpt)
     assert ck["stage"] == 2 and ck["step"] == 12
-    assert ck["policy_config"]["head_options"] == {"codebook_size": 8}
+    assert ck["policy_config"]["head_config"]["codebook_size"] == 8
     vq = ck["vqvae"]
     rows = [json.loads(x) for x in (ckpt.parent / "vqvae.jsonl").read_text().splitlines()]
     assert [r["vq_step"] for r in rows] == [5, 10, 15, 20, 25, 30, 35, 40]
