@@ -4,8 +4,6 @@ the normalisation, that the loss falls and beats the trivial predictor, exact re
 aggregator loads as a backbone with the same tokens, and the one-line refusals."""
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import mujoco
