@@ -283,7 +283,9 @@ class EpisodePolicy:
             action = self.actor.action(self.t, chunk)
             self.queries += 1
         self.t += 1
-        return action
+        # float32, the action space's type: the temporal aggregate is float64, and `make eval` stepping its
+        # workers with it while select_action returns it rounded gave two trajectories (~1e-9 of state)
+        return np.asarray(action, dtype=np.float32)
 
 
 class BackboneEmbedder:

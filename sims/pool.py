@@ -142,6 +142,10 @@ class SimPool:
         self._procs, self._queues = [], []
         self._saved_threads = None
         if self.inline:   # this process becomes the simulator: its settings, restored by close()
+            try:   # configure_worker imports torch: read the count it has before (else 1 thread would stay)
+                import torch  # noqa: F401
+            except ImportError:
+                pass
             self._saved_threads = torch_thread_count()
             configure_worker()
             return

@@ -59,7 +59,8 @@ def test_select_action_replays_make_evals_rollout_exactly(tiny_ckpt, monkeypatch
 
     def spy(self, w, fn, *args):
         if fn is P.step_episode:
-            sent.append(np.asarray(args[0], dtype=np.float32))
+            assert args[0].dtype == np.float32          # the action executed, as select_action returns it
+            sent.append(np.array(args[0]))
         return real_send(self, w, fn, *args)
     monkeypatch.setattr(P.SimPool, "send", spy)
     out = evaluate(EvalConfig(suite="object", ckpt=str(tiny_ckpt), views="unseen_left", episodes=1, max_steps=6,
@@ -90,10 +91,10 @@ def test_select_action_replays_make_evals_rollout_exactly(tiny_ckpt, monkeypatch
             obs, _, terminated, truncated, info = env.step(a)
             done = terminated or truncated
     assert len(mine) == 6 and info["success"] == ep["success"]
-    # equal to float32 rounding: alone this test gives bit-identical actions; run after the CALVIN test
-    # modules, 6 of the 42 components differed by 1.5e-8 (also with the comparison in a fresh process: the
-    # cause is not pinned down yet), so the check is to 1e-6, far below any action that matters
-    np.testing.assert_allclose(np.stack(mine), np.stack(sent), rtol=0, atol=1e-6)
+    # exactly: make eval once stepped its workers with the float64 temporal aggregate and the library with
+    # it rounded to float32 (two trajectories, 1e-9 of state apart, that crossed a rounding edge at step 5
+    # when an inline pool had left torch on 1 thread); both now execute the float32 action
+    assert np.array_equal(np.stack(mine), np.stack(sent))
     policy.reset()
     new = policy.select_action({**obs, "instruction": "grab the soup can and drop it into the basket"})
     policy.reset()

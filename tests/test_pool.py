@@ -82,3 +82,19 @@ def test_the_cli_reports_a_dead_worker_in_one_line(monkeypatch, capsys):
     assert cli.main(["fake"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: simulator worker 0") and "exit code 9" in err[0]
+
+
+def test_an_inline_pool_leaves_the_callers_torch_threads_even_when_torch_was_not_imported():
+    """An inline pool makes its process the simulator (1 torch thread) and restores the count on close,
+    also when torch is first imported by the pool itself: it once left 1 thread behind, so every later
+    training in the process computed differently (test_library's exact replay caught it). In a fresh
+    interpreter with 2 threads asked for: 2 before, 1 inside, 2 after."""
+    import subprocess
+    code = ("import sys; from sims.pool import SimPool; assert 'torch' not in sys.modules\n"
+            "p = SimPool(1, inline=True); import torch; inside = torch.get_num_threads(); p.close()\n"
+            "print(inside, torch.get_num_threads())")
+    env = {**os.environ, "OMP_NUM_THREADS": "2"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[-2:] == ["1", "2"], out.stdout
