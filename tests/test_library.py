@@ -119,3 +119,20 @@ def test_bad_library_input_is_refused_in_one_line(tmp_path, tiny_ckpt):
     policy = from_pretrained(tiny_ckpt)
     with pytest.raises(ValueError, match="observation must be a dict with 'instruction'"):
         policy.select_action({"agentview": np.zeros((128, 128, 3), np.uint8)})
+
+
+def test_after_import_gymnasium_alone_the_module_form_of_the_id_makes_the_env():
+    """gymnasium 1.x loads no plugin entry points: in a fresh interpreter that imports only gymnasium,
+    `gymnasium.make("sims.gym_env:geoaware/LIBERO-Object-v0", ...)` imports the module, which registers
+    every id, and builds the environment (its observation has the documented keys)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    code = ("import sys, gymnasium; assert 'sims.gym_env' not in sys.modules\n"
+            "env = gymnasium.make('sims.gym_env:geoaware/LIBERO-Object-v0', task=0, image_size=64, max_steps=3)\n"
+            "obs, info = env.reset(seed=0); print(sorted(obs), gymnasium.spec('geoaware/CALVIN-D-v0').id); env.close()")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         cwd=Path(__file__).resolve().parent.parent, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "['agentview', 'instruction', 'proprio', 'state', 'wrist'] geoaware/CALVIN-D-v0"
