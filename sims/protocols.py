@@ -111,3 +111,27 @@ class PlanExpert:
             self._plan = iter(())
             action = self._hold()
         return np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+
+
+def expert_rollout(env: SimEnv, expert: Expert, obs: dict, recorder=None, noise: float = 0.0,
+                   rng: np.random.Generator | None = None, limit: int = 0) -> tuple[bool, int, str | None]:
+    """The scripted-expert episode loop both simulators' `run_episode` run, from the first observation `obs`
+    (the env reset, the expert reset): at most `limit` steps of `expert.act`, each executed with Gaussian
+    noise of std `noise` on the six arm dimensions (clipped to [-1, 1]) while `recorder.add` keeps the
+    expert's own action as the label (DART, Laskey et al. 2017: the noise pushes the robot off the expert's
+    path and the correction is the label); it stops on success or the expert's failure.
+    Returns (success, steps, failure reason or None)."""
+    success, steps = False, 0
+    for steps in range(1, limit + 1):
+        action = expert.act(obs)
+        executed = action
+        if noise > 0:
+            executed = action.copy()
+            executed[:6] = np.clip(executed[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
+        if recorder is not None:
+            recorder.add(obs, action)       # the label: the expert's action (the executed one without noise)
+        obs, success, done = env.step(executed)
+        if success or expert.failure is not None:
+            break
+    reason = None if success else (expert.failure or f"timeout after {steps} steps in phase {expert.phase}")
+    return success, steps, reason

@@ -44,7 +44,7 @@ import numpy as np
 
 from sims.calvin.env import GRIPPER_CLOSE, GRIPPER_OPEN, TASKS, CalvinEnv
 from common.files import write_json
-from sims.protocols import ExpertFailure, PlanExpert
+from sims.protocols import ExpertFailure, PlanExpert, expert_rollout
 
 # ---- env D fixture geometry (table frame = world; joint at 0) ---------------------------------------
 # Collision shapes of calvin_table_D (global scaling 0.8), probed with PyBullet ray tests; they differ
@@ -377,22 +377,7 @@ def run_episode(env: CalvinEnv, seed, noise: float = 0.0, rng: np.random.Generat
     if record:
         rec = CalvinRecorder(env)
         rec.start(obs)
-    limit = max_steps or env.max_steps
-    success, steps = False, 0
-    for steps in range(1, limit + 1):
-        action = expert.act(obs)
-        executed = action
-        if noise > 0:
-            executed = action.copy()
-            executed[:6] = np.clip(executed[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
-        if rec is not None:
-            rec.add(obs, action)
-        obs, success, done = env.step(executed)
-        if success or expert.failure is not None:
-            break
-    reason = None
-    if not success:
-        reason = expert.failure or f"timeout after {steps} steps in phase {expert.phase}"
+    success, steps, reason = expert_rollout(env, expert, obs, rec, noise, rng, max_steps or env.max_steps)
     demo = rec.demo() if rec is not None and success else None
     return success, steps, demo, reason
 

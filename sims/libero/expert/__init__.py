@@ -33,7 +33,7 @@ from sims.libero.bddl_goals import Goal, Scene, order_goals
 from sims.libero.expert.articulated import Articulated
 from sims.libero.expert.motion import Motion
 from sims.libero.expert.pick_place import PickPlace
-from sims.protocols import ExpertFailure, PlanExpert  # noqa: F401 - ExpertFailure: part of this module's interface
+from sims.protocols import ExpertFailure, PlanExpert, expert_rollout  # noqa: F401 - ExpertFailure: part of this module's interface
 
 
 class Expert(Articulated, PickPlace, Motion, PlanExpert):
@@ -128,26 +128,7 @@ def run_episode(env, init_state: int, noise: float = 0.0, rng: np.random.Generat
     if record:
         rec = Recorder(env)
         rec.start(obs)
-    limit = max_steps or env.max_steps
-    success = False
-    steps = 0
-    for steps in range(1, limit + 1):
-        action = expert.act(obs)
-        executed = action
-        if noise > 0:
-            executed = action.copy()
-            executed[:6] += rng.normal(0.0, noise, 6)
-            executed = np.clip(executed, -1.0, 1.0)
-        if rec is not None:
-            rec.add(obs, action)       # the label: the expert's action (equal to the executed one without noise)
-        obs, success, done = env.step(executed)
-        if success:
-            break
-        if expert.failure is not None:
-            break
-    reason = None
-    if not success:
-        reason = expert.failure or f"timeout after {steps} steps in phase {expert.phase}"
+    success, steps, reason = expert_rollout(env, expert, obs, rec, noise, rng, max_steps or env.max_steps)
     demo = None
     if rec is not None and success:
         demo = rec.demo()
