@@ -45,6 +45,16 @@ class CameraDefault:
     pivot: np.ndarray
 
 
+ROBOT_ROOTS = ("robot", "mount", "gripper")    # root bodies of the arm, its mount and the gripper
+
+
+def geom_roots(model) -> list[str]:
+    """The name of every geom's root body (the object or robot it belongs to) in a MuJoCo model."""
+    import mujoco
+    return [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, int(model.body_rootid[model.geom_bodyid[g]])) or ""
+            for g in range(model.ngeom)]
+
+
 class LiberoEnv(ViewedEnv):
     """One LIBERO task (sims.protocols.SimEnv); `set_view` moves the agentview camera."""
 
@@ -233,7 +243,6 @@ class LiberoEnv(ViewedEnv):
 
     def _geom_roles(self) -> np.ndarray:
         """Role code of every geom of the current model (a hard reset builds a new model)."""
-        import mujoco
         from sims.geometry import ROLE_CODE, interest_roles
         m = self.sim.model._model
         if self._roles is not None and self._roles[0] is m:
@@ -244,11 +253,10 @@ class LiberoEnv(ViewedEnv):
                   **{k: o.root_body for k, o in inner.fixtures_dict.items()}}
         interest = {owners[k]: code for k, code in interest_roles(self.objects_of_interest, owners).items()}
         roles = np.zeros(m.ngeom, dtype=np.uint8)
-        for g in range(m.ngeom):
-            root = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(m.body_rootid[m.geom_bodyid[g]])) or ""
+        for g, root in enumerate(geom_roots(m)):
             if root in interest:
                 roles[g] = interest[root]
-            elif root.startswith(("robot", "mount", "gripper")):
+            elif root.startswith(ROBOT_ROOTS):
                 roles[g] = ROLE_CODE["robot"]
             elif root in objects:
                 roles[g] = ROLE_CODE["other"]

@@ -113,7 +113,6 @@ def draw_views(env, rng: np.random.Generator, n: int, reference: dict | None = N
 
 def geom_classes(env) -> np.ndarray:
     """Segmentation class (see the module docstring) of every geom of the env's current model."""
-    import mujoco
     m = env.sim.model._model
     cache = getattr(env, "_geom_classes", None)
     if cache is not None and cache[0] is m:
@@ -126,12 +125,12 @@ def geom_classes(env) -> np.ndarray:
         cat = getattr(o, "category_name", None)
         if cat in index:
             owner[o.root_body] = index[cat]
+    from sims.libero.env import ROBOT_ROOTS, geom_roots
     out = np.zeros(m.ngeom, dtype=np.uint8)
-    for g in range(m.ngeom):
-        root = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(m.body_rootid[m.geom_bodyid[g]])) or ""
+    for g, root in enumerate(geom_roots(m)):
         if root in owner:
             out[g] = owner[root]
-        elif root.startswith(("robot", "mount", "gripper")):
+        elif root.startswith(ROBOT_ROOTS):
             out[g] = 1
     env._geom_classes = (m, out)
     return out
