@@ -103,9 +103,11 @@ def test_precondition_holds_after_reset(cenv, seed):
             "turn_on_lightbulb": ("lightbulb", 0), "turn_off_lightbulb": ("lightbulb", 1),
             "turn_on_led": ("led", 0), "turn_off_led": ("led", 1),
             "move_slider_left": ("slider", "right"), "move_slider_right": ("slider", "left")}
-    blocks = set()
+    placed, blocks = set(), []
     for task in TASKS:
-        obs = cenv.reset(cenv.initial_state(seed, task))
+        init = cenv.initial_state(seed, task)
+        placed.add(tuple(init[21:39]))
+        obs = cenv.reset(init)
         st = logical(obs["state"])
         key, value = want[task]
         assert st[key] == value, (task, st)
@@ -113,8 +115,11 @@ def test_precondition_holds_after_reset(cenv, seed):
         info = cenv.start_info["scene_info"]
         assert info["lights"]["lightbulb"]["logical_state"] == st["lightbulb"]
         assert info["lights"]["led"]["logical_state"] == st["led"]
-        blocks.add(tuple(np.round(obs["state"][21:39], 6)))
-    assert len(blocks) == 1                                    # the seed, not the task, places the blocks
+        blocks.append(obs["state"][21:39])
+    assert len(placed) == 1                                    # the seed, not the task, places the blocks
+    # after reset's physics step they agree to ~5e-6 (the table's other joints differ per task; the spread was
+    # there before sims/calvin/env.py's reset dropped stale contacts, and 6-decimal rounding agreed by chance)
+    assert np.abs(np.array(blocks) - blocks[0]).max() < 1e-4
     assert cenv.reset(seed)["state"][15 + DRAWER] < 0.03       # this env's own task: open_drawer
 
 

@@ -2,6 +2,7 @@
 settings: one fast task, small images, vggt-tiny), the official-dataset importer on files written here
 in CALVIN's layout, and the refusal of a policy of the other simulator. Skipped where no calvin_env copy exists (conftest.calvin_or_skip)."""
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -291,10 +292,11 @@ def test_oracle_backbone_on_calvin_stored_equals_live_and_evaluates(demos, root)
 
 def test_calvin_gymnasium_environment_spaces_and_seeded_resets():
     """geoaware/CALVIN-D-v0 (sims/gym_env.py) with a moved static camera and wide placements: observations and
-    steps lie in the declared spaces, and a seed gives the same first observation twice. (gymnasium's full
-    check_env does not pass here: after a reset to the same seed, the first step's block orientation differs by
-    up to 4e-3 rad from the first episode's, a PyBullet state that survives restoreState; LIBERO's passes.)"""
+    steps lie in the declared spaces, a seed gives the same first observation twice, and gymnasium's full
+    check_env passes (a same-seed reset then step is bit-identical: CalvinEnv.reset empties the contact
+    manifolds restoreState keeps, and overlapping pairs are sorted; sims/calvin/env.py)."""
     import gymnasium
+    from gymnasium.utils.env_checker import check_env
 
     import sims.gym_env  # noqa: F401 - registers the ids
     env = gymnasium.make("geoaware/CALVIN-D-v0", task=TASK, view="unseen_left", placement="wide", image_size=SIZE)
@@ -306,4 +308,7 @@ def test_calvin_gymnasium_environment_spaces_and_seeded_resets():
     assert info["instruction"] == "press the button to turn on the led light"
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert env.observation_space.contains(obs) and reward == 0.0 and not (terminated or truncated)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # its notes on the unbounded proprio / state boxes
+        check_env(env.unwrapped, skip_render_check=False)
     env.close()

@@ -46,8 +46,11 @@ Seeded reset: `initial_state(seed)` draws the logical state of every fixture (sl
 drawer open/closed, lightbulb, led), forces the task's precondition, jitters each joint inside its
 logical state, and places the three blocks on calvin_env's surfaces (table, inside the slider cabinet
 left/right) at least 10 cm apart with a random yaw. The robot starts at calvin_env's initial pose,
-gripper open. Every reset first restores a snapshot taken after loading (PyBullet's saveState:
-contacts and solver caches included), so an episode never depends on the one before it.
+gripper open. Every reset first empties the contact manifolds (bodies parked apart, one collision
+pass: PyBullet's restoreState keeps the cached contact points of pairs its snapshot has none for), then
+restores a snapshot taken after loading (positions, velocities); overlapping pairs are sorted
+(deterministicOverlappingPairs), so an episode never depends on the one before it: a seed's episode is
+the same, bit for bit, first after construction or later (gymnasium's check_env passes).
 Placement `wide` (WIDE_RANGES): the same scene with the task's own door or switch anywhere from which
 the oracle's move is still possible (the drawer 0-7 cm open for open_drawer, the slider 0-10 cm from its
 end for move_slider_left, ...), so a policy must see where the handle is; `seeded` keeps it within 2 cm
@@ -433,6 +436,11 @@ class CalvinEnv(ViewedEnv):
                 robot_cfg=self.cfg.robot, seed=0, use_vr=False, bullet_time_step=240.0, cameras=self.cfg.cameras,
                 show_gui=False, scene_cfg=self.cfg.scene, use_scene_info=True, use_egl=False, control_freq=30)
         self.cid = self._env.cid
+        # calvin_env asks for deterministic overlapping pairs (sorted before the narrowphase) when it connects,
+        # but they are off once it is built (setting them again changes the results; load() calls
+        # resetSimulation after that request): unsorted, the contact manifolds and so the solver's rows come in
+        # the pair cache's order, which depends on the earlier episodes (~1e-3 after 20 steps)
+        p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=self.cid)
         self.robot, self.scene = self._env.robot, self._env.scene
         self.table_uid = self.scene.fixed_objects[0].uid
         self._oracle = Tasks(OmegaConf.load(paths.tasks_yaml).tasks)
@@ -618,7 +626,8 @@ class CalvinEnv(ViewedEnv):
         else:
             self.seed = None
             state = np.asarray(seed, dtype=np.float64)
-        # back to the snapshot taken after loading: no contact or solver cache of an earlier episode
+        # back to the snapshot taken after loading, without the contacts of an earlier episode (_drop_contacts)
+        self._drop_contacts()
         p.restoreState(self._clean_state, physicsClientId=self.cid)
         self._set_state(state)
         p.stepSimulation(physicsClientId=self.cid)      # as calvin_env's reset does
@@ -628,6 +637,20 @@ class CalvinEnv(ViewedEnv):
         self.start_info = self._env.get_info()
         self.info = self.start_info
         return self._observe()
+
+    def _drop_contacts(self) -> None:
+        """Empty the contact manifolds of the robot and the blocks before restoreState. The snapshot (taken
+        before any step) holds no contact points, and restoreState rewrites only the manifolds its snapshot
+        has: the others keep the points cached at the end of the last episode, with their accumulated
+        impulses. Where a seed puts a block back where it lay (the same seed twice in a row), those points
+        are still valid and warm-start the solver: the blocks moved by up to 6e-3 more or less in the first
+        step than in the first episode (gymnasium's check_env failed). Parked far apart above the scene for
+        one collision pass, the bodies lose those points (beyond the breaking threshold); restoreState then
+        puts every body back (positions, velocities)."""
+        p, cid = self._p, self.cid
+        for i, uid in enumerate((self.robot.robot_uid, *(o.uid for o in self.scene.movable_objects))):
+            p.resetBasePositionAndOrientation(uid, [0.0, 0.0, 100.0 + 10.0 * i], [0, 0, 0, 1], physicsClientId=cid)
+        p.performCollisionDetection(physicsClientId=cid)
 
     def _physics_step(self, action: np.ndarray) -> None:
         self.robot.apply_action(action)
