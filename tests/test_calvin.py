@@ -119,7 +119,7 @@ def test_precondition_holds_after_reset(cenv, seed):
     assert len(placed) == 1                                    # the seed, not the task, places the blocks
     # after reset's physics step they agree to ~5e-6 (the table's other joints differ per task; the spread was
     # there before sims/calvin/env.py's reset dropped stale contacts, and 6-decimal rounding agreed by chance)
-    assert np.abs(np.array(blocks) - blocks[0]).max() < 1e-4
+    assert np.abs(np.array(blocks) - blocks[0]).max() < 2e-5
     assert cenv.reset(seed)["state"][15 + DRAWER] < 0.03       # this env's own task: open_drawer
 
 
