@@ -202,8 +202,8 @@ def request_record(cfg: FeaturesConfig, data: Path) -> dict:
 def backbone_identity(cfg: FeaturesConfig) -> str | dict | None:
     """What the backbone's name alone does not say, cheaply: the oracle's version (its channels change with
     the code: a store of an older oracle is not this request's) or a weights file's size and time."""
-    from policy.backbones.oracle import WEIGHTS_ID, is_oracle_source
-    if is_oracle_source(cfg.backbone):
+    if str(cfg.backbone).strip().lower() == "oracle":      # (policy.backbones imports torch: only for the oracle)
+        from policy.backbones.oracle import WEIGHTS_ID
         return WEIGHTS_ID
     path = Path(str(cfg.backbone))
     return file_stats(path) if path.is_file() else None
