@@ -37,6 +37,7 @@ AUGS = ("none", "shift")
 # BAKU's ResNet-18 blocks (policy/baku.py BakuEncoder): (in, out, stride) of layer1.0..layer2.1
 BLOCKS = ((64, 64, 1), (64, 64, 1), (64, 128, 2), (128, 128, 1))
 BLOCK_CHANNELS = tuple(c_out for _, c_out, _ in BLOCKS)
+FINE_SCALE_M = 0.01   # the fine channels tanh(offset to the hand / this, m): the state control's default and the oracle's
 BAKU_POLICIES = ("baku", "evo0")   # the policies that read a BakuConfig (policy/baku.py; registry policy/factory.py)
 
 

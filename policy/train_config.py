@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Optional
 
 from .checkpoint import peek_checkpoint
-from .configs import BakuConfig, ProjectorConfig, TrunkConfig
+from .configs import FINE_SCALE_M, BakuConfig, ProjectorConfig, TrunkConfig
 
 # Settings that do not change what a finished run holds: a rerun that differs only in these is the same run.
 RERUN_FREE = ("resume", "device", "threads", "tensorboard")
@@ -42,7 +42,7 @@ class TrainConfig:
     vq_lr: float = field(default=1e-3, metadata={"help": "VQ-BeT stage 1: Adam learning rate (reference: 1e-3)"})
     vq_batch: int = field(default=512, metadata={"help": "VQ-BeT stage 1: chunks per step"})
     chunk: int = field(default=10, metadata={"help": "action chunk length K"})
-    state_fine_scale: float = field(default=0.01, metadata={"help": "POLICY=state: also tanh(object offset to the hand / this, m); 0 = off"})
+    state_fine_scale: float = field(default=FINE_SCALE_M, metadata={"help": "POLICY=state: also tanh(object offset to the hand / this, m); 0 = off"})
     # The model options below (d_conv, conv_layers, shared_projector, proj_norm, dropout, aug) are defined once,
     # in the model configs (policy/configs.py: ProjectorConfig.d_conv / .conv_layers / .shared / .norm,
     # TrunkConfig.dropout, BakuConfig.aug): these fields are their CLI names and take their defaults from there

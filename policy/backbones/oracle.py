@@ -49,6 +49,7 @@ from typing import Sequence
 
 import numpy as np
 
+from policy.configs import FINE_SCALE_M   # the fine channels' scale, the state control's default
 from sims.geometry import ROLE_CODE, ROLES, Geometry
 
 ORACLE = "oracle"
@@ -58,7 +59,6 @@ PATCH = 14
 UNIT_M = 0.1                           # world coordinates in decimetres
 WORLD_CLIP_DM = 20.0                   # +-2 m: far walls and the floor beyond the workspace saturate
 WEIGHTED_ROLES = ("target", "container")
-FINE_SCALE_M = 0.01                    # the fine channels' scale: the state control's default (TrainConfig.state_fine_scale)
 CHANNELS = ("world_x", "world_y", "world_z", "depth", "u", "v", *(f"frac_{r}" for r in ROLES),
             *(f"{r}_{a}" for r in WEIGHTED_ROLES for a in "xyz"),
             *(f"view_{r}_{a}" for r in WEIGHTED_ROLES for a in ("x", "y", "z", "area")),
