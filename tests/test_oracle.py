@@ -10,7 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from conftest import train_run
+from conftest import train_config, train_run
 
 SIZE = 126
 
@@ -329,7 +329,15 @@ def aiming_demos(object_env, tmp_path_factory):
     return folder
 
 
-def test_the_projector_reads_where_the_can_is_from_oracle_tokens(aiming_demos, tmp_path):
+@pytest.fixture(scope="module")
+def aiming_store(aiming_demos, tmp_path_factory):
+    """The oracle feature store of the aiming demos."""
+    from pipeline.features import FeaturesConfig, run
+    return run(FeaturesConfig(suite="object", data=str(aiming_demos), backbone="oracle",
+                              out=str(tmp_path_factory.mktemp("aiming_store") / "o.zarr")), progress=False).path
+
+
+def test_the_projector_reads_where_the_can_is_from_oracle_tokens(aiming_store):
     """The paper's projector (per-layer conv + ReLU, average pooling, MLP) with a linear read-out, trained on
     18 of the 24 placements' oracle tokens to say where the soup can is, places it on the 6 held-out ones
     at less than half the error of the training mean (measured: 0.25 vs 0.71 units of 5 cm); on zeroed
@@ -338,10 +346,8 @@ def test_the_projector_reads_where_the_can_is_from_oracle_tokens(aiming_demos, t
     import zarr
     from cache.reader import TokenReader
     from cache.store import FeatureStore
-    from pipeline.features import FeaturesConfig, run
     from policy.projector import Projector, ProjectorConfig
-    store = FeatureStore(run(FeaturesConfig(suite="object", data=str(aiming_demos), backbone="oracle",
-                                            out=str(tmp_path / "o.zarr")), progress=False).path)
+    store = FeatureStore(aiming_store)
     n = len(store.lengths)
     raw, _ = TokenReader(store, threads=1).read(np.arange(n), np.zeros(n, int))
     can = np.asarray(zarr.open(str(store.path), mode="r")["object_state"][:, 0, :2])   # the target's x, y (first object)
@@ -363,3 +369,21 @@ def test_the_projector_reads_where_the_can_is_from_oracle_tokens(aiming_demos, t
     mean_error = float(y[18:].abs().mean())
     assert errors["oracle"] < 0.5 * mean_error, (errors, mean_error)
     assert errors["zeroed"] > 0.8 * mean_error, (errors, mean_error)
+
+
+def test_a_policy_on_oracle_tokens_reaches_a_lower_validation_loss_than_blind(aiming_store, tmp_path):
+    """The whole policy (projector, trunk, head; make train's loop) on the aiming demos, 6 of 24 demos held out:
+    on oracle tokens its validation loss ends below half the blind control's, trained the same 300 steps on
+    the same store (measured: 0.0003 vs 0.0020 at seed 0; 0.0018 vs 0.0044 at seed 1; with the reader's tokens zeroed
+    the same GeoAware run ends at 0.0020, the blind control's). Blind sees the
+    proprio and the instruction, which are the same in every demo, so it can only learn the mean aim."""
+    import json
+    from policy.training import train
+    val = {}
+    for policy in ("geoaware", "blind"):
+        out = tmp_path / policy
+        train(train_config(policy=policy, steps=300, batch=16, log_every=300, val_every=300, ckpt_every=300,
+                           val_batches=4, val_frac=0.25, threads=1), Path(aiming_store), out, progress=False)
+        rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        val[policy] = [r["val_loss"] for r in rows if r.get("val_loss") is not None][-1]
+    assert val["geoaware"] < 0.5 * val["blind"], val
