@@ -3,6 +3,7 @@ ground-truth conventions, what its tokens say about the scene, stored == live, t
 from them, and its one-line refusals."""
 from __future__ import annotations
 
+import contextlib
 from dataclasses import replace
 from pathlib import Path
 
@@ -303,6 +304,14 @@ def test_features_verify_recomputes_an_oracle_store(oracle_store, cache_demo_dir
     assert rep["demos_done"] == 6 and rep["cosine_vs_fp32"] > 0.999999 and rep["rel_l2_vs_fp32"] < 1e-3
 
 
+@contextlib.contextmanager
+def _restore(inner, hard: bool):
+    try:
+        yield
+    finally:
+        inner.hard_reset = hard
+
+
 @pytest.fixture(scope="module")
 def aiming_demos(object_env, tmp_path_factory):
     """24 short demos from `wide` placements (seeds 0-23) of LIBERO-Object task 0: the hand holds still at
@@ -316,7 +325,9 @@ def aiming_demos(object_env, tmp_path_factory):
     m = env.sim.model._model
     folder = tmp_path_factory.mktemp("aiming")
     hold = np.r_[np.zeros(6), -1.0]
-    with DemoWriter(demo_path(folder, env.task.name), env.task, image_size=128) as w:
+    inner, hard = env._env.env, env._env.env.hard_reset
+    inner.hard_reset = False              # soft resets (as the pool workers'): a hard one rebuilds the model, ~5 s
+    with DemoWriter(demo_path(folder, env.task.name), env.task, image_size=128) as w, _restore(inner, hard):
         for seed in range(24):
             obs = env.reset(initial_state(env, "wide", seed), settle_steps=2)
             rec = Recorder(env)
