@@ -214,12 +214,15 @@ def pretrain(cfg: PretrainConfig) -> Path:
     print(f"pretrain-backbone: {cfg.config}, {len(sets)} sets of {cfg.views} views from {folder}, {cfg.steps} steps "
           f"at batch {cfg.batch} -> {out}")
     t1 = time.perf_counter()
-    weights = Pretrainer(spec, sets, out, progress=cfg.progress, device=cfg.device).run(budget_s=cfg.budget_s)
-    times["train_s_this_call"] = time.perf_counter() - t1
-    prev = json.loads((out / "times.json").read_text()) if (out / "times.json").exists() else {}
-    times["train_s_total"] = prev.get("train_s_total", 0.0) + times["train_s_this_call"]
-    times["data_s_total"] = prev.get("data_s_total", 0.0) + times["data_s"]
-    write_json(out / "times.json", times)
+    try:
+        weights = Pretrainer(spec, sets, out, progress=cfg.progress, device=cfg.device).run(budget_s=cfg.budget_s)
+    finally:   # a call stopped by SIGTERM or Ctrl-C counts too: the totals are every call's
+        times["train_s_this_call"] = time.perf_counter() - t1
+        prev = json.loads((out / "times.json").read_text()) if (out / "times.json").exists() else {}
+        times["train_s_total"] = prev.get("train_s_total", 0.0) + times["train_s_this_call"]
+        times["data_s_total"] = prev.get("data_s_total", 0.0) + times["data_s"]
+        if out.exists():
+            write_json(out / "times.json", times)
     if weights is None:
         print(f"pretrain-backbone: stopped after BUDGET_S={cfg.budget_s:g} s, state saved in {out}; rerun to continue")
         return out / "state.pt"

@@ -260,3 +260,31 @@ def test_missing_data_folder_is_one_line(tmp_path):
     from policy.backbones.pretrain_run import load_sets
     with pytest.raises(FileNotFoundError, match="no sets .*make pretrain-data"):
         load_sets(tmp_path / "nothing")
+
+
+def test_a_stopped_call_counts_in_the_run_times(sets_dir, tmp_path, monkeypatch):
+    """times.json totals every call, the ones a SIGTERM stopped too (the first 1,408 steps of a 3,000-step run were
+    missing from its total before)."""
+    import json
+    import time
+
+    from pipeline.pretrain import PretrainConfig, pretrain
+    from policy.backbones import pretrain_run
+    from policy.training import TrainingStopped
+
+    def stopped(self, **kw):             # a run that saved its state and was stopped
+        self.out.mkdir(parents=True, exist_ok=True)
+        time.sleep(0.3)
+        raise TrainingStopped("pretraining stopped", 15)
+
+    monkeypatch.setattr(pretrain_run.Pretrainer, "run", stopped)
+    cfg = PretrainConfig(suites="object", tasks=3, episodes=2, states=3, stride=20, workers=1, data=str(sets_dir),
+                         config="vggt-tiny", steps=4, batch=2, name="t", artifacts=str(tmp_path), progress=False)
+    totals = []
+    for _ in range(2):
+        with pytest.raises(TrainingStopped):
+            pretrain(cfg)
+        times = json.loads((tmp_path / "backbones" / "t" / "times.json").read_text())
+        assert times["train_s_this_call"] >= 0.3
+        totals.append(times["train_s_total"])
+    assert totals[0] >= 0.3 and totals[1] >= totals[0] + 0.3
