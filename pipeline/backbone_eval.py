@@ -21,7 +21,6 @@ writes backbone_eval.json and backbone_eval.png (input / true depth / predicted 
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,7 +56,7 @@ class BackboneEvalConfig:
 def eval_scene(item: tuple) -> dict:
     """One held-out scene (pool worker): its set, the target's (x, y), the oracle's tokens."""
     (suite, task, name, seed, pair), folder = item
-    from policy.backbones.oracle import oracle_tokens
+    from policy.backbones.oracle import VERSION, oracle_tokens
     from sims.libero import multiview as mv
     from sims.libero.placement import reset
     from sims.pool import EnvSpec
@@ -76,7 +75,7 @@ def eval_scene(item: tuple) -> dict:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, rgb=s.rgb, depth=s.depth, seg=s.seg, K=s.K, T=s.T, views=np.array(s.views), xy=xy,
-                     oracle=oracle)
+                     oracle=oracle, oracle_version=np.int64(VERSION))
     return {"path": str(path)}
 
 
@@ -108,7 +107,7 @@ def held_out_scenes(cfg: BackboneEvalConfig) -> list[Path]:
                 seed = cfg.first + i
                 jobs.append(((suite, t, names[t].name, seed, pairs[i % len(pairs)]), str(folder)))
     paths = [folder / j[0][0] / f"{j[0][2]}_{j[0][3]}.npz" for j in jobs]
-    todo = [j for j, p in zip(jobs, paths) if not p.exists()]
+    todo = [j for j, p in zip(jobs, paths) if not current(p)]
     if todo:
         bar = tqdm(total=len(todo), desc="held-out scenes", unit="scene", disable=not cfg.progress, dynamic_ncols=True)
         with SimPool(cfg.workers, inline=cfg.workers <= 1) as pool:
@@ -118,6 +117,16 @@ def held_out_scenes(cfg: BackboneEvalConfig) -> list[Path]:
                 bar.update(1)
         bar.close()
     return paths
+
+
+def current(path: Path) -> bool:
+    """A scene file made by this code: present, and its oracle tokens of this oracle version (a file of an
+    older version, or of none, is made again: its tokens have another layout)."""
+    from policy.backbones.oracle import VERSION
+    if not path.exists():
+        return False
+    with np.load(path) as z:
+        return "oracle_version" in z.files and int(z["oracle_version"]) == VERSION
 
 
 def load_scenes(paths: list[Path]) -> dict:
@@ -227,8 +236,6 @@ def plot(path: Path, scenes: dict, preds: dict, k: int = 4) -> None:
 
 
 def run(cfg: BackboneEvalConfig) -> Path:
-    import torch
-
     from policy.backbones.pretrain_run import build_model, load_pretrained
     from policy.backbones.probe import probe_error
     t0 = time.perf_counter()

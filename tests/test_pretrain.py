@@ -235,6 +235,18 @@ def test_backbone_eval_writes_every_row_and_key(sets_dir, tmp_path):
     assert np.isfinite(r["oracle"]["probe_err_cm"]) and "untrained" in r["random_init"]["note"]
     assert set(r["model"]["depth_absrel_by_view"]) == {"original", "unseen_left", "unseen_right", "unseen_high"}
     assert (run_dir / "backbone_eval.png").stat().st_size > 10_000 and r["meta"]["scenes"] == 6
+    # a scene file of another oracle version (the layout of its tokens differs) is made again, the rest kept
+    from pipeline.backbone_eval import held_out_scenes, load_scenes
+    cfg = BackboneEvalConfig(backbone=str(run_dir), n=3, workers=1, artifacts=str(tmp_path), progress=False)
+    paths = held_out_scenes(cfg)
+    with np.load(paths[0]) as z:
+        old = {**{k: z[k] for k in z.files}, "oracle": z["oracle"][..., :-2], "oracle_version": np.int64(2)}
+    np.savez(paths[0], **old)
+    kept = paths[1].stat().st_mtime_ns
+    scenes = load_scenes(held_out_scenes(cfg))
+    assert scenes["oracle"].shape[0] == 6 and paths[1].stat().st_mtime_ns == kept
+    with np.load(paths[0]) as z:
+        assert z["oracle"].shape == scenes["oracle"].shape[1:]
 
 
 @pytest.mark.parametrize("args, message", [
