@@ -158,8 +158,11 @@ $(STAMP): requirements.txt pyproject.toml
 	$(PY) -c "import torch, cv2, zarr, h5py, robosuite, mujoco, libero.libero; print('setup: torch', torch.__version__, '| cv2', cv2.__version__, '| zarr', zarr.__version__, '| mujoco', mujoco.__version__)"
 	@touch $(STAMP)
 
+# the whole suite in TEST_WORKERS processes (pytest-xdist; a test file stays in one process, so its module fixtures are
+# made once): one core each
+TEST_WORKERS ?= 2
 test: setup
-	$(PY) -m pytest -q --durations=15 tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15 tests
 
 # the fast tier: pure logic, no simulator, no child process, nothing of tens of seconds (markers: tests/conftest.py)
 test-fast: setup

@@ -15,6 +15,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from sims.threads import passive_openmp  # noqa: E402 - light (no torch); before torch is imported
 
 passive_openmp()  # as pipeline/__main__.py: see there
+if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:   # make test: `-n 2`, one core per worker process
+    os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 torch_threads = os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 
