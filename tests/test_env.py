@@ -122,3 +122,33 @@ def test_soft_reset_forgets_the_previous_episodes_grip(monkeypatch):
         monkeypatch.setattr(LiberoEnv, "_forget_gripper_command", lambda self: None)
         _, kept = reset_after_a_closed_grip(env)                # robosuite's own soft reset
         assert np.abs(kept - fresh).max() > 1e-4
+
+
+def test_a_hard_reset_from_the_cached_compile_gives_robosuites_episode_bit_for_bit(env, monkeypatch):
+    """A hard reset copies the model compiled from the scene's XML (sims/libero/env.py compiled_model) instead of
+    compiling it again: the episode (images of both cameras, states) equals the one robosuite's own compile gives."""
+    import sims.libero.env as libero_env
+    rng = np.random.default_rng(4)
+    actions = rng.uniform(-1, 1, (6, 7))
+
+    def episode():
+        obs = env.reset(2)
+        out = [obs["agentview"], obs["wrist"], obs["state"]]
+        for a in actions:
+            obs, _, _ = env.step(a)
+            out += [obs["agentview"], obs["wrist"], obs["state"]]
+        return out
+
+    env.set_view("unseen_left")           # the copy's camera is moved too
+    episode()                             # the scene's XML compiled and kept (if no earlier reset did)
+    kept = list(libero_env._COMPILED.values())
+    cached = episode()
+    assert list(libero_env._COMPILED.values()) == kept and len(kept) >= 1   # compiled by no one: the kept model
+    inner = env._env.env
+    monkeypatch.delattr(inner, "_initialize_sim")               # robosuite's MujocoEnv._initialize_sim
+    monkeypatch.setattr(libero_env, "compiled_model", lambda xml: pytest.fail("the cache was used"))
+    compiled = episode()
+    assert len(cached) == len(compiled) == 21
+    for i, (a, b) in enumerate(zip(cached, compiled)):
+        assert a.dtype == b.dtype and np.array_equal(a, b), i
+    assert np.abs(cached[0].astype(int) - cached[-3]).mean() > 0.5      # the episode moved the arm: a real comparison

@@ -10,12 +10,18 @@
     LiberoEnv(..., rgb=False)            # no RGB images (a policy that reads only geometry)
 
 The view survives every reset: LIBERO's default `hard_reset=True` rebuilds the MuJoCo model on
-`reset()`, so the wrapper re-applies the camera pose after each one.
+`reset()`, so the wrapper re-applies the camera pose after each one. The rebuild's compile is cached:
+the scene XML of a task is the same at every hard reset, so a reset after the first copies the model
+compiled from that XML (0.2 s) instead of compiling it again (2.2 s for a LIBERO-Object scene);
+tests/test_env.py checks that an episode is the same bit for bit either way.
 """
 from __future__ import annotations
 
+import copy
 import logging
 import time
+import types
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,6 +33,35 @@ from sims.suites import Task, get_suite, get_task
 from sims.views import CameraInfo, View, mat_to_quat, optical_axis_pivot, resolve_views
 
 DEFAULT_SETTLE_STEPS = 10  # zero-motion, gripper-open steps after set_init_state (OpenVLA convention)
+
+
+COMPILED_KEEP = 2          # scenes whose compiled model a process keeps (an eval worker moves between tasks)
+_COMPILED: OrderedDict = OrderedDict()   # processed scene XML -> the model compiled from it, never stepped
+
+
+def compiled_model(xml: str):
+    """A fresh copy of the MuJoCo model compiled from `xml`, compiling only the first time (the copy is the
+    episode's: it moves cameras and fixtures in it; the kept one stays as compiled)."""
+    import mujoco
+    model = _COMPILED.pop(xml, None)
+    if model is None:
+        model = mujoco.MjModel.from_xml_string(xml)
+    _COMPILED[xml] = model
+    while len(_COMPILED) > COMPILED_KEEP:
+        _COMPILED.popitem(last=False)
+    return copy.deepcopy(model)
+
+
+def _initialize_sim_cached(inner, xml_string: str | None = None) -> None:
+    """robosuite's MujocoEnv._initialize_sim (the model from the XML, one forward, the control timing), with
+    the compile from compiled_model."""
+    from robosuite.utils.binding_utils import MjSim
+    xml = xml_string if xml_string else inner.model.get_xml()
+    if inner._xml_processor is not None:
+        xml = inner._xml_processor(xml)
+    inner.sim = MjSim(compiled_model(xml))
+    inner.sim.forward()
+    inner.initialize_time(inner.control_freq)
 
 
 class _DropMacroWarning(logging.Filter):
@@ -90,6 +125,7 @@ class LiberoEnv(ViewedEnv):
         self._env = ControlEnv(bddl_file_name=str(self.task.bddl_file), camera_names=list(CAMERA_NAMES),
                                camera_heights=image_size, camera_widths=image_size, hard_reset=hard_reset,
                                use_camera_obs=False, has_renderer=False, has_offscreen_renderer=render)
+        self._env.env._initialize_sim = types.MethodType(_initialize_sim_cached, self._env.env)   # hard resets
 
     # ---- views ------------------------------------------------------------------------------
     def _views(self, view: str | View) -> list[View]:
