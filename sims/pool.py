@@ -11,7 +11,8 @@ picklable arguments; the function runs in the worker and gets the cached environ
         pool.send(0, reset_episode, spec, view, init)          # eval: worker 0 keeps its episode
         kind, payload = pool.recv(0)
 
-`workers <= 1` with `inline=True` runs everything in this process (no spawn; tests and debugging).
+`workers <= 1` with `inline=True`, or with GEOAWARE_INLINE=1 (sims/threads.py; the test suite sets it), runs
+everything in this process (no spawn; tests and debugging).
 A job that raises is reported as ("error", "<Type>: message") and the worker drops its environment;
 the pool keeps running.
 
@@ -33,7 +34,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 from sims import suites as _suites
-from sims.threads import WorkerDied, simulator_process, torch_thread_count
+from sims.threads import WorkerDied, inline_processes, simulator_process, torch_thread_count
 
 LIVENESS_POLL_S = 1.0   # how often a waiting driver checks that its worker process is still alive
 
@@ -136,7 +137,7 @@ class SimPool:
     def __init__(self, workers: int, inline: bool = False):
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
-        self.inline = inline and workers == 1
+        self.inline = (inline or inline_processes()) and workers == 1
         self.size = workers
         self._pending: list = [None] * workers   # inline: the call waiting for recv()
         self._procs, self._queues = [], []

@@ -4,6 +4,7 @@
     simulator_process()           # a simulator worker: one OpenMP / torch thread, passive waiters
     with torch_threads(1): ...    # torch's thread count for a block, the caller's restored after
     run_alone(fn, *args)          # fn in a fresh process whose OpenMP threads spin (training alone)
+    GEOAWARE_INLINE=1             # run_alone and one-worker SimPools run in the calling process instead
 
 OpenMP threads that busy-wait at every barrier stall for whole time slices when another process (a
 simulator worker, a renderer) holds a core: a tiny-model training step measured 3x slower here, and
@@ -13,6 +14,11 @@ with libgomp's default (spin a while, then sleep; README, "Learning check"). So 
 passive, except a call made through `run_alone` (the learn-check's trainings), which has the cores
 to itself. libgomp reads OMP_WAIT_POLICY once, when torch loads it: hence a fresh process.
 An OMP_WAIT_POLICY the user set is kept everywhere.
+
+`GEOAWARE_INLINE=1` (set by tests/conftest.py for the test suite, and useful under a debugger) makes
+`run_alone` call fn in this process and a one-worker SimPool (sims/pool.py) run its simulator here: no
+spawn, no second import of torch and the simulators, at the cost of the isolation those processes give
+(their thread settings; a native crash takes the caller down). Tests of the process boundary unset it.
 """
 from __future__ import annotations
 
@@ -24,11 +30,17 @@ from collections.abc import Iterator
 
 WAIT = "OMP_WAIT_POLICY"
 CHOSEN = "GEOAWARE_OMP_WAIT"   # set beside WAIT when this module chose it: "passive", or "spin" (run_alone)
+INLINE = "GEOAWARE_INLINE"     # "1": run_alone and one-worker pools stay in the calling process (module docstring)
 
 
 class WorkerDied(RuntimeError):
     """A worker process (a SimPool simulator worker, or a function run alone in its own process) ended
     while the caller waited for its reply."""
+
+
+def inline_processes() -> bool:
+    """Whether GEOAWARE_INLINE asks for in-process run_alone calls and one-worker pools."""
+    return os.environ.get(INLINE, "").strip().lower() in ("1", "true", "yes", "on")
 
 
 def passive_openmp() -> None:
@@ -55,6 +67,8 @@ def run_alone(fn, *args, **kwargs):
     re-raises its exception; interrupted while it waits (Ctrl-C, or a SIGTERM the CLI turns into one), it sends
     the process a SIGTERM and waits for it to end. For work that has the cores to itself (a training between simulator stages):
     its torch threads spin instead of sleeping at every barrier. fn and its arguments must pickle."""
+    if inline_processes():
+        return fn(*args, **kwargs)
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool

@@ -18,6 +18,9 @@ passive_openmp()  # as pipeline/__main__.py: see there
 if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:   # make test: `-n 2`, one core per worker process
     os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 torch_threads = os.environ.setdefault("OMP_NUM_THREADS", "2")
+# one-worker simulator pools and run_alone trainings stay in the test's process (sims/threads.py): a spawn
+# re-imports torch and the simulators (seconds each time); tests of the process boundary unset it
+os.environ.setdefault("GEOAWARE_INLINE", "1")
 
 
 @pytest.fixture(scope="session")

@@ -56,6 +56,7 @@ def test_select_action_replays_make_evals_rollout_exactly(tiny_ckpt, monkeypatch
     from policy import from_pretrained
     sent = []
     real_send = P.SimPool.send
+    monkeypatch.delenv("GEOAWARE_INLINE", raising=False)   # make eval as a user runs it: its worker a process
 
     def spy(self, w, fn, *args):
         if fn is P.step_episode:

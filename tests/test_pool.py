@@ -79,6 +79,7 @@ def test_the_cli_reports_a_dead_worker_in_one_line(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "fake_stage", Stage)
     monkeypatch.setitem(cli.STAGES, "fake", ("fake_stage", "a stage whose worker dies"))
     monkeypatch.delenv("GEOAWARE_DEBUG", raising=False)
+    monkeypatch.delenv("GEOAWARE_INLINE", raising=False)      # the worker is a process of its own
     assert cli.main(["fake"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: simulator worker 0") and "exit code 9" in err[0]

@@ -11,7 +11,9 @@ from sims.threads import WorkerDied
 
 @pytest.fixture()
 def environ(monkeypatch):
-    """A clean slate: neither the user nor this module has chosen a wait policy."""
+    """A clean slate: neither the user nor this module has chosen a wait policy; run_alone spawns (the suite's
+    GEOAWARE_INLINE unset)."""
+    monkeypatch.delenv(threads.INLINE, raising=False)
     monkeypatch.delenv(threads.WAIT, raising=False)
     monkeypatch.delenv(threads.CHOSEN, raising=False)
     return monkeypatch
