@@ -345,10 +345,18 @@ def train_recipe(cfg: LearnCheckConfig, policy: str) -> dict:
             "warmup": cfg.baku_warmup if cosine else 0, "cosine": cosine}
 
 
+def eval_config(cfg: LearnCheckConfig, policy: str, ckpt: Path, episodes: int):
+    """make eval's config for one policy's checkpoint: the policies whose features came from a pretrained
+    --backbone file evaluate with that file (their checkpoint records its weights' hash, not its path)."""
+    from .eval import EvalConfig
+    backbone = cfg.backbone if policy in BACKBONE_POLICIES and not is_random_backbone(cfg.backbone) else None
+    return EvalConfig(suite=cfg.suite, ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=episodes,
+                      max_steps=cfg.max_steps, workers=cfg.workers, placement=cfg.protocol, backbone=backbone,
+                      name=f"learncheck_{cfg.protocol}_{episodes}ep")
+
+
 def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bool = True) -> Path:
     from policy.training import TrainConfig, plot_losses
-
-    from .eval import EvalConfig
     policies = check_config(cfg)
     root = learn_check_root(cfg.artifacts) / (cfg.protocol if cfg.suite == "object" else f"{cfg.suite}_{cfg.protocol}")
     root.mkdir(parents=True, exist_ok=True)
@@ -386,9 +394,7 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
                             progress)
         runs[policy] = ckpt.parent
         episodes = episodes_of(cfg, policy)
-        ec = EvalConfig(suite=cfg.suite, ckpt=str(ckpt), tasks=cfg.tasks, views=cfg.views, episodes=episodes,
-                        max_steps=cfg.max_steps, workers=cfg.workers, placement=cfg.protocol,
-                        name=f"learncheck_{cfg.protocol}_{episodes}ep")
+        ec = eval_config(cfg, policy, ckpt, episodes)
         evals[policy] = stages.eval(f"eval {policy}", ec, progress)
         if cfg.fit_episodes and policy not in CONTROLS:
             fc = dataclasses.replace(ec, views=cfg.views.split(",")[0].strip(), episodes=cfg.fit_episodes, first=0,

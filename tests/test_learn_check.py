@@ -329,3 +329,19 @@ def test_geoaware_random_is_the_random_init_twin_of_a_pretrained_backbone(tmp_pa
            "geoaware_random": {"original": {k: i < 2 for i, k in enumerate(keys)}}}
     line = next(x for x in verdicts(res, ["original"], str(f)) if "pretrained backbone - on its random-init twin" in x)
     assert "+50.0 points over 20 paired episodes" in line and "the pretraining helps" in line
+
+
+def test_the_policies_on_a_pretrained_backbone_file_evaluate_with_that_file(tmp_path):
+    """A checkpoint records its backbone's weights hash, not the file: make eval of geoaware and evo0 gets the
+    --backbone file (without it eval looked for vggt-1b in the hub cache and stopped the check); the oracle,
+    the random twin, the controls and BAKU get none, and on a random-weight backbone nobody does."""
+    from pipeline.learn_check import LearnCheckConfig, eval_config
+    f = str(tmp_path / "vggt-s-dpt" / "aggregator.safetensors")
+    cfg = LearnCheckConfig(backbone=f, workers=1, protocol="wide")
+    got = {p: eval_config(cfg, p, tmp_path / "last.pt", 20).backbone
+           for p in ("state", "blind", "geoaware", "geoaware_random", "oracle", "baku", "evo0")}
+    assert got == {"state": None, "blind": None, "geoaware": f, "geoaware_random": None, "oracle": None,
+                   "baku": None, "evo0": f}
+    ec = eval_config(cfg, "geoaware", tmp_path / "last.pt", 20)
+    assert (ec.episodes, ec.placement, ec.workers, ec.name) == (20, "wide", 1, "learncheck_wide_20ep")
+    assert eval_config(LearnCheckConfig(), "geoaware", tmp_path / "last.pt", 2).backbone is None   # vggt-tiny
