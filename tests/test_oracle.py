@@ -16,6 +16,16 @@ from conftest import train_config, train_run
 SIZE = 126
 
 
+@pytest.fixture()
+def env(env):
+    """The session's LIBERO-Object environment (conftest.py) reset to init state 0: these tests read the scene's
+    current state, which earlier tests in the same process leave wherever they ended (under `make test`'s two
+    workers, a different set each run): after test_expert's noisy demo (the can in the basket) the ray test
+    and the moved-can test failed."""
+    env.reset(0)
+    return env
+
+
 def body_qpos(env, body: str) -> int:
     """Index in the flat state [time, qpos, qvel] of the x position of `body`'s free joint."""
     m = env.sim.model._model
