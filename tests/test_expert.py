@@ -130,9 +130,11 @@ def test_demos_stage_is_resumable(two_demos):
         before = {k: {n: f[f"data/{k}/{n}"][()] for n in ("actions", "states", "obs/agentview_rgb")}
                   for k in ("demo_0", "demo_1")}
     mtime = path.stat().st_mtime_ns
-    _demos(tmp, 2)                                   # complete: skipped, untouched
+    # one worker, in this process (tests/conftest.py): resuming does not depend on the worker count, and the
+    # two-worker pool wrote the demos being resumed (two_demos)
+    _demos(tmp, 2, workers=1)                        # complete: skipped, untouched
     assert path.stat().st_mtime_ns == mtime
-    _demos(tmp, 3)
+    _demos(tmp, 3, workers=1)
     with h5py.File(path) as f:
         assert f["data"].attrs["num_demos"] == 3 and sorted(f["data"].keys()) == ["demo_0", "demo_1", "demo_2"]
         for k, arrays in before.items():
