@@ -279,16 +279,8 @@ def tier_markers(module: str, function: str, fixtures) -> set[str]:
     return marks
 
 
-# The heaviest files first (serial seconds under --durations, 2026-12-24): make test's two workers take whole
-# files in collection order, so a heavy file collected late runs on alone at the end. The rest keep their order.
-HEAVY_FIRST = ("test_pretrain", "test_expert", "test_oracle", "test_library", "test_analysis", "test_gpu_check",
-               "test_learn_check", "test_train", "test_eval", "test_cache")
-
-
 @pytest.hookimpl(tryfirst=True)     # before `-m` deselects by these markers
 def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
-    items.sort(key=lambda item: rank.get(Path(str(item.fspath)).stem, len(HEAVY_FIRST)))   # stable sort
     seen = {}
     for item in items:
         module = Path(str(item.fspath)).stem
