@@ -124,9 +124,27 @@ def test_soft_reset_forgets_the_previous_episodes_grip(monkeypatch):
         assert np.abs(kept - fresh).max() > 1e-4
 
 
+def test_a_neighbour_dropped_without_close_leaves_this_envs_frames_unchanged(env):
+    """An env keeps its render context across hard resets; a second env in the process, garbage-collected
+    without close() while the first one's GL context is current, must free its own GL objects, not the first
+    one's (robosuite's destructor alone freed them in the current context: frames 130 grey levels off)."""
+    import gc
+
+    from sims.libero.env import LiberoEnv
+    before = env.reset(0)["agentview"]
+    other = LiberoEnv("object", 1, image_size=32)
+    other.reset(0)
+    env._render("agentview")                  # this env's context current, the neighbour's alive
+    del other
+    gc.collect()
+    after = env.reset(0)["agentview"]
+    assert np.array_equal(before, after)
+
+
 def test_a_hard_reset_from_the_cached_compile_gives_robosuites_episode_bit_for_bit(env, monkeypatch):
     """A hard reset copies the model compiled from the scene's XML (sims/libero/env.py compiled_model) instead of
-    compiling it again: the episode (images of both cameras, states) equals the one robosuite's own compile gives."""
+    compiling it again, and keeps its render context: the episode (images of both cameras, states) equals the one
+    robosuite's own compile and a new render context give."""
     import sims.libero.env as libero_env
     rng = np.random.default_rng(4)
     actions = rng.uniform(-1, 1, (6, 7))
@@ -142,12 +160,16 @@ def test_a_hard_reset_from_the_cached_compile_gives_robosuites_episode_bit_for_b
     env.set_view("unseen_left")           # the copy's camera is moved too
     episode()                             # the scene's XML compiled and kept (if no earlier reset did)
     kept = list(libero_env._COMPILED.values())
+    context, sim = env.sim._render_context_offscreen, env.sim
     cached = episode()
     assert list(libero_env._COMPILED.values()) == kept and len(kept) >= 1   # compiled by no one: the kept model
+    assert env.sim is not sim and env.sim._render_context_offscreen is context   # a new sim, the kept context
+    assert context.model is env.sim.model and context.data is env.sim.data
     inner = env._env.env
     monkeypatch.delattr(inner, "_initialize_sim")               # robosuite's MujocoEnv._initialize_sim
     monkeypatch.setattr(libero_env, "compiled_model", lambda xml: pytest.fail("the cache was used"))
     compiled = episode()
+    assert env.sim._render_context_offscreen is not context                # robosuite's own: a new context
     assert len(cached) == len(compiled) == 21
     for i, (a, b) in enumerate(zip(cached, compiled)):
         assert a.dtype == b.dtype and np.array_equal(a, b), i

@@ -12,8 +12,10 @@
 The view survives every reset: LIBERO's default `hard_reset=True` rebuilds the MuJoCo model on
 `reset()`, so the wrapper re-applies the camera pose after each one. The rebuild's compile is cached:
 the scene XML of a task is the same at every hard reset, so a reset after the first copies the model
-compiled from that XML (0.2 s) instead of compiling it again (2.2 s for a LIBERO-Object scene);
-tests/test_env.py checks that an episode is the same bit for bit either way.
+compiled from that XML (0.2 s) instead of compiling it again (2.2 s for a LIBERO-Object scene), and
+keeps the render context, whose GL copies of the scene's textures and meshes are the same for that XML
+(1-2 s to upload again under Mesa); tests/test_env.py checks that an episode is the same bit for bit
+either way.
 """
 from __future__ import annotations
 
@@ -54,14 +56,50 @@ def compiled_model(xml: str):
 
 def _initialize_sim_cached(inner, xml_string: str | None = None) -> None:
     """robosuite's MujocoEnv._initialize_sim (the model from the XML, one forward, the control timing), with
-    the compile from compiled_model."""
+    the compile from compiled_model, and the render context of the sim it replaces when that sim came from
+    the same XML (`LiberoEnv.reset` hands it over as `_kept_context`)."""
     from robosuite.utils.binding_utils import MjSim
     xml = xml_string if xml_string else inner.model.get_xml()
     if inner._xml_processor is not None:
         xml = inner._xml_processor(xml)
     inner.sim = MjSim(compiled_model(xml))
+    kept = inner.__dict__.pop("_kept_context", None)
+    if kept is not None and kept[0] == xml:
+        adopt_render_context(inner.sim, kept[1])
+    del kept       # not adopted: freed here, while it is the current GL context (LiberoEnv.reset)
+    inner._sim_xml = xml
     inner.sim.forward()
     inner.initialize_time(inner.control_freq)
+
+
+def _free_in_own_gl_context() -> None:
+    """robosuite's MjRenderContext.__del__ frees its MjrContext's GL objects (textures, meshes, buffers) in
+    whichever GL context is current: a context dropped while another env's is current (a garbage-collected
+    env, a bare robosuite env beside this one) deletes that env's scene from the GPU, for every frame it
+    renders after (it keeps its context across hard resets). Made current first, it frees its own."""
+    from robosuite.utils.binding_utils import MjRenderContext
+    if getattr(MjRenderContext.__del__, "_own_context", False):
+        return
+    robosuite_del = MjRenderContext.__del__
+
+    def __del__(self):
+        try:
+            self.gl_ctx.make_current()
+        except Exception:      # a destructor: at interpreter exit (EGL unloaded) or an already freed context
+            pass
+        robosuite_del(self)
+    __del__._own_context = True
+    MjRenderContext.__del__ = __del__
+
+
+def adopt_render_context(sim, ctx) -> None:
+    """Give `sim` the offscreen render context of a sim compiled from the same XML. An MjrContext holds the
+    model's assets on the GL side (textures, meshes, skins, fonts: 1-2 s to upload a LIBERO scene under
+    Mesa, at every hard reset), identical for two models of one XML; what moves per episode (cameras, bodies,
+    geoms) reaches the renderer through the scene that mjv_updateScene fills from the model passed at render
+    time, which is now this sim's."""
+    ctx.sim, ctx.model, ctx.data = sim, sim.model, sim.data
+    sim.add_render_context(ctx)
 
 
 class _DropMacroWarning(logging.Filter):
@@ -126,6 +164,7 @@ class LiberoEnv(ViewedEnv):
                                camera_heights=image_size, camera_widths=image_size, hard_reset=hard_reset,
                                use_camera_obs=False, has_renderer=False, has_offscreen_renderer=render)
         self._env.env._initialize_sim = types.MethodType(_initialize_sim_cached, self._env.env)   # hard resets
+        _free_in_own_gl_context()
 
     # ---- views ------------------------------------------------------------------------------
     def _views(self, view: str | View) -> list[View]:
@@ -189,7 +228,17 @@ class LiberoEnv(ViewedEnv):
         else:
             state = np.asarray(init_state, dtype=np.float64)
         self._make_current()
-        self._env.reset()
+        inner = self._env.env
+        ctx = getattr(self.sim, "_render_context_offscreen", None)
+        if ctx is not None and getattr(inner, "_sim_xml", None) and inner.hard_reset:
+            inner._kept_context = (inner._sim_xml, ctx)     # see _initialize_sim_cached
+        # no reference may outlive the reset: a context robosuite frees after it made a new one current
+        # frees the new one's textures and meshes (it frees GL objects in whichever context is current)
+        del ctx
+        try:
+            self._env.reset()
+        finally:
+            inner.__dict__.pop("_kept_context", None)
         self._forget_gripper_command()
         self._apply_view()
         self._env.set_init_state(state)
