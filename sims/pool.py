@@ -12,7 +12,9 @@ picklable arguments; the function runs in the worker and gets the cached environ
         kind, payload = pool.recv(0)
 
 `workers <= 1` with `inline=True`, or with GEOAWARE_INLINE=1 (sims/threads.py; the test suite sets it), runs
-everything in this process (no spawn; tests and debugging).
+everything in this process (no spawn; tests and debugging). This process then keeps the environment cache
+after the pool closes, as a worker keeps it between jobs: the next inline pool that asks for the same
+environment finds it built (seconds for a LIBERO scene) instead of building it again.
 A job that raises is reported as ("error", "<Type>: message") and the worker drops its environment;
 the pool keeps running.
 
@@ -23,6 +25,7 @@ the spec itself.
 """
 from __future__ import annotations
 
+import atexit
 import importlib
 import logging
 import multiprocessing as mp
@@ -72,7 +75,7 @@ def _import(spec: str):
 
 
 # ---- worker side --------------------------------------------------------------------------------
-_CACHE: dict = {"spec": None, "env": None}
+_CACHE: dict = {"spec": None, "env": None, "atexit": False}
 
 
 def env(spec: EnvSpec):
@@ -95,6 +98,13 @@ def drop_env() -> None:
             e.close()
         except Exception:  # noqa: BLE001 - a broken env must not take the worker down
             pass
+
+
+def _drop_at_exit() -> None:
+    """Close the environment an inline pool left cached when this process ends (its GL context still alive)."""
+    if not _CACHE.get("atexit"):
+        atexit.register(drop_env)
+        _CACHE["atexit"] = True
 
 
 def configure_worker() -> None:
@@ -222,8 +232,8 @@ class SimPool:
         return sorted({readers[r] for r in wait(list(readers))})
 
     def close(self) -> None:
-        if self.inline:
-            drop_env()
+        if self.inline:   # the environment stays cached, as in a worker between jobs (module docstring)
+            _drop_at_exit()
             if self._saved_threads:
                 import torch
                 torch.set_num_threads(self._saved_threads)
