@@ -54,14 +54,18 @@ def compiled_model(xml: str):
     return copy.deepcopy(model)
 
 
+def scene_xml(inner, xml_string: str | None = None) -> str:
+    """The XML robosuite compiles the scene from (its model's, through the env's XML processor)."""
+    xml = xml_string if xml_string else inner.model.get_xml()
+    return inner._xml_processor(xml) if inner._xml_processor is not None else xml
+
+
 def _initialize_sim_cached(inner, xml_string: str | None = None) -> None:
     """robosuite's MujocoEnv._initialize_sim (the model from the XML, one forward, the control timing), with
     the compile from compiled_model, and the render context of the sim it replaces when that sim came from
     the same XML (`LiberoEnv.reset` hands it over as `_kept_context`)."""
     from robosuite.utils.binding_utils import MjSim
-    xml = xml_string if xml_string else inner.model.get_xml()
-    if inner._xml_processor is not None:
-        xml = inner._xml_processor(xml)
+    xml = scene_xml(inner, xml_string)
     inner.sim = MjSim(compiled_model(xml))
     kept = inner.__dict__.pop("_kept_context", None)
     if kept is not None and kept[0] == xml:
@@ -164,6 +168,8 @@ class LiberoEnv(ViewedEnv):
                                camera_heights=image_size, camera_widths=image_size, hard_reset=hard_reset,
                                use_camera_obs=False, has_renderer=False, has_offscreen_renderer=render)
         self._env.env._initialize_sim = types.MethodType(_initialize_sim_cached, self._env.env)   # hard resets
+        if render:   # the constructor's sim, compiled by robosuite: its context may serve the first hard reset
+            self._env.env._sim_xml = scene_xml(self._env.env)
         _free_in_own_gl_context()
 
     # ---- views ------------------------------------------------------------------------------
