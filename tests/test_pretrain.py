@@ -128,10 +128,11 @@ def test_normalisation_makes_frame_0_the_identity_and_the_mean_distance_one(sets
 
 
 def test_loss_falls_and_beats_the_trivial_predictor_on_a_tiny_set(sets_dir, tmp_path):
-    """vggt-tiny, 200 steps at batch 4 on 6 sets: the training loss falls by half, and on the drawn cameras
+    """vggt-tiny, 200 steps at batch 2 on 6 sets: the training loss falls by half, and on the drawn cameras
     (frames 2-3) its depth error (L1, scene units) beats the sets' own mean depth map. (The mean map is
     hard to beat on the fixed agentview and wrist cameras of a tiny set; backbone-eval measures held-out
-    scenes and cameras.)"""
+    scenes and cameras.) Measured: loss ratio 0.19, depth error 0.85x the mean map's (batch 4: 0.16, 0.80,
+    in 1.7x the time; 100 steps at batch 4 do not beat the mean map: 1.09x)."""
     import json
 
     from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, batch_tensors, load_pretrained, load_sets
@@ -139,7 +140,7 @@ def test_loss_falls_and_beats_the_trivial_predictor_on_a_tiny_set(sets_dir, tmp_
     a = tmp_path / "a"
     # the patch depth head: the DPT head (the default) makes this test 2.5x slower; the head comparison is
     # measured on the real data (docs/pretraining.md), the DPT head's training in the init-from test
-    Pretrainer(PretrainSpec(config="vggt-tiny", steps=200, batch=4, lr=2e-3, warmup=5, val_sets=0, save_every=1000,
+    Pretrainer(PretrainSpec(config="vggt-tiny", steps=200, batch=2, lr=2e-3, warmup=5, val_sets=0, save_every=1000,
                             log_every=1, depth_head="patch"), sets, a, progress=False).run()
     rows = [json.loads(ln) for ln in (a / "metrics.jsonl").read_text().splitlines()]
     first, last = np.mean([r["train_loss"] for r in rows[:3]]), np.mean([r["train_loss"] for r in rows[-10:]])

@@ -10,9 +10,10 @@
     LiberoEnv(..., rgb=False)            # no RGB images (a policy that reads only geometry)
 
 The view survives every reset: LIBERO's default `hard_reset=True` rebuilds the MuJoCo model on
-`reset()`, so the wrapper re-applies the camera pose after each one. The rebuild's compile is cached:
-the scene XML of a task is the same at every hard reset, so a reset after the first copies the model
-compiled from that XML (0.2 s) instead of compiling it again (2.2 s for a LIBERO-Object scene), and
+`reset()`, so the wrapper re-applies the camera pose after each one. The compile is cached: the scene
+XML of a task is the same at every hard reset and in every env of that task, so a process compiles it
+once (2.2 s for a LIBERO-Object scene) and each hard reset, and each later env of the task, copies the
+compiled model (0.2 s: a second env of a task is built and reset in 1.6 s instead of 4.0); a reset
 keeps the render context, whose GL copies of the scene's textures and meshes are the same for that XML
 (1-2 s to upload again under Mesa); tests/test_env.py checks that an episode is the same bit for bit
 either way.
@@ -24,6 +25,7 @@ import logging
 import time
 import types
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,6 +76,20 @@ def _initialize_sim_cached(inner, xml_string: str | None = None) -> None:
     inner._sim_xml = xml
     inner.sim.forward()
     inner.initialize_time(inner.control_freq)
+
+
+@contextmanager
+def _compile_cached():
+    """robosuite's MujocoEnv._initialize_sim replaced by _initialize_sim_cached while a LiberoEnv builds its
+    robosuite env (the constructor compiles the scene before an instance exists to patch); restored after, so
+    a bare robosuite env elsewhere in the process compiles as robosuite does."""
+    from robosuite.environments.base import MujocoEnv
+    original = MujocoEnv.__dict__["_initialize_sim"]
+    MujocoEnv._initialize_sim = _initialize_sim_cached
+    try:
+        yield
+    finally:
+        MujocoEnv._initialize_sim = original
 
 
 def _free_in_own_gl_context() -> None:
@@ -164,12 +180,11 @@ class LiberoEnv(ViewedEnv):
         # (see _observe), so an image is a pure function of (state, view) and re-rendering a stored
         # state reproduces it exactly.
         from libero.libero.envs.env_wrapper import ControlEnv
-        self._env = ControlEnv(bddl_file_name=str(self.task.bddl_file), camera_names=list(CAMERA_NAMES),
-                               camera_heights=image_size, camera_widths=image_size, hard_reset=hard_reset,
-                               use_camera_obs=False, has_renderer=False, has_offscreen_renderer=render)
+        with _compile_cached():   # the constructor's compile too: a scene built before in this process is copied
+            self._env = ControlEnv(bddl_file_name=str(self.task.bddl_file), camera_names=list(CAMERA_NAMES),
+                                   camera_heights=image_size, camera_widths=image_size, hard_reset=hard_reset,
+                                   use_camera_obs=False, has_renderer=False, has_offscreen_renderer=render)
         self._env.env._initialize_sim = types.MethodType(_initialize_sim_cached, self._env.env)   # hard resets
-        if render:   # the constructor's sim, compiled by robosuite: its context may serve the first hard reset
-            self._env.env._sim_xml = scene_xml(self._env.env)
         _free_in_own_gl_context()
 
     # ---- views ------------------------------------------------------------------------------
