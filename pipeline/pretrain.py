@@ -178,6 +178,7 @@ class PretrainConfig(PretrainDataConfig):
     batch: int = field(default=4, metadata={"help": "sets per step"})
     lr: float = field(default=3e-4, metadata={"help": "peak learning rate (AdamW; warm-up then cosine to 10%)"})
     seg_weight: float = field(default=1.0, metadata={"help": "weight of the segmentation loss (0: without the head's objective)"})
+    point_weight: float = field(default=0.0, metadata={"help": "weight of VGGT's point-map loss (each pixel's 3-D point in the first camera's frame; 0, as VGGT's release: no point head)"})
     depth_head: str = field(default="dpt", metadata={"help": "depth head: dpt (a smaller DPT, as VGGT's) or patch (a per-patch MLP, the first runs')"})
     precision: str = field(default="fp32", metadata={"help": "fp32 or bf16 (autocast; `make bench-pretrain` measures both)"})
     freeze_aggregator: bool = field(default=False, metadata={"help": "train the heads only on the frozen random init (the baseline of make backbone-eval)"})
@@ -200,6 +201,9 @@ def pretrain(cfg: PretrainConfig) -> Path:
     from policy.backbones.vggt import CONFIGS
     if cfg.config not in CONFIGS:
         raise ValueError(f"config {cfg.config!r}: unknown; valid: {', '.join(CONFIGS)}")
+    for name in ("seg_weight", "point_weight"):
+        if not getattr(cfg, name) >= 0:
+            raise ValueError(f"{name.replace('_', '-')} {getattr(cfg, name)!r}: a loss weight must be >= 0")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     times = {}
@@ -208,7 +212,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
     times["data_s"] = time.perf_counter() - t0
     sets = load_sets(folder, cfg.views)
     spec = PretrainSpec(config=cfg.config, steps=cfg.steps, batch=cfg.batch, views=cfg.views, lr=cfg.lr,
-                        seg_weight=cfg.seg_weight, depth_head=cfg.depth_head, seed=cfg.seed, precision=cfg.precision,
+                        seg_weight=cfg.seg_weight, point_weight=cfg.point_weight, depth_head=cfg.depth_head, seed=cfg.seed, precision=cfg.precision,
                         freeze_aggregator=cfg.freeze_aggregator, init_from=cfg.init_from, save_every=cfg.save_every, val_every=cfg.val_every)
     out = run_dir(cfg)
     print(f"pretrain-backbone: {cfg.config}, {len(sets)} sets of {cfg.views} views from {folder}, {cfg.steps} steps "

@@ -127,6 +127,62 @@ def test_normalisation_makes_frame_0_the_identity_and_the_mean_distance_one(sets
     np.testing.assert_allclose(t.seg.sum(-1).numpy(), 1.0, atol=1e-5)
 
 
+def test_the_point_map_target_is_each_pixel_in_the_first_cameras_frame(sets_dir):
+    """Target.points, against an independent path in float64 through the world frame: pixel lifted with its
+    depth, world_from_camera_i, then camera_0_from_world, times the scene scale; frame 0's is its own lift."""
+    from policy.backbones.pretrain_run import batch_tensors, load_sets
+    from policy.backbones.pretraining import lift_points
+    sets = load_sets(sets_dir, 4)
+    _, t = batch_tensors(sets, np.arange(len(sets)), 87, 14)
+    pts = lift_points(torch.from_numpy(sets.depth.astype(np.float64)), torch.from_numpy(sets.K).double())  # [N, S, H, W, 3]
+    T = torch.from_numpy(sets.T).double()
+    world = torch.einsum("nsij,nshwj->nshwi", T[..., :3, :3], pts) + T[..., None, None, :3, 3]
+    inv0 = torch.linalg.inv(T[:, 0])
+    p0 = torch.einsum("nij,nshwj->nshwi", inv0[:, :3, :3], world) + inv0[:, None, None, None, :3, 3]
+    expect = p0 * t.scale.double()[:, None, None, None, None]
+    v = t.valid
+    err = (t.points.double() - expect).norm(dim=-1)[v]
+    assert float(err.max()) < 1e-3 and float(err.mean()) < 1e-4, (float(err.max()), float(err.mean()))
+    own = pts[:, 0] * t.scale.double()[:, None, None, None]
+    assert float((t.points[:, 0].double() - own).norm(dim=-1)[v[:, 0]].max()) < 1e-4
+    assert float(t.points[:, 2:][v[:, 2:]].std(0).min()) > 0.1     # drawn views: points spread in every axis
+
+
+def test_the_point_head_learns_saves_and_resumes_exactly(sets_dir, tmp_path):
+    """POINT_WEIGHT > 0 builds VGGT's point-map head: over 24 steps its loss falls below half (measured 0.29 of
+    the first steps'); 12 steps + a stop + 12 more give the same weights as 24 straight, point head included;
+    heads.pt holds it and load_pretrained rebuilds it. Without the option there is no point head and no
+    point loss (the runs before it load unchanged)."""
+    import json
+    from dataclasses import replace
+
+    from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, load_pretrained, load_sets
+    sets = load_sets(sets_dir, 4)
+    spec = lambda: PretrainSpec(config="vggt-tiny", steps=24, batch=2, lr=2e-3, warmup=5, val_sets=0, save_every=1000,
+                                log_every=1, depth_head="patch", point_weight=1.0)
+    a, b = tmp_path / "a", tmp_path / "b"
+    Pretrainer(spec(), sets, a, progress=False).run()
+    rows = [json.loads(ln) for ln in (a / "metrics.jsonl").read_text().splitlines()]
+    first, last = np.mean([r["point"] for r in rows[:3]]), np.mean([r["point"] for r in rows[-8:]])
+    assert last < 0.5 * first, (first, last)
+    assert Pretrainer(spec(), sets, b, progress=False).run(stop_at=12) is None
+    Pretrainer(spec(), sets, b, progress=False).run()
+    ma, sa = load_pretrained(a)
+    mb, _ = load_pretrained(b)
+    assert sa.point_weight == 1.0 and ma.point_head is not None
+    heads = torch.load(a / "heads.pt", weights_only=False)["heads"]
+    assert any(k.startswith("point_head.") for k in heads)
+    for (k, va), (_, vb) in zip(ma.state_dict().items(), mb.state_dict().items()):
+        assert torch.equal(va, vb), k
+    c = tmp_path / "c"
+    Pretrainer(PretrainSpec(config="vggt-tiny", steps=2, batch=2, val_sets=0, depth_head="patch", log_every=1,
+                            save_every=1000), sets, c, progress=False).run()
+    mc, _ = load_pretrained(c)
+    assert mc.point_head is None and "point" not in json.loads((c / "metrics.jsonl").read_text().splitlines()[0])
+    with pytest.raises(ValueError, match="point_weight 1.0 of the run there differs from 0.0"):    # resume refused
+        Pretrainer(replace(spec(), point_weight=0.0), sets, b, progress=False).run()
+
+
 def test_loss_falls_and_beats_the_trivial_predictor_on_a_tiny_set(sets_dir, tmp_path):
     """vggt-tiny, 200 steps at batch 2 on 6 sets: the training loss falls by half, and on the drawn cameras
     (frames 2-3) its depth error (L1, scene units) beats the sets' own mean depth map. (The mean map is
@@ -252,6 +308,7 @@ def test_backbone_eval_writes_every_row_and_key(sets_dir, tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["pretrain-backbone", "--config", "vggt-xl"], "config 'vggt-xl': unknown; valid: vggt-1b, vggt-tiny, vggt-s, vggt-m"),
+    (["pretrain-backbone", "--point-weight", "-1"], "point-weight -1.0: a loss weight must be >= 0"),
     (["pretrain-data", "--suites", "calvin"], "suite 'calvin': pretraining sets come from LIBERO"),
     (["pretrain-data", "--size", "128"], "size 128: must be a positive multiple of the patch size 14"),
     (["backbone-eval", "--backbone", "/nonexistent/run"], "backbone /nonexistent/run: no such run folder or file"),

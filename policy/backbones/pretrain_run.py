@@ -5,7 +5,7 @@
 
 `out_dir` (`$ARTIFACTS/backbones/<name>/`) holds after a run: `aggregator.safetensors` (the aggregator
 alone, VGGT-1B's key names: `make features BACKBONE=<that file>` loads it), `heads.pt` (camera, depth
-and segmentation heads), `config.json`, `metrics.jsonl`, `loss.png`, and while it runs `state.pt` (the
+and segmentation heads, and the point head when `point_weight` > 0), `config.json`, `metrics.jsonl`, `loss.png`, and while it runs `state.pt` (the
 whole training state, rewritten every `save_every` steps and on a stop signal): a rerun resumes from it.
 Step t's batch is drawn from a generator seeded by (seed, t), so a resumed run draws what an unbroken
 one would.
@@ -44,6 +44,7 @@ class PretrainSpec:
     warmup: int = 100
     clip: float = 1.0
     seg_weight: float = 1.0
+    point_weight: float = 0.0   # VGGT's point-map objective (off in VGGT's release config); > 0 builds its head
     depth_head: str = "dpt"     # pretraining.DEPTH_HEADS; runs before the option have "patch" (load_pretrained)
     seed: int = 0
     precision: str = "fp32"
@@ -155,7 +156,8 @@ def build_model(spec: PretrainSpec) -> PretrainModel:
     from .loading import random_state_dict
     cfg = CONFIGS[spec.config]
     torch.manual_seed(spec.init_seed)
-    model = PretrainModel(cfg, spec.n_classes, freeze_aggregator=spec.freeze_aggregator, depth_head=spec.depth_head)
+    model = PretrainModel(cfg, spec.n_classes, freeze_aggregator=spec.freeze_aggregator, depth_head=spec.depth_head,
+                          point_head=spec.point_weight > 0)
     if spec.init_from:      # fine-tune, or (with freeze_aggregator) train new heads on a pretrained aggregator
         from safetensors.torch import load_file
         path = Path(spec.init_from)
@@ -188,9 +190,9 @@ class Pretrainer:
 
     def check_resumable(self, saved: dict) -> None:
         mine, theirs = asdict(self.spec), saved["spec"]
-        old = {"depth_head": "patch", "init_from": ""}      # what runs before these options had
-        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "depth_head", "freeze_aggregator", "data_digest",
-                    "init_seed", "init_from"):
+        old = {"depth_head": "patch", "init_from": "", "point_weight": 0.0}      # what runs before these options had
+        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "point_weight", "depth_head", "freeze_aggregator",
+                    "data_digest", "init_seed", "init_from"):
             if mine[key] != theirs.get(key, old.get(key)):
                 raise ValueError(f"{self.out / STATE}: {key} {theirs.get(key)!r} of the run there differs from "
                                  f"{mine[key]!r}; pass the same options, or another NAME=")
@@ -234,7 +236,7 @@ class Pretrainer:
                 model.train()
                 with autocast(spec.precision, self.device):
                     out = model(images)
-                loss, parts = total_loss(out, target, spec.seg_weight)
+                loss, parts = total_loss(out, target, spec.seg_weight, spec.point_weight)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"pretraining loss is {float(loss)} at step {step}; lower LR=")
                 opt.zero_grad(set_to_none=True)
@@ -278,7 +280,7 @@ class Pretrainer:
             images, target = batch_tensors(self.sets, idx, self.spec.n_classes, self.cfg.patch_size, self.device)
             with autocast(self.spec.precision, self.device):
                 out = model(images)
-            _, parts = total_loss(out, target, self.spec.seg_weight)
+            _, parts = total_loss(out, target, self.spec.seg_weight, self.spec.point_weight)
             parts["loss_total"] = parts.pop("loss")
             for k, v in parts.items():
                 sums[k] = sums.get(k, 0.0) + v * len(idx)
@@ -309,7 +311,8 @@ def load_pretrained(folder: str | Path) -> tuple[PretrainModel, PretrainSpec]:
                                 f"run `make pretrain-backbone` (it resumes) first")
     saved = torch.load(folder / HEADS, map_location="cpu", weights_only=False)
     spec = PretrainSpec(**{"depth_head": "patch", **saved["spec"]})     # runs before the option: the patch head
-    model = PretrainModel(CONFIGS[spec.config], spec.n_classes, freeze_aggregator=True, depth_head=spec.depth_head)
+    model = PretrainModel(CONFIGS[spec.config], spec.n_classes, freeze_aggregator=True, depth_head=spec.depth_head,
+                          point_head=spec.point_weight > 0)
     model.load_aggregator(load_file(str(folder / WEIGHTS)))
     missing = model.load_state_dict(saved["heads"], strict=False)
     if missing.unexpected_keys or any(not k.startswith("aggregator.") for k in missing.missing_keys):

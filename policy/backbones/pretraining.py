@@ -19,9 +19,16 @@ Facts: ../shared/docs/pretraining.md (VGGT paper and release). What is kept and 
   full size, a residual 3 x 3 conv pair. Depth = exp, confidence = 1 + exp (as VGGT).
 * **Segmentation head** (the stand-in for DINOv2's semantics): a linear map of each last-layer patch
   token to the class fractions of its 14 x 14 pixels (sims/libero/multiview.categories), soft cross-entropy.
-* **Losses**: total = 5 x camera + depth + seg_weight x segmentation. Camera: L1 on T, R and
-  0.5 x FoV (the release's weights). Depth: |d - d_gt| c - 0.2 log c over valid pixels, plus the
-  confidence-weighted gradient of the depth error at 3 scales.
+* **Point head** (VGGT's point map; off by default, as in VGGT's release config; `point_weight` > 0
+  builds it): a second DPT head (the depth head's shape, 4 outputs) predicting each pixel's 3-D point in
+  the first camera's frame, in scene units (the normalised world VGGT's point map lives in): xyz through
+  VGGT's `inv_log` activation (sign(x) (exp|x| - 1)), confidence 1 + exp. Unlike depth, which each view
+  predicts in its own camera, it makes every view's tokens say where a surface is in one frame shared by
+  the views.
+* **Losses**: total = 5 x camera + depth + seg_weight x segmentation + point_weight x points. Camera: L1 on
+  T, R and 0.5 x FoV (the release's weights). Depth: |d - d_gt| c - 0.2 log c over valid pixels, plus the
+  confidence-weighted gradient of the depth error at 3 scales. Points: the same with the Euclidean norm of
+  the point error.
 """
 from __future__ import annotations
 
@@ -95,6 +102,7 @@ class Target:
     seg: torch.Tensor       # [B, S, h*w, n_classes] class fractions per patch
     scale: torch.Tensor     # [B] metres -> scene units
     rel: torch.Tensor       # [B, S, 4, 4] camera_i from camera_0 (metres)
+    points: torch.Tensor    # [B, S, H, W, 3] each pixel's point in camera 0's frame, scene units (the point map)
 
 
 def normalise(depth_m: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor, seg: torch.Tensor, n_classes: int,
@@ -117,7 +125,8 @@ def normalise(depth_m: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor, seg: t
     fov_h = 2 * torch.atan((H / 2) / K[..., 1, 1])
     fov_w = 2 * torch.atan((W / 2) / K[..., 0, 0])
     pose = torch.cat([t, quat, fov_h[..., None], fov_w[..., None]], dim=-1)
-    return Target(pose, depth_m * scale[:, None, None, None], valid, patch_fractions(seg, n_classes, patch), scale, rel)
+    return Target(pose, depth_m * scale[:, None, None, None], valid, patch_fractions(seg, n_classes, patch), scale, rel,
+                  p0 * scale[:, None, None, None, None])
 
 
 def patch_fractions(seg: torch.Tensor, n_classes: int, patch: int) -> torch.Tensor:
@@ -219,7 +228,8 @@ class DPTHead(nn.Module):
 
     SCALES = (4.0, 2.0, 1.0, 0.5)
 
-    def __init__(self, cfg: VGGTConfig, n_layers: int, features: int = 48, widths=(48, 96, 192, 192), out: int = 16):
+    def __init__(self, cfg: VGGTConfig, n_layers: int, features: int = 48, widths=(48, 96, 192, 192), out: int = 16,
+                 n_out: int = 2):
         super().__init__()
         if n_layers != len(self.SCALES):
             raise ValueError(f"DPTHead reads {len(self.SCALES)} layers; the config stores {n_layers}")
@@ -232,10 +242,15 @@ class DPTHead(nn.Module):
         self.rn = nn.ModuleList(nn.Conv2d(w, features, 3, padding=1, bias=False) for w in widths)
         self.fuse = nn.ModuleList([FusionBlock(features, skip=i < 3) for i in range(4)])   # [0] finest
         self.head1 = nn.Conv2d(features, out, 3, padding=1)
-        self.head2 = nn.Sequential(nn.Conv2d(out + 3, out, 3, padding=1), nn.ReLU(), nn.Conv2d(out, 2, 1))
+        self.head2 = nn.Sequential(nn.Conv2d(out + 3, out, 3, padding=1), nn.ReLU(), nn.Conv2d(out, n_out, 1))
 
     def forward(self, patch_tokens: torch.Tensor, images: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
         """patch_tokens [B, S, L, h*w, 2C], images [B, S, 3, H, W] -> depth, confidence [B, S, H, W]."""
+        y = self.maps(patch_tokens, images, h, w)
+        return torch.exp(y[:, :, 0].clamp(max=10.0)), 1 + torch.exp(y[:, :, 1].clamp(max=10.0))
+
+    def maps(self, patch_tokens: torch.Tensor, images: torch.Tensor, h: int, w: int) -> torch.Tensor:
+        """The head's raw outputs [B, S, n_out, H, W] (before the activations)."""
         B, S, L = patch_tokens.shape[:3]
         H, W = images.shape[-2:]
         x = self.norm(patch_tokens).reshape(B * S, L, h, w, -1).permute(0, 1, 4, 2, 3)   # [BS, L, 2C, h, w]
@@ -245,8 +260,20 @@ class DPTHead(nn.Module):
         y = self.fuse[1](y, maps[1], maps[0].shape[-2:])
         y = self.fuse[0](y, maps[0], (2 * maps[0].shape[-2], 2 * maps[0].shape[-1]))
         y = F.interpolate(self.head1(y), size=(H, W), mode="bilinear", align_corners=True)
-        y = self.head2(torch.cat([F.relu(y), images.reshape(B * S, 3, H, W) - 0.5], dim=1)).reshape(B, S, 2, H, W)
-        return torch.exp(y[:, :, 0].clamp(max=10.0)), 1 + torch.exp(y[:, :, 1].clamp(max=10.0))
+        return self.head2(torch.cat([F.relu(y), images.reshape(B * S, 3, H, W) - 0.5], dim=1)).reshape(B, S, -1, H, W)
+
+
+class PointHead(DPTHead):
+    """VGGT's point map: the DPT head with 4 outputs, xyz (camera 0's frame, scene units) and confidence."""
+
+    def __init__(self, cfg: VGGTConfig, n_layers: int):
+        super().__init__(cfg, n_layers, n_out=4)
+
+    def forward(self, patch_tokens: torch.Tensor, images: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> points [B, S, H, W, 3], confidence [B, S, H, W]."""
+        y = self.maps(patch_tokens, images, h, w)
+        xyz = y[:, :, :3].permute(0, 1, 3, 4, 2).clamp(-10.0, 10.0)
+        return torch.sign(xyz) * torch.expm1(xyz.abs()), 1 + torch.exp(y[:, :, 3].clamp(max=10.0))
 
 
 DEPTH_HEADS = {"patch": DepthHead, "dpt": DPTHead}
@@ -263,9 +290,11 @@ class SegHead(nn.Module):
 
 class PretrainModel(nn.Module):
     """The aggregator (trainable) and the pretraining-only heads (dropped when the backbone is frozen).
-    `freeze_aggregator`: train the heads only (the random-init baseline of `make backbone-eval`)."""
+    `freeze_aggregator`: train the heads only (the random-init baseline of `make backbone-eval`); `point_head`:
+    also VGGT's point-map head (built after the others: their seeded init is the same with or without it)."""
 
-    def __init__(self, cfg: VGGTConfig, n_classes: int, freeze_aggregator: bool = False, depth_head: str = "dpt"):
+    def __init__(self, cfg: VGGTConfig, n_classes: int, freeze_aggregator: bool = False, depth_head: str = "dpt",
+                 point_head: bool = False):
         super().__init__()
         if depth_head not in DEPTH_HEADS:
             raise ValueError(f"unknown depth head {depth_head!r}; valid: {', '.join(DEPTH_HEADS)}")
@@ -275,6 +304,7 @@ class PretrainModel(nn.Module):
         self.camera_head = CameraHead(cfg)
         self.depth_head = DEPTH_HEADS[depth_head](cfg, len(cfg.even4))
         self.seg_head = SegHead(cfg, n_classes)
+        self.point_head = PointHead(cfg, len(cfg.even4)) if point_head else None
         self.n_classes = n_classes
         self.freeze_aggregator = freeze_aggregator
         if freeze_aggregator:
@@ -299,8 +329,11 @@ class PretrainModel(nn.Module):
         ps = cfg.patch_start_idx
         dense = tokens[:, :, [self.layers.index(i) for i in cfg.even4], ps:]
         depth, conf = self.depth_head(dense, images, h, w)
-        return {"tokens": tokens, "pose": self.camera_head(last[:, :, 0]), "depth": depth, "conf": conf,
-                "seg": self.seg_head(last[:, :, ps:])}
+        out = {"tokens": tokens, "pose": self.camera_head(last[:, :, 0]), "depth": depth, "conf": conf,
+               "seg": self.seg_head(last[:, :, ps:])}
+        if self.point_head is not None:
+            out["points"], out["point_conf"] = self.point_head(dense, images, h, w)
+        return out
 
 
 # ---- losses ---------------------------------------------------------------------------------------------
@@ -333,17 +366,41 @@ def depth_loss(depth: torch.Tensor, conf: torch.Tensor, gt: torch.Tensor, valid:
     return reg + grad, {"depth_reg": float(reg.detach()), "depth_grad": float(grad.detach())}
 
 
+def point_loss(points: torch.Tensor, conf: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    """depth_loss for the point map: points, gt [B, S, H, W, 3], the error a pixel's Euclidean distance; the
+    gradient term on the error vectors' differences between neighbouring pixels (their norm)."""
+    v = valid.float()
+    n = v.sum().clamp(min=1)
+    err = (points - gt) * v[..., None]
+    dist = err.norm(dim=-1)
+    reg = ((dist * conf - CONF_REG * torch.log(conf)) * v).sum() / n
+    grad = 0.0
+    for s in GRAD_SCALES:
+        e, c, m = err[..., ::s, ::s, :], conf[..., ::s, ::s], v[..., ::s, ::s]
+        mx = m[..., :, 1:] * m[..., :, :-1]
+        my = m[..., 1:, :] * m[..., :-1, :]
+        gx = ((e[..., :, 1:, :] - e[..., :, :-1, :]).norm(dim=-1) * c[..., :, 1:] * mx).sum() / mx.sum().clamp(min=1)
+        gy = ((e[..., 1:, :, :] - e[..., :-1, :, :]).norm(dim=-1) * c[..., 1:, :] * my).sum() / my.sum().clamp(min=1)
+        grad = grad + (gx + gy) / len(GRAD_SCALES)
+    return reg + grad, {"point_l2": float((dist.detach() * v).sum() / n)}
+
+
 def seg_loss(logits: torch.Tensor, frac: torch.Tensor) -> torch.Tensor:
     return -(frac * F.log_softmax(logits.float(), dim=-1)).sum(-1).mean()
 
 
-def total_loss(out: dict, target: Target, seg_weight: float) -> tuple[torch.Tensor, dict]:
+def total_loss(out: dict, target: Target, seg_weight: float, point_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
     cam, parts = camera_loss(out["pose"], target.pose)
     dep, dparts = depth_loss(out["depth"], out["conf"], target.depth, target.valid)
     seg = seg_loss(out["seg"], target.seg)
     loss = CAMERA_WEIGHT * cam + dep + seg_weight * seg
+    extra = {}
+    if "points" in out:
+        pts, extra = point_loss(out["points"].float(), out["point_conf"].float(), target.points, target.valid)
+        loss = loss + point_weight * pts
+        extra["point"] = float(pts.detach())
     return loss, {"loss": float(loss.detach()), "camera": float(cam.detach()), "depth": float(dep.detach()),
-                  "seg": float(seg.detach()), **parts, **dparts}
+                  "seg": float(seg.detach()), **parts, **dparts, **extra}
 
 
 # ---- metrics ----------------------------------------------------------------------------------------------
