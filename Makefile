@@ -25,6 +25,7 @@ WORKERS ?=
 NOISE ?=
 EPISODES ?=
 RW_EPISODES ?=
+ANALYZE_FRAMES ?=
 BACKBONE ?=
 LAYERS ?=
 DTYPE ?=
@@ -96,11 +97,11 @@ demo: setup
 
 # ~2 h on 2 CPU cores (116 min measured 2026-12-22 on an AVX2 machine; README): demos, features, state and blind controls, the vision policy, evaluation (issues 9, 14)
 learn-check: setup
-	$(PY) -m pipeline learn-check $(call opt,suite,$(SUITE)) $(call opt,protocol,$(PROTOCOL)) $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,noise,$(NOISE)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,loss,$(LOSS)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,fit-episodes,$(FIT)) $(call opt,random-weight-episodes,$(RW_EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS)) $(call opt,baku-aug,$(AUG)) $(call opt,baku-steps,$(BAKU_STEPS)) $(call opt,baku-lr,$(BAKU_LR)) $(call opt,baku-schedule,$(SCHEDULE)) $(call opt,baku-warmup,$(WARMUP)) $(call opt,baku-image-size,$(BAKU_SIZE)) $(call opt,baku-batch,$(BAKU_BATCH)) $(call opt,proj-norm,$(PROJ_NORM)) $(call opt,backbone,$(BACKBONE))
+	$(PY) -m pipeline learn-check $(call opt,suite,$(SUITE)) $(call opt,protocol,$(PROTOCOL)) $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,noise,$(NOISE)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,loss,$(LOSS)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,fit-episodes,$(FIT)) $(call opt,random-weight-episodes,$(RW_EPISODES)) $(call opt,analyze-frames,$(ANALYZE_FRAMES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS)) $(call opt,baku-aug,$(AUG)) $(call opt,baku-steps,$(BAKU_STEPS)) $(call opt,baku-lr,$(BAKU_LR)) $(call opt,baku-schedule,$(SCHEDULE)) $(call opt,baku-warmup,$(WARMUP)) $(call opt,baku-image-size,$(BAKU_SIZE)) $(call opt,baku-batch,$(BAKU_BATCH)) $(call opt,proj-norm,$(PROJ_NORM)) $(call opt,backbone,$(BACKBONE))
 
 help:
 	@echo "make demo                        the whole pipeline small (random-weight backbone: a smoke run)"
-	@echo "make learn-check [SUITE=object|calvin] [PROTOCOL=wide|fixed|seeded] [N=..] [NOISE=..] [POLICY=state,blind,geoaware[,geoaware_random][,oracle][,baku][,evo0]] [BACKBONE=..] [STEPS=8000: every policy] [STATE_STEPS=..] [PROJ_NORM=none|layernorm] [LOSS=l1|mse] [AUG=none|shift] [BAKU_STEPS=..] [BAKU_LR=..] [SCHEDULE=constant|cosine] [WARMUP=500] [BAKU_SIZE=64] [BAKU_BATCH=..] [SEED=0] [RW_EPISODES=..] [FIT=20: also the demos' own placements]   does the loop learn, does it see? (~2 h on 2 cores)"
+	@echo "make learn-check [SUITE=object|calvin] [PROTOCOL=wide|fixed|seeded] [N=..] [NOISE=..] [POLICY=state,blind,geoaware[,geoaware_random][,oracle][,baku][,evo0]] [BACKBONE=..] [STEPS=8000: every policy] [STATE_STEPS=..] [PROJ_NORM=none|layernorm] [LOSS=l1|mse] [AUG=none|shift] [BAKU_STEPS=..] [BAKU_LR=..] [SCHEDULE=constant|cosine] [WARMUP=500] [BAKU_SIZE=64] [BAKU_BATCH=..] [SEED=0] [RW_EPISODES=..] [ANALYZE_FRAMES=200] [FIT=20: also the demos' own placements]   does the loop learn, does it see? (~2 h on 2 cores)"
 	@echo "make setup                       create .venv and install everything (idempotent)"
 	@echo "make test                        run the test suite (sets up first if needed)"
 	@echo "make test-fast                   the fast tier: no simulator, no subprocess, nothing slow (-m, tests/conftest.py)"

@@ -40,6 +40,7 @@ class AnalyzeConfig:
     """View invariance of visual embeddings: re-rendered demo frames embedded by each checkpoint."""
     suite: str = field(default="object", metadata={"help": "suite: spatial, object, goal, long, 90"})
     ckpt: str | None = field(default=None, metadata={"help": "checkpoints, comma-separated (vision policies: geoaware, baku, evo0)"})
+    backbone: str | None = field(default=None, metadata={"help": "the backbone weights file the token checkpoints' features came from (a checkpoint records the weights' hash, not the path; as make eval's BACKBONE); default: built from the checkpoint (random weights) or vggt-1b from the hub cache"})
     reference: str = field(default="auto", metadata={"help": "raw-backbone reference: auto (the first token checkpoint's backbone), none, vggt-1b, vggt-tiny or a weights path"})
     layers: str | None = field(default=None, metadata={"help": "reference layers (default: the checkpoint's, else even4)"})
     data: str | None = field(default=None, metadata={"help": "folder of *_demo.hdf5 with simulator states (default $ARTIFACTS/demos/<suite>)"})
@@ -219,7 +220,7 @@ def reference_embedder(cfg: AnalyzeConfig, runs: list, device):
             return None
         from policy.backbones import backbone_from_fingerprint
         ck = token_runs[0]
-        return BackboneEmbedder(backbone_from_fingerprint(ck["backbone"], ck["layers"], device=device),
+        return BackboneEmbedder(backbone_from_fingerprint(ck["backbone"], ck["layers"], source=cfg.backbone, device=device),
                                 ck["image_size"], device)
     return BackboneEmbedder.from_source(cfg.reference, cfg.layers, BACKBONE_IMAGE_SIZE, device)
 
@@ -256,7 +257,7 @@ def analyze(cfg: AnalyzeConfig, progress: bool = True) -> Path:
     random_weights = False
     for name, path, ckpt in runs:
         t0 = time.perf_counter()
-        policy = RolloutPolicy(ckpt, device)
+        policy = RolloutPolicy(ckpt, device, cfg.backbone if "tokens" in ckpt["inputs"] else None)
         embeddings[name] = embed_policy(policy, rendered, views, names, cfg.batch)
         embed_seconds[name] = time.perf_counter() - t0
         random_weights |= uses_random_backbone(ckpt)

@@ -157,6 +157,7 @@ class LearnCheckConfig:
     workers: int = field(default=2, metadata={"help": "simulator processes (demos and evaluation)"})
     seed: int = field(default=0, metadata={"help": "training seed"})
     backbone: str = field(default="vggt-tiny", metadata={"help": "backbone of the vision policy's features"})
+    analyze_frames: int = field(default=200, metadata={"help": "demo frames `make analyze` re-renders at every evaluation view for each vision policy trained here: the cosine and invariance ratio of its visual embedding against `original`, with 95% intervals, in the report (0: skip)"})
     controls_from: Optional[str] = field(default=None, metadata={"help": "reuse the state and blind controls of an earlier check on the SAME demos instead of training them again: its folder (a learn-check protocol folder, or a committed copy such as docs/learn-check/wide_n50 with summary.json and eval_<policy>.json); refused unless its demo digests, seed, steps, batch, loss, views and episodes equal this run's; the report names the folder"})
     artifacts: Optional[str] = field(default=None, metadata={"help": "data root (the check uses <root>/learn-check/<protocol>)"})
 
@@ -243,6 +244,21 @@ class Stages:
     def eval(self, name: str, cfg, progress: bool) -> Path:
         from .eval import evaluate
         return self(name, lambda: evaluate(cfg, progress=progress))
+
+    def analysis(self, name: str, cfg, progress: bool) -> Path:
+        """`make analyze` of one checkpoint into <root>/analysis/<suite>/<cfg.name>; an analysis.json made
+        with the same config after the checkpoint was written is kept (resumable)."""
+        from .analyze import analyze
+        from .paths import analysis_dir
+        out = analysis_dir(self.suite, cfg.name, self.root)
+        done = out / "analysis.json"
+
+        def run():
+            if (done.is_file() and done.stat().st_mtime >= Path(cfg.ckpt).stat().st_mtime
+                    and json.loads(done.read_text())["meta"]["config"] == asdict(cfg)):
+                return out
+            return analyze(cfg, progress=progress)
+        return self(name, run)
 
 
 def head_tag(cfg: LearnCheckConfig) -> str:
@@ -345,6 +361,16 @@ def train_recipe(cfg: LearnCheckConfig, policy: str) -> dict:
             "warmup": cfg.baku_warmup if cosine else 0, "cosine": cosine}
 
 
+def analyze_config(cfg: LearnCheckConfig, policy: str, ckpt: Path, root: Path):
+    """make analyze's config for one vision policy's checkpoint (its backbone file as eval_config's)."""
+    from .analyze import AnalyzeConfig
+    from .paths import demos_dir
+    backbone = cfg.backbone if policy in BACKBONE_POLICIES and not is_random_backbone(cfg.backbone) else None
+    return AnalyzeConfig(suite=cfg.suite, ckpt=str(ckpt), backbone=backbone, reference="none", data=str(demos_dir(cfg.suite, root)),
+                         tasks=cfg.tasks, views=cfg.views, frames=cfg.analyze_frames, tsne=False,
+                         name=f"learncheck_{cfg.protocol}_{policy}_{cfg.analyze_frames}f", artifacts=str(root))
+
+
 def eval_config(cfg: LearnCheckConfig, policy: str, ckpt: Path, episodes: int):
     """make eval's config for one policy's checkpoint: the policies whose features came from a pretrained
     --backbone file evaluate with that file (their checkpoint records its weights' hash, not its path)."""
@@ -400,9 +426,11 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
             fc = dataclasses.replace(ec, views=cfg.views.split(",")[0].strip(), episodes=cfg.fit_episodes, first=0,
                                      held_out=False, name=f"learncheck_{cfg.protocol}_{cfg.fit_episodes}ep_fit")
             fits[policy] = stages.eval(f"fit {policy}", fc, progress)
+    analyses = {p: stages.analysis(f"analyze {p}", analyze_config(cfg, p, runs[p] / "last.pt", root), progress)
+                for p in runs if cfg.analyze_frames and p not in CONTROLS and p not in reused}
     plot_losses({p: d / "metrics.jsonl" for p, d in runs.items() if (d / "metrics.jsonl").is_file()}, root / "curves.png",
                 "learn-check training curves")
-    return write_report(cfg, root, store, runs, evals, stages.times, argv, fits)
+    return write_report(cfg, root, store, runs, evals, stages.times, argv, fits, analyses)
 
 
 REUSE_MUST_MATCH = ("seed", "loss", "lr", "batch", "views", "episodes", "max_steps", "suite", "protocol", "tasks", "n", "noise")
@@ -531,7 +559,7 @@ def view_drops(res: dict, views: list[str], backbone: str = "vggt-tiny") -> list
 
 
 def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, evals: dict, times: dict,
-                 argv: list[str] | None, fits: dict | None = None) -> Path:
+                 argv: list[str] | None, fits: dict | None = None, analyses: dict | None = None) -> Path:
     from sims.suites import parse_tasks
     tasks = [t.name for t in parse_tasks(cfg.suite, cfg.tasks)]
     views = [v.strip() for v in cfg.views.split(",")]
@@ -590,6 +618,13 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     if drops:
         lines += ["", f"Unseen-view drop (`{views[0]}` minus each other view, same tasks and episodes, paired 95% interval):", "",
                   *drops]
+    emb = embedding_lines(analyses or {}, views, summary, root, cfg.backbone)
+    if emb:
+        n = json.loads((next(iter(analyses.values())) / "analysis.json").read_text())["meta"]["frames"]
+        lines += ["", f"Visual embedding against `{views[0]}` (`make analyze`: {n} demo frames re-rendered at each view, "
+                  "the agentview's vector the trunk receives; cosine 1 and invariance ratio 0 = the view does not move it, "
+                  "ratio 1 = it moves as far as another scene; 95% intervals: the cosine's over frames, the ratio's by bootstrap):", "",
+                  "| policy | view | cosine | invariance ratio |", "|---|---|---|---|", *emb]
     host = machine()
     lines += ["", "Unseen-view numbers are reported as they come: random weights carry no geometric prior, so no "
               "view invariance is expected from them.", "",
@@ -605,6 +640,24 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
     summary["view_drops"] = drops
     write_json(root / "summary.json", summary)
     return write_text(root / "report.md", "\n".join(lines))
+
+
+def embedding_lines(analyses: dict, views: list[str], summary: dict, root: Path, backbone: str) -> list[str]:
+    """Table rows (policy x unseen view: cosine and invariance ratio with intervals) from each policy's
+    analysis.json; the numbers also go to summary["policies"][policy]["embedding"]."""
+    def ci(x):
+        return f" ({x[0]:.3f} to {x[1]:.3f})" if x and None not in x else ""
+    lines = []
+    for policy, out in analyses.items():
+        run = next(iter(json.loads((out / "analysis.json").read_text())["runs"].values()))
+        keep = {}
+        for v in views[1:]:
+            r = run["views"][v]
+            keep[v] = {k: r.get(k) for k in ("cosine", "cosine_ci", "ratio", "ratio_ci")}
+            ratio = "-" if r.get("ratio") is None else f"{r['ratio']:.3f}{ci(r.get('ratio_ci'))}"
+            lines.append(f"| {policy_label(policy, backbone)} | `{v}` | {r['cosine']:.3f}{ci(r.get('cosine_ci'))} | {ratio} |")
+        summary["policies"][policy]["embedding"] = {"views": keep, "analysis": relative(out, root)}
+    return lines
 
 
 def fit_diagnostic(res: dict, fits: dict, view: str, summary: dict, root: Path, backbone: str = "vggt-tiny") -> list[str]:

@@ -103,12 +103,21 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
     root = tmp_path / "learn-check" / "fixed"
     shutil.copytree(cache_demo_dir, root / "demos" / "object")   # six short real demos of task 0: reused
     cfg = LearnCheckConfig(protocol="fixed", tasks="0", n=6, steps=3, state_steps=3, batch=4, episodes=2,
-                           random_weight_episodes=1, max_steps=3, workers=1, artifacts=str(tmp_path))
+                           random_weight_episodes=1, max_steps=3, workers=1, analyze_frames=4, artifacts=str(tmp_path))
     report = run_check(cfg, ["--tasks", "0"], progress=False)
     text = report.read_text()
     assert "RANDOM WEIGHTS" in text and "DIAGNOSTIC" in text
     summary = json.loads((root / "summary.json").read_text())
     assert set(summary["policies"]) == {"geoaware", "state", "blind"}
+    # make analyze of the vision policy (not of the controls): its numbers in the report and summary.json
+    emb = summary["policies"]["geoaware"]["embedding"]
+    assert set(emb["views"]) == {"unseen_left"} and "embedding" not in summary["policies"]["state"]
+    a = json.loads((root / emb["analysis"] / "analysis.json").read_text())
+    (run,) = a["runs"].values()
+    assert a["meta"]["frames"] == 4 and run["views"]["unseen_left"]["cosine"] == emb["views"]["unseen_left"]["cosine"]
+    assert run["views"]["original"]["cosine"] > 0.9999 and -1 <= emb["views"]["unseen_left"]["cosine"] < 0.9999
+    row = next(ln for ln in text.splitlines() if ln.startswith("| GeoAware") and "`unseen_left`" in ln)
+    assert f"{emb['views']['unseen_left']['cosine']:.3f}" in row and "make analyze" in text
     for p in summary["policies"].values():                                             # the check's loss: L1
         assert p["run"].endswith("_mlp-l1_s0_3")
         assert load_checkpoint(root / p["run"] / "last.pt")["policy_config"]["head_config"] == {"loss": "l1"}
@@ -124,7 +133,7 @@ def test_learn_check_end_to_end_small(cache_demo_dir, tmp_path):
             got = [e["success"] for e in eps.values() if data["meta"]["view_independent"] or e["view"] == view]
             assert rate == sum(got) / len(got) == 0.0                                 # 3 steps cannot succeed
     assert (root / "curves.png").stat().st_size > 1000
-    assert text.count("| GeoAware") == 1 and text.count("| **GeoAware") == 1         # one task row + the all row
+    assert text.count("| GeoAware") == 2 and text.count("| **GeoAware") == 1   # a task row, the all row, the embedding row
     assert text.count("| state control") == 1 and text.count("| blind control") == 1
     assert "does NOT beat the blind control" in text and "Protocol: state control - blind control = +0.0" in text
     assert "0% (0/1, 0-79)" in text and "0% (0/2, 0-66)" in text                     # geoaware 1 episode, controls 2
@@ -334,7 +343,7 @@ def test_geoaware_random_is_the_random_init_twin_of_a_pretrained_backbone(tmp_pa
 def test_the_policies_on_a_pretrained_backbone_file_evaluate_with_that_file(tmp_path):
     """A checkpoint records its backbone's weights hash, not the file: make eval of geoaware and evo0 gets the
     --backbone file (without it eval looked for vggt-1b in the hub cache and stopped the check); the oracle,
-    the random twin, the controls and BAKU get none, and on a random-weight backbone nobody does."""
+    the random twin, the controls and BAKU get none, and on a random-weight backbone nobody does; so for make analyze."""
     from pipeline.learn_check import LearnCheckConfig, eval_config
     f = str(tmp_path / "vggt-s-dpt" / "aggregator.safetensors")
     cfg = LearnCheckConfig(backbone=f, workers=1, protocol="wide")
@@ -345,3 +354,5 @@ def test_the_policies_on_a_pretrained_backbone_file_evaluate_with_that_file(tmp_
     ec = eval_config(cfg, "geoaware", tmp_path / "last.pt", 20)
     assert (ec.episodes, ec.placement, ec.workers, ec.name) == (20, "wide", 1, "learncheck_wide_20ep")
     assert eval_config(LearnCheckConfig(), "geoaware", tmp_path / "last.pt", 2).backbone is None   # vggt-tiny
+    from pipeline.learn_check import analyze_config                      # make analyze of the policies: the same
+    assert {p: analyze_config(cfg, p, tmp_path / "last.pt", tmp_path).backbone for p in got} == got
