@@ -217,7 +217,7 @@ eval: setup
 	$(PY) -m pipeline eval $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,max-steps,$(MAX_STEPS)) $(call opt,workers,$(WORKERS)) $(call opt,video,$(VIDEO)) $(call opt,exec,$(EXEC)) $(call opt,sample,$(SAMPLE)) $(call opt,temperature,$(TEMPERATURE)) $(call opt,backbone,$(BACKBONE)) $(call opt,placement,$(PLACEMENT)) $(call opt,first,$(FIRST)) $(call opt,held-out,$(HELD_OUT)) $(call opt,ablate,$(ABLATE))
 
 analyze: setup
-	$(PY) -m pipeline analyze $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,data,$(DATA)) $(call opt,frames,$(FRAMES)) $(call opt,seed,$(SEED)) $(call opt,reference,$(REFERENCE)) $(call opt,layers,$(LAYERS)) $(call opt,batch,$(BATCH))
+	$(PY) -m pipeline analyze $(call opt,suite,$(SUITE)) $(call opt,ckpt,$(CKPT)) $(call opt,views,$(VIEWS)) $(call opt,tasks,$(TASKS)) $(call opt,data,$(DATA)) $(call opt,frames,$(FRAMES)) $(call opt,seed,$(SEED)) $(call opt,reference,$(REFERENCE)) $(call opt,layers,$(LAYERS)) $(call opt,batch,$(BATCH)) $(call opt,backbone,$(BACKBONE))
 
 report: setup
 	$(PY) -m pipeline report $(call opt,runs,"$(RUNS)") $(call opt,out,$(OUT))
