@@ -426,8 +426,9 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
             fc = dataclasses.replace(ec, views=cfg.views.split(",")[0].strip(), episodes=cfg.fit_episodes, first=0,
                                      held_out=False, name=f"learncheck_{cfg.protocol}_{cfg.fit_episodes}ep_fit")
             fits[policy] = stages.eval(f"fit {policy}", fc, progress)
+    unseen = [v for v in cfg.views.split(",") if v.strip() and v.strip() != "original"]   # nothing to compare without
     analyses = {p: stages.analysis(f"analyze {p}", analyze_config(cfg, p, runs[p] / "last.pt", root), progress)
-                for p in runs if cfg.analyze_frames and p not in CONTROLS and p not in reused}
+                for p in runs if cfg.analyze_frames and unseen and p not in CONTROLS and p not in reused}
     plot_losses({p: d / "metrics.jsonl" for p, d in runs.items() if (d / "metrics.jsonl").is_file()}, root / "curves.png",
                 "learn-check training curves")
     return write_report(cfg, root, store, runs, evals, stages.times, argv, fits, analyses)

@@ -210,6 +210,7 @@ def test_learn_check_trains_baku_and_evo0_on_their_own_stores(cache_demo_dir, tm
     text = run_check(cfg, [], progress=False).read_text()
     summary = json.loads((root / "summary.json").read_text())
     assert set(summary["policies"]) == {"blind", "baku", "evo0"} and summary["policies"]["baku"]["steps"] == 2
+    assert not (root / "analysis").exists() and "Visual embedding" not in text      # one view: no analysis to make
     ck = load_checkpoint(root / summary["policies"]["baku"]["run"] / "last.pt")
     assert summary["policies"]["baku"]["run"].endswith("learncheck_baku_mlp-l1_shift_lr0.0003_cos1_32px_b2_s0_2")
     assert summary["policies"]["blind"]["run"].endswith("learncheck_blind_mlp-l1_s0_2")   # the control's recipe is untouched
