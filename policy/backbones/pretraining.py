@@ -350,39 +350,42 @@ def camera_loss(preds: list[torch.Tensor], gt: torch.Tensor) -> tuple[torch.Tens
     return total, parts
 
 
-def depth_loss(depth: torch.Tensor, conf: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, dict]:
-    v = valid.float()
+def dense_loss(err: torch.Tensor, conf: torch.Tensor, v: torch.Tensor, dist, channels: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """VGGT's confidence-weighted regression over valid pixels: dist(err) c - 0.2 log c, plus the confidence-
+    weighted dist of the error's differences between neighbouring pixels at 3 scales. err [..., H, W] (depth,
+    channels 0) or [..., H, W, C] (points, channels 1); dist maps an error to its size per pixel."""
+    tail = (slice(None),) * channels       # the channel dims after H, W
     n = v.sum().clamp(min=1)
-    err = (depth - gt) * v
-    reg = ((err.abs() * conf - CONF_REG * torch.log(conf)) * v).sum() / n
+    reg = ((dist(err) * conf - CONF_REG * torch.log(conf)) * v).sum() / n
     grad = 0.0
+    every, drop_first, drop_last = slice(None), slice(1, None), slice(None, -1)
     for s in GRAD_SCALES:
-        e, c, m = err[..., ::s, ::s], conf[..., ::s, ::s], v[..., ::s, ::s]
+        e = err[(Ellipsis, slice(None, None, s), slice(None, None, s), *tail)]
+        c, m = conf[..., ::s, ::s], v[..., ::s, ::s]
         mx = m[..., :, 1:] * m[..., :, :-1]
         my = m[..., 1:, :] * m[..., :-1, :]
-        gx = ((e[..., :, 1:] - e[..., :, :-1]).abs() * c[..., :, 1:] * mx).sum() / mx.sum().clamp(min=1)
-        gy = ((e[..., 1:, :] - e[..., :-1, :]).abs() * c[..., 1:, :] * my).sum() / my.sum().clamp(min=1)
+        dx = e[(Ellipsis, every, drop_first, *tail)] - e[(Ellipsis, every, drop_last, *tail)]
+        dy = e[(Ellipsis, drop_first, every, *tail)] - e[(Ellipsis, drop_last, every, *tail)]
+        gx = (dist(dx) * c[..., :, 1:] * mx).sum() / mx.sum().clamp(min=1)
+        gy = (dist(dy) * c[..., 1:, :] * my).sum() / my.sum().clamp(min=1)
         grad = grad + (gx + gy) / len(GRAD_SCALES)
+    return reg, grad
+
+
+def depth_loss(depth: torch.Tensor, conf: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    v = valid.float()
+    reg, grad = dense_loss((depth - gt) * v, conf, v, torch.abs, 0)
     return reg + grad, {"depth_reg": float(reg.detach()), "depth_grad": float(grad.detach())}
 
 
 def point_loss(points: torch.Tensor, conf: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, dict]:
-    """depth_loss for the point map: points, gt [B, S, H, W, 3], the error a pixel's Euclidean distance; the
-    gradient term on the error vectors' differences between neighbouring pixels (their norm)."""
+    """depth_loss for the point map: points, gt [B, S, H, W, 3], a pixel's error its Euclidean distance (and
+    the gradient term's, the norm of the error vectors' difference)."""
     v = valid.float()
-    n = v.sum().clamp(min=1)
     err = (points - gt) * v[..., None]
-    dist = err.norm(dim=-1)
-    reg = ((dist * conf - CONF_REG * torch.log(conf)) * v).sum() / n
-    grad = 0.0
-    for s in GRAD_SCALES:
-        e, c, m = err[..., ::s, ::s, :], conf[..., ::s, ::s], v[..., ::s, ::s]
-        mx = m[..., :, 1:] * m[..., :, :-1]
-        my = m[..., 1:, :] * m[..., :-1, :]
-        gx = ((e[..., :, 1:, :] - e[..., :, :-1, :]).norm(dim=-1) * c[..., :, 1:] * mx).sum() / mx.sum().clamp(min=1)
-        gy = ((e[..., 1:, :, :] - e[..., :-1, :, :]).norm(dim=-1) * c[..., 1:, :] * my).sum() / my.sum().clamp(min=1)
-        grad = grad + (gx + gy) / len(GRAD_SCALES)
-    return reg + grad, {"point_l2": float((dist.detach() * v).sum() / n)}
+    reg, grad = dense_loss(err, conf, v, lambda e: e.norm(dim=-1), 1)
+    dist = err.detach().norm(dim=-1)
+    return reg + grad, {"point_l2": float((dist * v).sum() / v.sum().clamp(min=1))}
 
 
 def seg_loss(logits: torch.Tensor, frac: torch.Tensor) -> torch.Tensor:
