@@ -178,6 +178,7 @@ class PretrainConfig(PretrainDataConfig):
     batch: int = field(default=4, metadata={"help": "sets per step"})
     lr: float = field(default=3e-4, metadata={"help": "peak learning rate (AdamW; warm-up then cosine to 10%)"})
     seg_weight: float = field(default=1.0, metadata={"help": "weight of the segmentation loss (0: without the head's objective)"})
+    seg_object_weight: float = field(default=1.0, metadata={"help": "> 1: the segmentation loss weighs each patch 1 + (w - 1) x its object pixels' fraction (objects count more than the table; 1: plain)"})
     point_weight: float = field(default=0.0, metadata={"help": "weight of VGGT's point-map loss (each pixel's 3-D point in the first camera's frame; 0, as VGGT's release: no point head)"})
     depth_head: str = field(default="dpt", metadata={"help": "depth head: dpt (a smaller DPT, as VGGT's) or patch (a per-patch MLP, the first runs')"})
     precision: str = field(default="fp32", metadata={"help": "fp32 or bf16 (autocast; `make bench-pretrain` measures both)"})
@@ -204,6 +205,8 @@ def pretrain(cfg: PretrainConfig) -> Path:
     for name in ("seg_weight", "point_weight"):
         if not getattr(cfg, name) >= 0:
             raise ValueError(f"{name.replace('_', '-')} {getattr(cfg, name)!r}: a loss weight must be >= 0")
+    if not cfg.seg_object_weight >= 1:
+        raise ValueError(f"seg-object-weight {cfg.seg_object_weight!r}: must be >= 1 (1: every patch alike)")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     times = {}
@@ -212,7 +215,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
     times["data_s"] = time.perf_counter() - t0
     sets = load_sets(folder, cfg.views)
     spec = PretrainSpec(config=cfg.config, steps=cfg.steps, batch=cfg.batch, views=cfg.views, lr=cfg.lr,
-                        seg_weight=cfg.seg_weight, point_weight=cfg.point_weight, depth_head=cfg.depth_head, seed=cfg.seed, precision=cfg.precision,
+                        seg_weight=cfg.seg_weight, seg_object_weight=cfg.seg_object_weight, point_weight=cfg.point_weight, depth_head=cfg.depth_head, seed=cfg.seed, precision=cfg.precision,
                         freeze_aggregator=cfg.freeze_aggregator, init_from=cfg.init_from, save_every=cfg.save_every, val_every=cfg.val_every)
     out = run_dir(cfg)
     print(f"pretrain-backbone: {cfg.config}, {len(sets)} sets of {cfg.views} views from {folder}, {cfg.steps} steps "

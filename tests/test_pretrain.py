@@ -181,6 +181,32 @@ def test_the_point_head_learns_saves_and_resumes_exactly(sets_dir, tmp_path):
     assert mc.point_head is None and "point" not in json.loads((c / "metrics.jsonl").read_text().splitlines()[0])
     with pytest.raises(ValueError, match="point_weight 1.0 of the run there differs from 0.0"):    # resume refused
         Pretrainer(replace(spec(), point_weight=0.0), sets, b, progress=False).run()
+    with pytest.raises(ValueError, match="seg_object_weight 1.0 of the run there differs from 5.0"):
+        Pretrainer(replace(spec(), seg_object_weight=5.0), sets, b, progress=False).run()
+
+
+def test_the_object_weighted_segmentation_loss_weighs_object_patches_and_is_plain_at_1():
+    """SEG_OBJECT_WEIGHT=w: a weighted mean of the patches' cross-entropies, a patch weighing 1 + (w - 1) x its
+    object pixels' fraction. At w = 1 the loss is the plain mean, bit for bit (the runs before the option);
+    at w = 5, of one scene patch (loss a) and one object patch (loss b) the loss is (a + 5 b) / 6; a half-object
+    patch weighs 3. (A resume with another weight is refused: the point-head test.)"""
+    from policy.backbones.pretraining import seg_loss
+    torch.manual_seed(0)
+    logits = torch.randn(2, 3, 6, 87)
+    frac = torch.zeros(2, 3, 6, 87)
+    frac[..., 0] = 1.0                          # scene patches
+    frac[:, :, 1, 0], frac[:, :, 1, 5] = 0.0, 1.0   # patch 1 an object's
+    frac[:, :, 2, 0], frac[:, :, 2, 7] = 0.5, 0.5   # patch 2 half an object's
+    ce = -(frac * torch.log_softmax(logits, -1)).sum(-1)
+    assert torch.equal(seg_loss(logits, frac, 1.0), ce.mean())
+    w = torch.ones(6)
+    w[1], w[2] = 5.0, 3.0
+    expect = (ce * w).sum() / (w.sum() * 6)
+    assert torch.allclose(seg_loss(logits, frac, 5.0), expect, rtol=1e-6)
+    one = frac[:1, :1, :2]                       # one scene patch, one object patch
+    a, b = ce[0, 0, 0], ce[0, 0, 1]
+    assert torch.allclose(seg_loss(logits[:1, :1, :2], one, 5.0), (a + 5 * b) / 6, rtol=1e-6)
+    assert float(seg_loss(logits, frac, 5.0)) != float(seg_loss(logits, frac, 1.0))
 
 
 def test_loss_falls_and_beats_the_trivial_predictor_on_a_tiny_set(sets_dir, tmp_path):
@@ -309,6 +335,7 @@ def test_backbone_eval_writes_every_row_and_key(sets_dir, tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["pretrain-backbone", "--config", "vggt-xl"], "config 'vggt-xl': unknown; valid: vggt-1b, vggt-tiny, vggt-s, vggt-m"),
     (["pretrain-backbone", "--point-weight", "-1"], "point-weight -1.0: a loss weight must be >= 0"),
+    (["pretrain-backbone", "--seg-object-weight", "0.5"], "seg-object-weight 0.5: must be >= 1 (1: every patch alike)"),
     (["pretrain-data", "--suites", "calvin"], "suite 'calvin': pretraining sets come from LIBERO"),
     (["pretrain-data", "--size", "128"], "size 128: must be a positive multiple of the patch size 14"),
     (["backbone-eval", "--backbone", "/nonexistent/run"], "backbone /nonexistent/run: no such run folder or file"),

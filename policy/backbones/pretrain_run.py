@@ -44,6 +44,7 @@ class PretrainSpec:
     warmup: int = 100
     clip: float = 1.0
     seg_weight: float = 1.0
+    seg_object_weight: float = 1.0   # > 1: the segmentation loss weighs object patches more (pretraining.seg_loss)
     point_weight: float = 0.0   # VGGT's point-map objective (off in VGGT's release config); > 0 builds its head
     depth_head: str = "dpt"     # pretraining.DEPTH_HEADS; runs before the option have "patch" (load_pretrained)
     seed: int = 0
@@ -190,8 +191,8 @@ class Pretrainer:
 
     def check_resumable(self, saved: dict) -> None:
         mine, theirs = asdict(self.spec), saved["spec"]
-        old = {"depth_head": "patch", "init_from": "", "point_weight": 0.0}      # what runs before these options had
-        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "point_weight", "depth_head", "freeze_aggregator",
+        old = {"depth_head": "patch", "init_from": "", "point_weight": 0.0, "seg_object_weight": 1.0}  # what runs before these options had
+        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "seg_object_weight", "point_weight", "depth_head", "freeze_aggregator",
                     "data_digest", "init_seed", "init_from"):
             if mine[key] != theirs.get(key, old.get(key)):
                 raise ValueError(f"{self.out / STATE}: {key} {theirs.get(key)!r} of the run there differs from "
@@ -236,7 +237,7 @@ class Pretrainer:
                 model.train()
                 with autocast(spec.precision, self.device):
                     out = model(images)
-                loss, parts = total_loss(out, target, spec.seg_weight, spec.point_weight)
+                loss, parts = total_loss(out, target, spec.seg_weight, spec.point_weight, spec.seg_object_weight)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"pretraining loss is {float(loss)} at step {step}; lower LR=")
                 opt.zero_grad(set_to_none=True)
@@ -280,7 +281,8 @@ class Pretrainer:
             images, target = batch_tensors(self.sets, idx, self.spec.n_classes, self.cfg.patch_size, self.device)
             with autocast(self.spec.precision, self.device):
                 out = model(images)
-            _, parts = total_loss(out, target, self.spec.seg_weight, self.spec.point_weight)
+            _, parts = total_loss(out, target, self.spec.seg_weight, self.spec.point_weight,
+                                  self.spec.seg_object_weight)
             parts["loss_total"] = parts.pop("loss")
             for k, v in parts.items():
                 sums[k] = sums.get(k, 0.0) + v * len(idx)

@@ -28,7 +28,8 @@ Facts: ../shared/docs/pretraining.md (VGGT paper and release). What is kept and 
 * **Losses**: total = 5 x camera + depth + seg_weight x segmentation + point_weight x points. Camera: L1 on
   T, R and 0.5 x FoV (the release's weights). Depth: |d - d_gt| c - 0.2 log c over valid pixels, plus the
   confidence-weighted gradient of the depth error at 3 scales. Points: the same with the Euclidean norm of
-  the point error.
+  the point error. Segmentation: soft cross-entropy per patch; `seg_object_weight` > 1 weighs a patch by
+  1 + (seg_object_weight - 1) x its object pixels' fraction (a weighted mean: the objects count more).
 """
 from __future__ import annotations
 
@@ -388,14 +389,22 @@ def point_loss(points: torch.Tensor, conf: torch.Tensor, gt: torch.Tensor, valid
     return reg + grad, {"point_l2": float((dist * v).sum() / v.sum().clamp(min=1))}
 
 
-def seg_loss(logits: torch.Tensor, frac: torch.Tensor) -> torch.Tensor:
-    return -(frac * F.log_softmax(logits.float(), dim=-1)).sum(-1).mean()
+def seg_loss(logits: torch.Tensor, frac: torch.Tensor, object_weight: float = 1.0) -> torch.Tensor:
+    """Soft cross-entropy per patch, averaged. `object_weight` != 1: a weighted average, each patch weighing
+    1 + (object_weight - 1) x the fraction of its pixels on objects (classes >= 2: not the scene, not the
+    robot), so the patches that tell objects apart count more than the table's."""
+    ce = -(frac * F.log_softmax(logits.float(), dim=-1)).sum(-1)
+    if object_weight == 1.0:
+        return ce.mean()
+    w = 1.0 + (object_weight - 1.0) * frac[..., 2:].sum(-1)
+    return (w * ce).sum() / w.sum()
 
 
-def total_loss(out: dict, target: Target, seg_weight: float, point_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
+def total_loss(out: dict, target: Target, seg_weight: float, point_weight: float = 0.0,
+               seg_object_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
     cam, parts = camera_loss(out["pose"], target.pose)
     dep, dparts = depth_loss(out["depth"], out["conf"], target.depth, target.valid)
-    seg = seg_loss(out["seg"], target.seg)
+    seg = seg_loss(out["seg"], target.seg, seg_object_weight)
     loss = CAMERA_WEIGHT * cam + dep + seg_weight * seg
     extra = {}
     if "points" in out:
