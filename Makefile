@@ -56,6 +56,7 @@ FIT ?=
 ABLATE ?=
 PROTOCOL ?=
 IMAGES ?=
+EXTRA_VIEWS ?=
 POLICY_IMAGE_SIZE ?=
 AUG ?=
 BAKU_STEPS ?=
@@ -63,6 +64,7 @@ BAKU_LR ?=
 SCHEDULE ?=
 WARMUP ?=
 BAKU_SIZE ?=
+BAKU_VIEWS ?=
 BAKU_BATCH ?=
 SRC ?=
 FRAMES ?=
@@ -98,11 +100,11 @@ demo: setup
 
 # ~2 h on 2 CPU cores (116 min measured 2026-12-22 on an AVX2 machine; README): demos, features, state and blind controls, the vision policy, evaluation (issues 9, 14)
 learn-check: setup
-	$(PY) -m pipeline learn-check $(call opt,suite,$(SUITE)) $(call opt,protocol,$(PROTOCOL)) $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,noise,$(NOISE)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,loss,$(LOSS)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,fit-episodes,$(FIT)) $(call opt,random-weight-episodes,$(RW_EPISODES)) $(call opt,analyze-frames,$(ANALYZE_FRAMES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS)) $(call opt,baku-aug,$(AUG)) $(call opt,baku-steps,$(BAKU_STEPS)) $(call opt,baku-lr,$(BAKU_LR)) $(call opt,baku-schedule,$(SCHEDULE)) $(call opt,baku-warmup,$(WARMUP)) $(call opt,baku-image-size,$(BAKU_SIZE)) $(call opt,baku-batch,$(BAKU_BATCH)) $(call opt,proj-norm,$(PROJ_NORM)) $(call opt,backbone,$(BACKBONE))
+	$(PY) -m pipeline learn-check $(call opt,suite,$(SUITE)) $(call opt,protocol,$(PROTOCOL)) $(call opt,policies,$(POLICY)) $(call opt,tasks,$(TASKS)) $(call opt,n,$(N)) $(call opt,noise,$(NOISE)) $(call opt,steps,$(STEPS)) $(call opt,state-steps,$(STATE_STEPS)) $(call opt,batch,$(BATCH)) $(call opt,loss,$(LOSS)) $(call opt,seed,$(SEED)) $(call opt,episodes,$(EPISODES)) $(call opt,fit-episodes,$(FIT)) $(call opt,random-weight-episodes,$(RW_EPISODES)) $(call opt,analyze-frames,$(ANALYZE_FRAMES)) $(call opt,workers,$(WORKERS)) $(call opt,views,$(VIEWS)) $(call opt,baku-aug,$(AUG)) $(call opt,baku-steps,$(BAKU_STEPS)) $(call opt,baku-lr,$(BAKU_LR)) $(call opt,baku-schedule,$(SCHEDULE)) $(call opt,baku-warmup,$(WARMUP)) $(call opt,baku-image-size,$(BAKU_SIZE)) $(call opt,baku-extra-views,$(BAKU_VIEWS)) $(call opt,baku-batch,$(BAKU_BATCH)) $(call opt,proj-norm,$(PROJ_NORM)) $(call opt,backbone,$(BACKBONE))
 
 help:
 	@echo "make demo                        the whole pipeline small (random-weight backbone: a smoke run)"
-	@echo "make learn-check [SUITE=object|calvin] [PROTOCOL=wide|fixed|seeded] [N=..] [NOISE=..] [POLICY=state,blind,geoaware[,geoaware_random][,oracle][,baku][,evo0]] [BACKBONE=..] [STEPS=8000: every policy] [STATE_STEPS=..] [PROJ_NORM=none|layernorm] [LOSS=l1|mse] [AUG=none|shift] [BAKU_STEPS=..] [BAKU_LR=..] [SCHEDULE=constant|cosine] [WARMUP=500] [BAKU_SIZE=64] [BAKU_BATCH=..] [SEED=0] [RW_EPISODES=..] [ANALYZE_FRAMES=200] [FIT=20: also the demos' own placements]   does the loop learn, does it see? (~2 h on 2 cores)"
+	@echo "make learn-check [SUITE=object|calvin] [PROTOCOL=wide|fixed|seeded] [N=..] [NOISE=..] [POLICY=state,blind,geoaware[,geoaware_random][,oracle][,baku][,evo0][,baku_views]] [BACKBONE=..] [STEPS=8000: every policy] [STATE_STEPS=..] [PROJ_NORM=none|layernorm] [LOSS=l1|mse] [AUG=none|shift] [BAKU_STEPS=..] [BAKU_LR=..] [SCHEDULE=constant|cosine] [WARMUP=500] [BAKU_SIZE=64] [BAKU_VIEWS=4] [BAKU_BATCH=..] [SEED=0] [RW_EPISODES=..] [ANALYZE_FRAMES=200] [FIT=20: also the demos' own placements]   does the loop learn, does it see? (~2 h on 2 cores)"
 	@echo "make setup                       create .venv and install everything (idempotent)"
 	@echo "make test                        run the test suite (sets up first if needed)"
 	@echo "make test-fast                   the fast tier: no simulator, no subprocess, nothing slow (-m, tests/conftest.py)"
@@ -119,7 +121,7 @@ help:
 	@echo "make export FORMAT=lerobot SUITE=object [VIEWS=original,..] [TASKS=..] [CODEC=av1|h264|png] [OUT=dir]   demo files -> a LeRobot v3.0 dataset"
 	@echo "make download SUITE=long [DATA=dir]   the official LIBERO demo files from the Hub (resumable), where make features finds them"
 	@echo "make coverage SUITE=object [EPISODES=50] [PLACEMENT=fixed|sampled|wide FIRST=0]   expert success rate per task"
-	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path|oracle|none] [LAYERS=even4|last1] [DTYPE=fp16|bf16|int8] [IMAGES=1 [POLICY_IMAGE_SIZE=128]] [SHARD=i/n]"
+	@echo "make features SUITE=object [BACKBONE=vggt-1b|vggt-tiny|path|oracle|none] [LAYERS=even4|last1] [DTYPE=fp16|bf16|int8] [IMAGES=1 [POLICY_IMAGE_SIZE=128]] [EXTRA_VIEWS=views] [SHARD=i/n]"
 	@echo "make features-verify [STORE=path | SUITE=object]   completeness, size, fidelity of feature stores"
 	@echo "make train SUITE=object [POLICY=geoaware|baku|evo0|state|blind] [HEAD=mlp|vqbet [VQ_STEPS=5000] [HEAD_OPTIONS=k=v,..]] [STEPS=150000] [BATCH=64] [LR=1e-4] [SEED=0] [RESUME=1] [NPROC=N] [PROJ_NORM=none|layernorm] [INIT=default|orthogonal] [OUT_PROJ=0|1] [DECAY_ALL=0|1] (baku/evo0 default to upstream BAKU's: orthogonal, 1, 1, loss=nll)"
 	@echo "make analyze SUITE=object CKPT=a.pt[,b.pt] [VIEWS=original,unseen] [FRAMES=200] [SEED=0] [REFERENCE=auto|none|vggt-1b|vggt-tiny]   view invariance of embeddings"
@@ -201,7 +203,7 @@ coverage: setup
 	$(PY) -m pipeline coverage $(call opt,suite,$(SUITE)) $(call opt,tasks,$(TASKS)) $(call opt,episodes,$(EPISODES)) $(call opt,workers,$(WORKERS)) $(call opt,placement,$(PLACEMENT)) $(call opt,first,$(FIRST))
 
 features: setup
-	$(PY) -m pipeline features $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,tasks,$(TASKS)) $(call opt,backbone,$(BACKBONE)) $(call opt,layers,$(LAYERS)) $(call opt,dtype,$(DTYPE)) $(call opt,batch,$(BATCH)) $(call opt,shard,$(SHARD)) $(call opt,images,$(IMAGES)) $(call opt,policy-image-size,$(POLICY_IMAGE_SIZE))
+	$(PY) -m pipeline features $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,tasks,$(TASKS)) $(call opt,backbone,$(BACKBONE)) $(call opt,layers,$(LAYERS)) $(call opt,dtype,$(DTYPE)) $(call opt,batch,$(BATCH)) $(call opt,shard,$(SHARD)) $(call opt,images,$(IMAGES)) $(call opt,policy-image-size,$(POLICY_IMAGE_SIZE)) $(call opt,extra-views,$(EXTRA_VIEWS))
 
 features-verify: setup
 	$(PY) -m pipeline features-verify $(call opt,store,$(STORE)) $(call opt,suite,$(SUITE)) $(call opt,data,$(DATA)) $(call opt,backbone,$(BACKBONE))

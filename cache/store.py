@@ -78,6 +78,7 @@ class DemoRef:
     file: str    # demo file name (inside the source folder)
     key: str     # demo_<i>
     length: int
+    view: str = ""   # "": the demo as recorded; else the name of a re-rendered agentview (make render) it is seen from
 
 
 def bf16_bits(x: np.ndarray) -> np.ndarray:

@@ -82,6 +82,23 @@ def view_path(demo_file: str | Path, view_name: str) -> Path:
     return demo_file.parent / "views" / view_name / demo_file.name
 
 
+def view_frames(demo_file: str | Path, view_name: str, key: str) -> np.ndarray:
+    """The agentview frames [T, H, W, 3] uint8 (upright) of demo `key` re-rendered at `view_name` (make render)."""
+    path = view_path(demo_file, view_name)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no re-rendered view {view_name!r} of {Path(demo_file).name} "
+                                f"(make render VIEWS={view_name} writes it)")
+    f = _open(path)
+    try:
+        d = f["data"] if "data" in f else None
+        name = f"{key}/obs/{HDF5_IMAGE_KEY['agentview']}"
+        if d is None or name not in d:
+            raise ValueError(f"{path}: missing key 'data/{name}' (a view file of another demo file?)")
+        return upright(d[name][()], _str(d.attrs.get("macros_image_convention", IMAGE_CONVENTION)))
+    finally:
+        f.close()
+
+
 def list_demo_files(folder: str | Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():

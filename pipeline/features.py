@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cache.store import DemoRef, FeatureStore, code_version, now_iso
-from formats.demos import DemoFile, list_demo_files
+from formats.demos import DemoFile, list_demo_files, view_frames, view_path
 from common.files import file_stats, sha256_file
 from sims.suites import get_suite, list_tasks, parse_tasks, simulator
 
@@ -45,7 +45,7 @@ from .paths import demos_dir, store_path, suite_stores
 
 NO_BACKBONE = "none"     # --backbone none: an image-only store (needs --images 1)
 # Request-record fields newer than some stores: what such a store was built with.
-REQUEST_DEFAULTS = {"images": None, "weights": None}
+REQUEST_DEFAULTS = {"images": None, "weights": None, "extra_views": None}
 
 
 @dataclass
@@ -61,6 +61,7 @@ class FeaturesConfig:
     image_size: Optional[int] = field(default=None, metadata={"help": f"backbone input size (multiple of 14; default: the simulator's, LIBERO {BACKBONE_IMAGE_SIZE}, CALVIN 196)"})
     images: bool = field(default=False, metadata={"help": "1: also store both views' uint8 frames at --policy-image-size (baselines that train their own image encoder)"})
     policy_image_size: Optional[int] = field(default=None, metadata={"help": f"size of the stored frames with --images 1 (default: the simulator's render size, BAKU's input: LIBERO {POLICY_IMAGE_SIZE}, CALVIN 200)"})
+    extra_views: str = field(default="", metadata={"help": "views whose re-rendered agentview frames (make render VIEWS=..) join the store as more demos: every demo again, seen from each (view augmentation: the baku_views baseline); empty: none"})
     shard: str | None = field(default=None, metadata={"help": "i/n: this process's share of the demos (default RANK/WORLD_SIZE or 0/1)"})
     device: str = field(default="auto", metadata={"help": "auto, cpu or cuda"})
     out: str | None = field(default=None, metadata={"help": "store path (default $ARTIFACTS/features/<suite>/<name>.zarr)"})
@@ -97,7 +98,21 @@ def resolved(cfg: FeaturesConfig) -> FeaturesConfig:
                                policy_image_size=sim.frame_size if cfg.policy_image_size is None else cfg.policy_image_size)
 
 
+def extra_view_names(cfg: FeaturesConfig) -> list[str]:
+    """The names of cfg.extra_views (named or parametric views, sims/views.py), in order; [] for none."""
+    if not str(cfg.extra_views or "").strip():
+        return []
+    from sims.views import resolve_views
+    views = resolve_views(cfg.extra_views)
+    if any(v.is_original for v in views):
+        raise ValueError(f"extra_views {cfg.extra_views!r}: 'original' is the demos' own view, not an extra one")
+    return [v.name for v in views]
+
+
 def check_config(cfg: FeaturesConfig) -> None:
+    if extra_view_names(cfg) and str(cfg.backbone).strip().lower() == "oracle":
+        raise ValueError("extra_views with backbone oracle: the oracle re-renders the demos' states at the original camera "
+                         "and reads no frames; extra views need a backbone that reads pixels, or none (IMAGES=1)")
     if not wants_tokens(cfg) and not cfg.images:
         raise ValueError(f"backbone {cfg.backbone!r} stores nothing without --images 1 (IMAGES=1: an image-only store); "
                          f"valid: --backbone none --images 1, or a backbone (vggt-1b, vggt-tiny, a checkpoint path)")
@@ -126,22 +141,29 @@ def parse_shard(spec: str | None) -> tuple[int, int]:
 
 
 def store_name(backbone_fp: dict | None, layers: tuple[int, ...] | None, image_size: int | None, dtype: str | None,
-               frames: int | None = None) -> str:
-    """`<config>-<weights>_<layers>_<size>px_<dtype>[_img<S>px].zarr`; image-only (no backbone): `images_<S>px.zarr`.
-    `frames` = S of the stored frames, None without."""
+               frames: int | None = None, extra_views: list[str] = ()) -> str:
+    """`<config>-<weights>_<layers>_<size>px_<dtype>[_img<S>px][_xv<n>-<hash>].zarr`; image-only (no backbone):
+    `images_<S>px[_xv<n>-<hash>].zarr`. `frames` = S of the stored frames, None without; `extra_views` the
+    re-rendered views whose copies of the demos it holds (`_xv<n>-<8 hex of their names>`)."""
+    xv = ""
+    if extra_views:
+        import hashlib
+        xv = f"_xv{len(extra_views)}-" + hashlib.sha256("\n".join(extra_views).encode()).hexdigest()[:8]
     if backbone_fp is None:
-        return f"images_{frames}px.zarr"
+        return f"images_{frames}px{xv}.zarr"
     from policy.backbones import weights_tag
     img = f"_img{frames}px" if frames else ""
     if backbone_fp["config"] == "oracle":   # one layer, no weights: `oracle-v2_126px_fp16.zarr`
         return f"oracle-{weights_tag(backbone_fp['weights'])}_{image_size}px_{dtype}{img}.zarr"
     presets = {(4, 11, 17, 23): "even4", (20, 21, 22, 23): "last4", (23,): "last1", tuple(range(24)): "all"}
     ltag = presets.get(tuple(layers), "L" + "-".join(map(str, layers)))
-    return f"{backbone_fp['config']}-{weights_tag(backbone_fp['weights'])}_{ltag}_{image_size}px_{dtype}{img}.zarr"
+    return f"{backbone_fp['config']}-{weights_tag(backbone_fp['weights'])}_{ltag}_{image_size}px_{dtype}{img}{xv}.zarr"
 
 
 # ---- sources --------------------------------------------------------------------------------------
-def collect_demos(suite: str, data: Path, tasks_spec: str) -> SourceDemos:
+def collect_demos(suite: str, data: Path, tasks_spec: str, extra_views: list[str] = ()) -> SourceDemos:
+    """The requested tasks' demos, then (`extra_views`) every one of them again per view, seen from the
+    view's re-rendered agentview file (formats/demos.view_path), which must exist."""
     files = list_demo_files(data)
     wanted = {t.name: t for t in parse_tasks(suite, tasks_spec)}
     known = {t.name for t in list_tasks(suite)}
@@ -171,6 +193,13 @@ def collect_demos(suite: str, data: Path, tasks_spec: str) -> SourceDemos:
         chosen.append(f)
     if not refs:
         raise FileNotFoundError(f"{data}: no demo files for the requested tasks ({tasks_spec})")
+    own = list(refs)
+    for view in extra_views:
+        for f in chosen:
+            if not view_path(f, view).is_file():
+                raise FileNotFoundError(f"{view_path(f, view)}: no re-rendered view {view!r} of {f.name} "
+                                        f"(make render VIEWS={view} writes it)")
+        refs += [DemoRef(r.task_index, r.file, r.key, r.length, view=view) for r in own]
     return SourceDemos(chosen, refs, task_meta, size)
 
 
@@ -192,7 +221,9 @@ def request_record(cfg: FeaturesConfig, data: Path) -> dict:
     `images` is the stored frame size (None: no frames)."""
     files = list_demo_files(data)
     tok = wants_tokens(cfg)
-    return {"backbone": str(cfg.backbone) if tok else NO_BACKBONE, "weights": backbone_identity(cfg) if tok else None,
+    views = extra_view_names(cfg)
+    extra = {v: {f.name: file_stats(view_path(f, v)) for f in files if view_path(f, v).is_file()} for v in views} or None
+    return {"extra_views": extra, "backbone": str(cfg.backbone) if tok else NO_BACKBONE, "weights": backbone_identity(cfg) if tok else None,
             "layers": str(cfg.layers) if tok else None,
             "dtype": cfg.dtype if tok else None, "image_size": cfg.image_size if tok else None,
             "images": cfg.policy_image_size if cfg.images else None,
@@ -252,6 +283,12 @@ def load_demo(folder: Path, ref: DemoRef, image_size: int | None, source_size: i
     with DemoFile(path) as df:
         d = df.demo(ref.key)
     where = f"{path}: {ref.key}"
+    if ref.view:      # the same demo seen from a re-rendered view: its agentview frames replaced
+        seen = view_frames(path, ref.view, ref.key)
+        if seen.shape != d.agentview.shape:
+            raise ValueError(f"{view_path(path, ref.view)}: {ref.key} has frames {seen.shape}, the demo's agentview "
+                             f"{d.agentview.shape}; render it again (make render) at the demos' size")
+        d.agentview = seen
     if len(d) != ref.length:
         raise ValueError(f"{where} has {len(d)} steps, the store expects {ref.length} (file changed?)")
     if not np.isfinite(d.actions).all():
@@ -325,7 +362,7 @@ def open_store(cfg: FeaturesConfig, suite: str, data: Path, src: SourceDemos, mo
         "code_version": code_version(), "created": now_iso(),
     }
     frames = cfg.policy_image_size if cfg.images else None
-    name = store_name(tok["backbone"], tok["layers"], tok["image_size"], tok["dtype"], frames)
+    name = store_name(tok["backbone"], tok["layers"], tok["image_size"], tok["dtype"], frames, extra_view_names(cfg))
     out = Path(cfg.out) if cfg.out else store_path(suite, name, cfg.artifacts)
     lang = embed_instructions([t["instruction"] for t in src.tasks])
     for t in src.tasks:  # privileged object-state layout, for the POLICY=state control (sims/libero/privileged.py)
@@ -455,7 +492,7 @@ def run(cfg: FeaturesConfig, progress: bool = True) -> FeaturesResult:
         print(f"features: {done_store.path} is complete ({len(done_store.lengths)} demos, "
               f"{int(done_store.lengths.sum())} timesteps) for this request; nothing to do")
         return FeaturesResult(done_store.path, 0, 0, 0.0, 0.0)
-    src = collect_demos(suite, data, cfg.tasks)
+    src = collect_demos(suite, data, cfg.tasks, extra_view_names(cfg))
     model, device = build_backbone(cfg) if wants_tokens(cfg) else (None, "none (image-only store)")
     store = open_store(cfg, suite, data, src, model)
     done = store.done_flags()

@@ -20,6 +20,10 @@ simulator, next to two controls:
     information without VGGT's weights;
   * `evo0` (opt-in): Evo-0 BAKU, BAKU's encoder with the random-weight backbone's final-layer tokens
     fused in by cross-attention (a third store: those tokens and the frames); BAKU's steps and batch;
+  * `baku_views` (opt-in, LIBERO): BAKU trained on the demos seen from `--baku-extra-views` more cameras too
+    (drawn once like the pretraining cameras, none within 10 degrees of an evaluation view; the demos'
+    states re-rendered there, `make render`): the data-augmentation answer to a moving camera; BAKU's
+    recipe, steps and batch;
   * `oracle` (opt-in): the GeoAware policy on the ORACLE backbone (policy/backbones/oracle.py: the
     simulator's depth, segmentation and cameras as tokens, re-rendered from the demos' states and
     rendered live in evaluation): the geometry ceiling of the token path, a DIAGNOSTIC like the state
@@ -87,10 +91,10 @@ CONTROLS = ("state", "blind")
 # ORACLE_GAP of the state control (and above the blind control), issue 37.
 TARGETS = {"state": 0.80, "baku": 0.50}
 ORACLE_GAP = 0.15
-POLICIES = ("state", "blind", "geoaware", "geoaware_random", "oracle", "baku", "evo0")
+POLICIES = ("state", "blind", "geoaware", "geoaware_random", "oracle", "baku", "evo0", "baku_views")
 # the oracle row is the GeoAware policy on the oracle backbone's store; geoaware_random the GeoAware policy on
 # the random-init twin of --backbone (same architecture, random weights: the method's floor)
-TRAINS_AS = {"oracle": "geoaware", "geoaware_random": "geoaware"}
+TRAINS_AS = {"oracle": "geoaware", "geoaware_random": "geoaware", "baku_views": "baku"}
 
 
 def random_weight_policies(cfg) -> tuple[str, ...]:
@@ -105,9 +109,10 @@ def policy_label(policy: str, backbone: str) -> str:
     if policy == "evo0" and not is_random_backbone(backbone):
         return f"Evo-0 BAKU (BAKU's encoder + pretrained {Path(str(backbone)).parent.name} final-layer tokens, cross-attention)"
     return POLICY_LABEL[policy]
-FRAME_POLICIES = ("baku", "evo0")   # train their own image encoder: BAKU's steps, batch and frame size
+FRAME_POLICIES = ("baku", "evo0", "baku_views")   # train their own image encoder: BAKU's steps, batch and frame size
 POLICY_LABEL = {"geoaware": "GeoAware (vision, random-weight vggt-tiny)",
                 "baku": "BAKU (ResNet-18 + FiLM trained from scratch on frames)",
+                "baku_views": "BAKU trained on the demos seen from extra drawn cameras too (view augmentation)",
                 "evo0": "Evo-0 BAKU (BAKU's encoder + random-weight vggt-tiny final-layer tokens, cross-attention)",
                 "geoaware_random": "GeoAware on the backbone's random-init twin (RANDOM WEIGHTS: the method's floor)",
                 "oracle": "oracle (GeoAware on the oracle backbone: privileged simulator geometry, the geometry ceiling, DIAGNOSTIC)",
@@ -143,6 +148,7 @@ class LearnCheckConfig:
     baku_lr: Optional[float] = field(default=None, metadata={"help": "peak learning rate of BAKU and Evo-0 BAKU (default: lr)"})
     baku_schedule: str = field(default="constant", metadata={"help": "learning-rate schedule of BAKU and Evo-0 BAKU: constant (BAKU's) or cosine (linear warm-up over baku_warmup steps, then cosine decay to 0)"})
     baku_warmup: int = field(default=500, metadata={"help": "warm-up steps of baku_schedule cosine"})
+    baku_extra_views: int = field(default=4, metadata={"help": "baku_views: how many extra cameras the demos are re-rendered at (drawn once, seeded, like the pretraining cameras: sims/libero/multiview.draw_views, none within 10 degrees of an evaluation view)"})
     baku_image_size: int = field(default=64, metadata={"help": "frame size of BAKU and Evo-0 BAKU (64: a step costs 0.42 s at batch 32 on 2 cores against 1.3 s at the paper's 128, so 3.3x the steps fit the budget; README)"})
     state_steps: Optional[int] = field(default=None, metadata={"help": "training steps of each control (default: --steps; at 4000 the state control solved 70% of the held-out wide placements after the reset fix, at 8000 95%; README)"})
     proj_norm: str = field(default="none", metadata={"help": "token normalisation before the projector's conv of the token policies (geoaware, oracle): none (the paper's) or layernorm (per layer, as VGGT's own heads)"})
@@ -214,12 +220,28 @@ class Stages:
         return self(name, lambda: run(FeaturesConfig(suite=self.suite, tasks=tasks, backbone=backbone,
                                                            artifacts=str(self.root)), progress=progress).path)
 
-    def frames(self, tasks: str, size: int, progress: bool) -> Path:
-        """An image-only store (both views' frames at `size`) for policies that train their encoder."""
+    def frames(self, tasks: str, size: int, progress: bool, extra_views: str = "") -> Path:
+        """An image-only store (both views' frames at `size`) for policies that train their encoder; with
+        `extra_views`, every demo again as seen from each of those re-rendered views (`views`)."""
         from .features import FeaturesConfig, run
-        return self("frames", lambda: run(FeaturesConfig(suite=self.suite, tasks=tasks, backbone="none", images=True,
-                                                         policy_image_size=size, artifacts=str(self.root)),
-                                          progress=progress).path)
+        return self("frames views" if extra_views else "frames",
+                    lambda: run(FeaturesConfig(suite=self.suite, tasks=tasks, backbone="none", images=True,
+                                               policy_image_size=size, extra_views=extra_views, artifacts=str(self.root)),
+                                progress=progress).path)
+
+    def views(self, tasks: str, views: list) -> str:
+        """The demos' agentview re-rendered at `views` (make render: one file per task and view, next to the
+        demos; finished files are kept); returns their names for `frames(extra_views=)`."""
+        from formats.demos import demo_path
+        from sims.suites import parse_tasks
+        from .paths import demos_dir
+        from .render import render_file
+
+        def run():
+            for t in parse_tasks(self.suite, tasks):
+                render_file(demo_path(demos_dir(self.suite, self.root), t.name), self.suite, views, progress=False)
+        self("render views", run)
+        return ",".join(v.name for v in views)
 
     def oracle(self, tasks: str, progress: bool) -> Path:
         """The oracle backbone's store: the demos' states re-rendered as geometry tokens (a DIAGNOSTIC)."""
@@ -314,6 +336,11 @@ def check_config(cfg: LearnCheckConfig) -> list[str]:
     policies = [p.strip() for p in cfg.policies.split(",") if p.strip()]
     if not policies or any(p not in POLICIES for p in policies):
         raise ValueError(f"policies {cfg.policies!r}: valid entries are {', '.join(POLICIES)}")
+    if "baku_views" in policies and cfg.suite != "object":
+        raise ValueError(f"policy baku_views draws its cameras from LIBERO's orbit family (sims/libero/multiview.py); "
+                         f"suite {cfg.suite!r} has none: valid suites for it: object")
+    if "baku_views" in policies and cfg.baku_extra_views < 1:
+        raise ValueError(f"baku_extra_views must be >= 1 for policy baku_views, got {cfg.baku_extra_views}")
     if "geoaware_random" in policies and is_random_backbone(cfg.backbone):
         raise ValueError(f"policy geoaware_random (the random-init twin of --backbone) needs a pretrained --backbone "
                          f"file; {cfg.backbone!r} has random weights already (that is the geoaware row)")
@@ -394,6 +421,9 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     stores = {p: store for p in policies}
     if "baku" in policies:
         stores["baku"] = stages.frames(cfg.tasks, cfg.baku_image_size, progress)
+    if "baku_views" in policies:
+        names = stages.views(cfg.tasks, drawn_views(cfg, root))
+        stores["baku_views"] = stages.frames(cfg.tasks, cfg.baku_image_size, progress, extra_views=names)
     if "evo0" in policies:
         stores["evo0"] = stages.fused(cfg.tasks, cfg.backbone, cfg.baku_image_size, progress)
     if "oracle" in policies:
@@ -432,6 +462,29 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     plot_losses({p: d / "metrics.jsonl" for p, d in runs.items() if (d / "metrics.jsonl").is_file()}, root / "curves.png",
                 "learn-check training curves")
     return write_report(cfg, root, store, runs, evals, stages.times, argv, fits, analyses)
+
+
+def drawn_views(cfg: LearnCheckConfig, root: Path) -> list:
+    """baku_views' `baku_extra_views` cameras: drawn once, seeded (`--seed`), from the pretraining cameras' orbit
+    family with its held-out rule (sims/libero/multiview.draw_views: none within 10 degrees of a named
+    evaluation view), in the first task's scene; kept in <root>/extra_views.json so every later stage and
+    rerun uses the same cameras."""
+    import numpy as np
+    from sims.views import View
+    path = root / "extra_views.json"
+    if path.is_file():
+        rec = json.loads(path.read_text())
+        if rec["n"] == cfg.baku_extra_views and rec["seed"] == cfg.seed:
+            return [View(**v) for v in rec["views"]]
+    from sims.libero.multiview import draw_views
+    from sims.suites import make_env, parse_tasks
+    with make_env(cfg.suite, parse_tasks(cfg.suite, cfg.tasks)[0], rgb=False) as env:
+        env.reset(0)
+        views = draw_views(env, np.random.default_rng([cfg.seed, 17]), cfg.baku_extra_views)
+    write_json(path, {"n": cfg.baku_extra_views, "seed": cfg.seed, "views": [asdict(v) for v in views],
+                      "rule": "sims/libero/multiview.draw_views: the orbit family of the pretraining cameras, none within "
+                              "10 degrees (azimuth and elevation) of a named evaluation view"})
+    return views
 
 
 REUSE_MUST_MATCH = ("seed", "loss", "lr", "batch", "views", "episodes", "max_steps", "suite", "protocol", "tasks", "n", "noise")
@@ -602,6 +655,11 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
                   + f", augmentation {r['aug']}") if policy in FRAME_POLICIES else ""
         if policy in TOKEN_POLICIES:
             recipe += f", projector token norm {cfg.proj_norm}"
+        if policy == "baku_views":
+            extra = json.loads((root / "extra_views.json").read_text())["views"]
+            s["extra_views"] = [v["name"] for v in extra]
+            recipe += (f", trained on the demos at `original` and at {len(extra)} extra cameras ("
+                       + "; ".join(f"`{v['name']}`" for v in extra) + ": `extra_views.json`)")
         s["batch"] = batch
         lines.append(f"* {policy_label(policy, cfg.backbone)}: {s['steps']} steps, batch {batch}{recipe}, MLP head ({cfg.loss.upper()} loss), train loss {s['train_loss_first']:.4f} -> "
                      f"{s['train_loss_last']:.4f}" + (f", validation {s['val_loss_last']:.4f}" if s["val_loss_last"] else "")

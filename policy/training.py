@@ -87,14 +87,22 @@ class StopSignal:
 
 # ---- pieces ---------------------------------------------------------------------------------------
 def split_demos(store: FeatureStore, val_frac: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per task, hold out round(val_frac * n) demos (at least 1 when the task has 2+ and val_frac > 0)."""
+    """Per task, hold out round(val_frac * n) demos (at least 1 when the task has 2+ and val_frac > 0). A demo
+    seen from a re-rendered view (a store built with extra views) goes where the demo itself goes: the
+    validation loss never scores a trajectory the policy trained on from another camera."""
     rng = np.random.default_rng([seed, 7])
+    own = np.array([not d.view for d in store.demos], dtype=bool)
     train, val = [], []
     for k in np.unique(store.task_index):
-        ids = rng.permutation(np.flatnonzero(store.task_index == k))
+        ids = rng.permutation(np.flatnonzero((store.task_index == k) & own))
         n_val = 0 if val_frac <= 0 or len(ids) < 2 else max(1, int(round(val_frac * len(ids))))
         val += ids[:n_val].tolist()
         train += ids[n_val:].tolist()
+    if not own.all():
+        held = set(val)
+        where = {(store.demos[i].file, store.demos[i].key): i in held for i in np.flatnonzero(own)}
+        for i in np.flatnonzero(~own):
+            (val if where[(store.demos[i].file, store.demos[i].key)] else train).append(int(i))
     return np.sort(train), np.sort(val)
 
 

@@ -229,6 +229,7 @@ MARKS = {
         "test_state_policy_trains_without_tokens_and_normalises_its_input": "slow",
         "test_learn_check_end_to_end_small": "subprocess slow",             # run_alone trainings, eval
         "test_learn_check_trains_baku_and_evo0_on_their_own_stores": "subprocess slow",
+        "test_baku_views_trains_baku_on_the_demos_seen_from_drawn_cameras_too": "subprocess slow",
         "test_make_demo_smoke_run_end_to_end_small": "subprocess slow",
     },
     "test_lerobot": {

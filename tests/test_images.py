@@ -144,3 +144,58 @@ def test_rerun_on_a_finished_image_store_is_quick_and_imports_no_torch(image_sto
     torch_in, cv2_in, _ = r.stdout.strip().splitlines()[-1].split()
     assert (torch_in, cv2_in) == ("False", "False")
     assert time.perf_counter() - t0 < 30    # ~2-3 s here; generous for a loaded 2-core machine
+
+
+def write_view_file(demo_file, view: str, frames: dict) -> None:
+    """A view file laid out as make render writes it (data/<demo>/obs/agentview_rgb, the image convention)."""
+    import h5py
+    from common.conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, upright
+    from formats.demos import view_path
+    p = view_path(demo_file, view)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(p, "w") as h:
+        d = h.create_group("data")
+        d.attrs["macros_image_convention"] = IMAGE_CONVENTION
+        for k, imgs in frames.items():
+            d.create_dataset(f"{k}/obs/{HDF5_IMAGE_KEY['agentview']}", data=upright(imgs))
+
+
+def test_extra_views_add_every_demo_seen_from_each_rerendered_view(cache_demo_dir, tmp_path):
+    """EXTRA_VIEWS=<view>: the store holds the 6 demos, then the 6 again with their agentview frames read from
+    the view's file (here made-up frames, 255 - the demo's, so that they can be told apart), resized as the
+    demos' own; wrist frames, actions and proprio are the demo's. The store has its own name (never the plain
+    store's), the training split keeps each copy with its demo, and a missing view file or an oracle backbone
+    is a one-line error."""
+    import shutil
+
+    from pipeline.features import check_config, resolved
+    from policy.preprocess import policy_frames
+    from policy.training import split_demos
+    data = tmp_path / "demos"
+    shutil.copytree(cache_demo_dir, data)
+    f = next(data.glob("*_demo.hdf5"))
+    view = "yaw=30,elev=10"
+    with DemoFile(f) as df:
+        own = {k: df.demo(k) for k in df.keys}
+    write_view_file(f, view, {k: 255 - d.agentview for k, d in own.items()})
+    kw = dict(suite="object", data=str(data), backbone="none", images=True, policy_image_size=64, artifacts=str(tmp_path))
+    plain = FeatureStore(run(FeaturesConfig(**kw), progress=False).path)
+    s = FeatureStore(run(FeaturesConfig(**kw, extra_views=view), progress=False).path)
+    assert s.path != plain.path and "_xv1-" in s.path.name and s.path.name.startswith("images_64px")
+    assert [d.view for d in s.demos] == [""] * 6 + [view] * 6 and s.done_flags().all()
+    for i in range(6):
+        a, b = s.demos[i], s.demos[6 + i]
+        assert (a.file, a.key, a.length, a.task_index) == (b.file, b.key, b.length, b.task_index)
+        T, d = a.length, own[a.key]
+        assert np.array_equal(s.images[6 + i, :T], policy_frames(255 - d.agentview, d.wrist, 64))
+        assert np.array_equal(s.images[i, :T], plain.images[i, :T])
+        for name in ("actions", "proprio"):
+            assert np.array_equal(s.root[name][6 + i], s.root[name][i])
+    train, val = split_demos(s, 0.34, 0)
+    assert len(val) == 4 and all((i in val) == (6 + i in val) for i in range(6))
+    assert [list(x) for x in split_demos(plain, 0.34, 0)] == [[i for i in train if i < 6], [i for i in val if i < 6]]
+    with pytest.raises(FileNotFoundError, match=r"no re-rendered view 'unseen_left' of .*make render VIEWS=unseen_left") as e:
+        run(FeaturesConfig(**kw, extra_views="unseen_left"), progress=False)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match="extra_views with backbone oracle"):
+        check_config(resolved(FeaturesConfig(suite="object", backbone="oracle", extra_views=view)))

@@ -232,6 +232,43 @@ def test_learn_check_trains_baku_and_evo0_on_their_own_stores(cache_demo_dir, tm
     assert summary["policies"]["evo0"]["steps"] == 2 and "Evo-0 BAKU" in text and "no target (random weights)" in text
 
 
+def test_baku_views_trains_baku_on_the_demos_seen_from_drawn_cameras_too(cache_demo_dir, tmp_path, object_env):
+    """POLICY=baku_views: the extra cameras are drawn once (extra_views.json, kept for reruns) by the pretraining
+    cameras' rule, none within 10 degrees of an evaluation view; the demos are re-rendered there (make render's
+    files, next to the demos), and BAKU's recipe trains on a store of the demos at `original` and at each drawn
+    camera (twice the demos for one camera), then evaluates as BAKU does. Suites without LIBERO's orbit family
+    and baku_extra_views < 1 are refused."""
+    from formats.demos import view_path
+    from pipeline.learn_check import LearnCheckConfig, check_config, run_check
+    from sims.libero.multiview import check_camera_held_out, reference_angles
+    from sims.views import View
+    root = tmp_path / "learn-check" / "fixed"
+    shutil.copytree(cache_demo_dir, root / "demos" / "object")
+    cfg = LearnCheckConfig(protocol="fixed", tasks="0", n=6, policies="blind,baku_views", baku_extra_views=1, state_steps=2,
+                           baku_steps=2, baku_batch=2, baku_image_size=32, views="original", episodes=1, max_steps=2,
+                           workers=1, artifacts=str(tmp_path))
+    text = run_check(cfg, [], progress=False).read_text()
+    summary = json.loads((root / "summary.json").read_text())
+    drawn = json.loads((root / "extra_views.json").read_text())["views"]
+    assert len(drawn) == 1 and summary["policies"]["baku_views"]["extra_views"] == [drawn[0]["name"]]
+    view = View(**drawn[0])
+    assert check_camera_held_out(object_env, view, reference_angles(object_env)) is None
+    assert view_path(next((root / "demos" / "object").glob("*_demo.hdf5")), view.name).is_file()
+    ck = load_checkpoint(root / summary["policies"]["baku_views"]["run"] / "last.pt")
+    store = FeatureStore(ck["store"])
+    assert ck["inputs"] == ["images"] and ck["train_config"]["policy"] == "baku" and "_xv1-" in store.path.name
+    assert [d.view for d in store.demos] == [""] * 6 + [view.name] * 6
+    assert summary["policies"]["baku_views"]["run"].endswith("learncheck_baku_views_mlp-l1_32px_b2_s0_2")
+    assert "BAKU trained on the demos seen from extra drawn cameras too" in text and f"`{view.name}`" in text
+    assert "render views" in summary["minutes"] and "frames views" in summary["minutes"]
+    run_check(cfg, [], progress=False)                                   # a rerun: the same cameras, nothing redrawn
+    assert json.loads((root / "extra_views.json").read_text())["views"] == drawn
+    with pytest.raises(ValueError, match="policy baku_views draws its cameras from LIBERO's orbit family"):
+        check_config(LearnCheckConfig(suite="calvin", policies="blind,baku_views"))
+    with pytest.raises(ValueError, match="baku_extra_views must be >= 1 for policy baku_views, got 0"):
+        check_config(LearnCheckConfig(policies="blind,baku_views", baku_extra_views=0))
+
+
 def test_state_control_refuses_a_store_without_finite_object_states(tiny_store, tmp_path):
     """Demos without simulator states (imported from LeRobot: NaN placeholders) cannot train POLICY=state."""
     import zarr
