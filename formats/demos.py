@@ -28,7 +28,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from common.conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, upright
+from common.conventions import HDF5_IMAGE_KEY, IMAGE_CONVENTION, MOVABLE_CAMERA, upright
 from common.files import atomic_path
 
 DEMO_SUFFIX = "_demo.hdf5"
@@ -91,7 +91,7 @@ def view_frames(demo_file: str | Path, view_name: str, key: str) -> np.ndarray:
     f = _open(path)
     try:
         d = f["data"] if "data" in f else None
-        name = f"{key}/obs/{HDF5_IMAGE_KEY['agentview']}"
+        name = f"{key}/obs/{HDF5_IMAGE_KEY[MOVABLE_CAMERA]}"   # the camera make render moves
         if d is None or name not in d:
             raise ValueError(f"{path}: missing key 'data/{name}' (a view file of another demo file?)")
         return upright(d[name][()], _str(d.attrs.get("macros_image_convention", IMAGE_CONVENTION)))
