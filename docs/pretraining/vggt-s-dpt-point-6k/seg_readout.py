@@ -44,4 +44,5 @@ for run in runs:
     print(Path(run).name, res[Path(run).name], round(time.time() - t), "s", flush=True)
 print("true segmentation", res["true segmentation"])
 print("mean predictor", float(np.linalg.norm(xy[te] - xy[tr].mean(0), axis=1).mean() * 100))
-json.dump(res, open(Path(__file__).with_name("seg_readout.json"), "w"), indent=1)
+out = Path(__file__).with_name("seg_readout.json")          # earlier runs' rows kept, these runs' replaced
+json.dump({**(json.loads(out.read_text()) if out.exists() else {}), **res}, open(out, "w"), indent=1)
