@@ -1,7 +1,8 @@
 """`make backbone-eval BACKBONE=<run folder or aggregator file> [VIEWS=..] [N=..]`: what a pretrained backbone
 knows of geometry, on scenes and cameras it never saw.
 
-Held-out data (rendered once into $ARTIFACTS/pretrain/eval_sets/, atomic per scene): the learning check's
+Held-out data (rendered once into $ARTIFACTS/pretrain/eval_sets/, atomic per scene, at the pretraining data's image
+size: eval_sets_<size>px/ when it is not 126 px): the learning check's
 two tasks (object 0 and 1, kept out of the pretraining sets) at N wide placements each; each scene a set
 of 4 views: the agentview at `original`, the wrist camera, and two of the named evaluation views VIEWS
 (default unseen_left, unseen_right, unseen_high, in turn), which no pretraining camera comes within 10
@@ -21,6 +22,7 @@ writes backbone_eval.json and backbone_eval.png (input / true depth / predicted 
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,17 +57,17 @@ class BackboneEvalConfig:
 # ---- held-out scenes -------------------------------------------------------------------------------------
 def eval_scene(item: tuple) -> dict:
     """One held-out scene (pool worker): its set, the target's (x, y), the oracle's tokens."""
-    (suite, task, name, seed, pair), folder = item
+    (suite, task, name, seed, pair), folder, size = item
     from policy.backbones.oracle import VERSION, oracle_tokens
     from sims.libero import multiview as mv
     from sims.libero.placement import reset
     from sims.pool import EnvSpec
     from sims.pool import env as pool_env
-    env = pool_env(EnvSpec(suite, task, image_size=126, hard_reset=False, options=(("rgb", False),)))
+    env = pool_env(EnvSpec(suite, task, image_size=size, hard_reset=False, options=(("rgb", False),)))
     reset(env, "wide", seed)
     state = env.sim_state().copy()
-    s = mv.render_set(env, state, ["original", mv.WRIST, *pair], 126)
-    oracle = oracle_tokens(env.render_geometry(state, 126))
+    s = mv.render_set(env, state, ["original", mv.WRIST, *pair], size)
+    oracle = oracle_tokens(env.render_geometry(state, size))
     inner = env._env.env                   # the target's table position: its body's (x, y)
     name0 = env.objects_of_interest[0]
     from sims.geometry import owner_of
@@ -91,21 +93,34 @@ def parse_views(spec: str) -> list[str]:
     return views
 
 
-def held_out_scenes(cfg: BackboneEvalConfig) -> list[Path]:
+def data_size(data: str | Path) -> int:
+    """The image size of a pretraining data folder (its data.json; 126 when it has none): the held-out scenes
+    are rendered at the size the model trained at."""
+    meta = Path(data) / "data.json"
+    return int(json.loads(meta.read_text()).get("size", 126)) if meta.exists() else 126
+
+
+def eval_folder(artifacts: str | None, size: int) -> Path:
+    """$ARTIFACTS/pretrain/eval_sets (126 px) or eval_sets_<size>px: scenes of two sizes never mix."""
+    root = artifacts_root(artifacts) / "pretrain"
+    return root / ("eval_sets" if size == 126 else f"eval_sets_{size}px")
+
+
+def held_out_scenes(cfg: BackboneEvalConfig, size: int = 126) -> list[Path]:
     from tqdm import tqdm
 
     from sims.pool import SimPool
     from sims.suites import list_tasks
     views = parse_views(cfg.views)
     pairs = [(views[i % len(views)], views[(i + 1) % len(views)]) for i in range(len(views))]
-    folder = artifacts_root(cfg.artifacts) / "pretrain" / "eval_sets"
+    folder = eval_folder(cfg.artifacts, size)
     jobs = []
     for suite, tasks in parse_held_out(cfg.held_out).items():
         names = list_tasks(suite)
         for t in sorted(tasks):
             for i in range(cfg.n):
                 seed = cfg.first + i
-                jobs.append(((suite, t, names[t].name, seed, pairs[i % len(pairs)]), str(folder)))
+                jobs.append(((suite, t, names[t].name, seed, pairs[i % len(pairs)]), str(folder), size))
     paths = [folder / j[0][0] / f"{j[0][2]}_{j[0][3]}.npz" for j in jobs]
     todo = [j for j, p in zip(jobs, paths) if not current(p)]
     if todo:
@@ -242,7 +257,9 @@ def run(cfg: BackboneEvalConfig) -> Path:
     parse_views(cfg.views)
     folder = resolve_run(cfg.backbone)
     model, spec = load_pretrained(folder)
-    paths = held_out_scenes(cfg)
+    data = data_dir(cfg.data, cfg.artifacts)
+    size = data_size(data)
+    paths = held_out_scenes(cfg, size)
     scenes = load_scenes(paths)
     N = len(paths)
     rng = np.random.default_rng(0)
@@ -265,7 +282,6 @@ def run(cfg: BackboneEvalConfig) -> Path:
     result["random_init"] = {**measure(rpred, scenes["views"]), **probe_error(rpred["tokens"], scenes["xy"], train_idx, test_idx),
                              "note": note}
     depths["random init"] = rpred["depth"].numpy()
-    data = data_dir(cfg.data, cfg.artifacts)
     triv = trivial(data, scenes, spec.n_classes, model.cfg.patch_size)
     tpred = {**{k: pred[k] for k in ("gt_pose", "gt_depth", "valid", "gt_seg")}, **triv}
     result["trivial"] = {**measure(tpred, scenes["views"]), "probe_err_cm": result["model"]["probe_mean_cm"],
@@ -275,7 +291,7 @@ def run(cfg: BackboneEvalConfig) -> Path:
     result["oracle"] = {**probe_error(scenes["oracle"], scenes["xy"], train_idx, test_idx),
                         "note": "the oracle backbone's tokens (simulator geometry, privileged) through the same probe"}
     result["meta"] = {"backbone": relative(folder, cfg.artifacts), "config": spec.config, "steps": spec.steps, "data_digest": spec.data_digest,
-                      "scenes": N, "probe_train": len(train_idx), "probe_test": len(test_idx), "views": cfg.views,
+                      "scenes": N, "size": size, "probe_train": len(train_idx), "probe_test": len(test_idx), "views": cfg.views,
                       "held_out": cfg.held_out, "seconds": round(time.perf_counter() - t0, 1),
                       "units": "depth and translation in scene units (mean point distance 1, as VGGT), probe in cm"}
     out = Path(cfg.out).expanduser() if cfg.out else folder

@@ -332,6 +332,27 @@ def test_backbone_eval_writes_every_row_and_key(sets_dir, tmp_path):
         assert z["oracle"].shape == scenes["oracle"].shape[1:]
 
 
+def test_held_out_scenes_follow_the_pretraining_size(tmp_path):
+    """A model pretrained at 154 px is measured on 154 px scenes, in a folder of their own (126 px scenes are
+    never reused at another size); the size comes from the data folder's data.json."""
+    import json
+
+    from pipeline.backbone_eval import BackboneEvalConfig, data_size, eval_folder, held_out_scenes, load_scenes
+    data = tmp_path / "sets"
+    data.mkdir()
+    assert data_size(data) == 126                          # no data.json: the default
+    (data / "data.json").write_text(json.dumps({"size": 154}))
+    assert data_size(data) == 154
+    cfg = BackboneEvalConfig(backbone="unused", n=1, workers=1, artifacts=str(tmp_path), progress=False)
+    paths = held_out_scenes(cfg, 154)
+    assert all(p.parent.parent == eval_folder(str(tmp_path), 154) for p in paths) and len(paths) == 2
+    assert eval_folder(str(tmp_path), 154).name == "eval_sets_154px" and eval_folder(str(tmp_path), 126).name == "eval_sets"
+    scenes = load_scenes(paths)
+    assert scenes["rgb"].shape == (2, 4, 154, 154, 3) and scenes["depth"].shape == (2, 4, 154, 154)
+    assert scenes["oracle"].shape[-2] == 11 * 11          # one oracle token per 14 px patch of 154 px
+    assert np.isclose(scenes["K"][0, 0, 0, 2], 77.0)       # the principal point at the image centre
+
+
 @pytest.mark.parametrize("args, message", [
     (["pretrain-backbone", "--config", "vggt-xl"], "config 'vggt-xl': unknown; valid: vggt-1b, vggt-tiny, vggt-s, vggt-m"),
     (["pretrain-backbone", "--point-weight", "-1"], "point-weight -1.0: a loss weight must be >= 0"),
