@@ -33,7 +33,7 @@ from common.files import atomic_path, write_json
 
 from .config import parse
 from .paths import artifacts_root, relative
-from .pretrain import HELD_OUT, data_dir, parse_held_out
+from .pretrain import HELD_OUT, SIZE, data_dir, parse_held_out
 
 DEFAULT_VIEWS = "unseen_left,unseen_right,unseen_high"
 
@@ -94,19 +94,19 @@ def parse_views(spec: str) -> list[str]:
 
 
 def data_size(data: str | Path) -> int:
-    """The image size of a pretraining data folder (its data.json; 126 when it has none): the held-out scenes
+    """The image size of a pretraining data folder (its data.json; SIZE when it has none): the held-out scenes
     are rendered at the size the model trained at."""
     meta = Path(data) / "data.json"
-    return int(json.loads(meta.read_text()).get("size", 126)) if meta.exists() else 126
+    return int(json.loads(meta.read_text()).get("size", SIZE)) if meta.exists() else SIZE
 
 
 def eval_folder(artifacts: str | None, size: int) -> Path:
-    """$ARTIFACTS/pretrain/eval_sets (126 px) or eval_sets_<size>px: scenes of two sizes never mix."""
+    """$ARTIFACTS/pretrain/eval_sets (SIZE, 126 px) or eval_sets_<size>px: scenes of two sizes never mix."""
     root = artifacts_root(artifacts) / "pretrain"
-    return root / ("eval_sets" if size == 126 else f"eval_sets_{size}px")
+    return root / ("eval_sets" if size == SIZE else f"eval_sets_{size}px")
 
 
-def held_out_scenes(cfg: BackboneEvalConfig, size: int = 126) -> list[Path]:
+def held_out_scenes(cfg: BackboneEvalConfig, size: int = SIZE) -> list[Path]:
     from tqdm import tqdm
 
     from sims.pool import SimPool

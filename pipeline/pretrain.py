@@ -28,6 +28,7 @@ from .paths import artifacts_root
 
 SUITES = ("spatial", "object", "goal", "long")
 HELD_OUT = "object:0,1"      # the learning check's default tasks (pipeline/learn_check.SUITE_DEFAULTS)
+SIZE = 126                   # the sets' image size (px) by default: 9 x 9 patches of 14
 
 
 @dataclass
@@ -39,7 +40,7 @@ class PretrainDataConfig:
     states: int = field(default=6, metadata={"help": "sets per episode: the placement, then every STRIDE expert steps"})
     stride: int = field(default=20, metadata={"help": "expert steps between two sets of an episode"})
     views: int = field(default=4, metadata={"help": "views per set: agentview, wrist, then drawn cameras"})
-    size: int = field(default=126, metadata={"help": "image size (px), a multiple of 14"})
+    size: int = field(default=SIZE, metadata={"help": "image size (px), a multiple of 14"})
     seed: int = field(default=0, metadata={"help": "seed of the placements and cameras"})
     tasks: int = field(default=0, metadata={"help": "first N tasks of each suite only (0 = all)"})
     workers: int = field(default=2, metadata={"help": "simulator processes"})
