@@ -685,9 +685,11 @@ def write_report(cfg: LearnCheckConfig, root: Path, store: Path, runs: dict, eva
                   "ratio 1 = it moves as far as another scene; 95% intervals: the cosine's over frames, the ratio's by bootstrap):", "",
                   "| policy | view | cosine | invariance ratio |", "|---|---|---|---|", *emb]
     host = machine()
-    lines += ["", "Unseen-view numbers are reported as they come: random weights carry no geometric prior, so no "
-              "view invariance is expected from them.", "",
-              "Stage times (of the run that did the work; a stage found complete keeps them): "
+    random_seen = [p for p in res if p in random_weight_policies(cfg)]
+    if random_seen and len(views) > 1:
+        lines += ["", "Unseen-view numbers are reported as they come: random weights carry no geometric prior, so no "
+                  f"view invariance is expected from them ({', '.join(random_seen)})."]
+    lines += ["", "Stage times (of the run that did the work; a stage found complete keeps them): "
               + ", ".join(f"{k} {v / 60:.1f} min" for k, v in times.items())
               + f" (total {sum(times.values()) / 60:.1f} min, {host}).", "", "Training curves: `curves.png`.", ""]
     summary["machine"] = host
