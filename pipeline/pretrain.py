@@ -22,13 +22,14 @@ from pathlib import Path
 import numpy as np
 
 from common.files import atomic_path, write_json
+from policy.preprocess import BACKBONE_IMAGE_SIZE
 
 from .config import parse
 from .paths import artifacts_root
 
 SUITES = ("spatial", "object", "goal", "long")
 HELD_OUT = "object:0,1"      # the learning check's default tasks (pipeline/learn_check.SUITE_DEFAULTS)
-SIZE = 126                   # the sets' image size (px) by default: 9 x 9 patches of 14
+SIZE = BACKBONE_IMAGE_SIZE   # the sets' default image size: the size features and rollouts feed the backbone (126 px)
 
 
 @dataclass
