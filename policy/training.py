@@ -379,9 +379,13 @@ class Trainer:
         if not self.ckpt_path.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at {self.ckpt_path}")
         ck = load_checkpoint(self.ckpt_path)
-        fp = self.store.fingerprint
-        if ck["store_fingerprint"]["backbone"] != fp["backbone"] or ck["layers"] != fp["layers"]:
-            raise ValueError(f"--resume: {self.ckpt_path} was trained on another feature store")
+        fp, was = self.store.fingerprint, ck["store_fingerprint"]
+        if set(type(self.model).obs_keys) & {"tokens", "images"}:   # it reads the backbone's tokens or the frames
+            same, what = was["backbone"] == fp["backbone"] and ck["layers"] == fp["layers"], "another backbone or layers"
+        else:   # a control reads the demos' actions, proprio and state alone: any store of the same demo files serves
+            same, what = was.get("sources") == fp.get("sources"), "other demo files"
+        if not same:
+            raise ValueError(f"--resume: {self.ckpt_path} was trained on another feature store ({what})")
         self.model.load_state_dict(ck["model"])
         torch.set_rng_state(ck["rng"]["torch"])
         if self.device.type == "cuda" and ck["rng"].get("cuda") is not None:

@@ -354,3 +354,33 @@ def test_sigterm_to_the_cli_or_to_one_ddp_rank_stops_every_rank_at_one_checkpoin
     assert err.count(f"interrupted: training stopped by SIGTERM after step {step} of 100000") == ranks   # ranks agree
     if ranks == 1:
         assert p.returncode == 128 + signal.SIGTERM
+
+
+def test_a_control_resumes_from_any_store_of_its_demos_a_token_policy_only_from_its_own(tiny_store, cache_demo_dir,
+                                                                                          tmp_path):
+    """The controls read actions, proprio and state, no tokens: a learning check with another backbone in the
+    same folder resumes (or finds finished) the controls trained from the first backbone's store, with the
+    losses of the uninterrupted run; a GeoAware run refuses the other backbone's store, and a control refuses
+    a store of other demo files."""
+    import zarr
+
+    from pipeline.features import FeaturesConfig, run
+    other = run(FeaturesConfig(suite="object", data=str(cache_demo_dir), backbone="vggt-tiny", layers="0,1",
+                               out=str(tmp_path / "layers01.zarr"), batch=5), progress=False).path
+    assert FeatureStore(other).fingerprint["layers"] != FeatureStore(tiny_store).fingerprint["layers"]
+    full = train_run(tiny_store, tmp_path / "full", policy="state")
+    train_run(tiny_store, tmp_path / "part", policy="state", steps=6)
+    resumed = train_run(other, tmp_path / "part", policy="state", resume=True)
+    assert [x["train_loss"] for x in rows(full.parent)] == [x["train_loss"] for x in rows(resumed.parent)]
+    assert load_checkpoint(resumed)["step"] == 12
+    train_run(tiny_store, tmp_path / "geo", steps=6)
+    with pytest.raises(ValueError, match="trained on another feature store .another backbone or layers"):
+        train_run(other, tmp_path / "geo", resume=True)
+    moved = tmp_path / "other_demos.zarr"
+    shutil.copytree(tiny_store, moved)
+    g = zarr.open_group(str(moved), mode="r+")
+    fp = dict(g.attrs["fingerprint"])
+    fp["sources"] = {k: "0" * 64 for k in fp["sources"]}
+    g.attrs["fingerprint"] = fp
+    with pytest.raises(ValueError, match="trained on another feature store .other demo files"):
+        train_run(moved, tmp_path / "part", policy="state", resume=True)
