@@ -37,6 +37,7 @@ from formats.demos import DemoFile, list_demo_files, view_frames, view_path
 from common.files import file_stats, sha256_file
 from sims.suites import get_suite, list_tasks, parse_tasks, simulator
 
+from policy.weights_id import checkpoint_input_size
 from policy.preprocess import BACKBONE_IMAGE_SIZE, IMAGE_PREPROCESS_ID, POLICY_IMAGE_SIZE, policy_frames
 from common.conventions import ACTION_DIM, HDF5_IMAGE_KEY, VIEW_ORDER
 
@@ -58,7 +59,7 @@ class FeaturesConfig:
     layers: str = field(default="even4", metadata={"help": "even4, last4, last1, all, or 4,11,17,23"})
     dtype: str = field(default="fp16", metadata={"help": "fp16, bf16 or int8"})
     batch: int = field(default=16, metadata={"help": "frames per backbone forward"})
-    image_size: Optional[int] = field(default=None, metadata={"help": f"backbone input size (multiple of 14; default: the simulator's, LIBERO {BACKBONE_IMAGE_SIZE}, CALVIN 196)"})
+    image_size: Optional[int] = field(default=None, metadata={"help": f"backbone input size (multiple of 14; default: the size a backbone of make pretrain-backbone learnt at, else the simulator's, LIBERO {BACKBONE_IMAGE_SIZE}, CALVIN 196)"})
     images: bool = field(default=False, metadata={"help": "1: also store both views' uint8 frames at --policy-image-size (baselines that train their own image encoder)"})
     policy_image_size: Optional[int] = field(default=None, metadata={"help": f"size of the stored frames with --images 1 (default: the simulator's render size, BAKU's input: LIBERO {POLICY_IMAGE_SIZE}, CALVIN 200)"})
     extra_views: str = field(default="", metadata={"help": "views whose re-rendered agentview frames (make render VIEWS=..) join the store as more demos: every demo again, seen from each (view augmentation: the baku_views baseline); empty: none"})
@@ -94,7 +95,10 @@ def resolved(cfg: FeaturesConfig) -> FeaturesConfig:
     """The config with the suite's simulator's default sizes filled in (backbone input, stored frames)."""
     import dataclasses
     sim = simulator(cfg.suite)
-    return dataclasses.replace(cfg, image_size=sim.backbone_size if cfg.image_size is None else cfg.image_size,
+    size = cfg.image_size
+    if size is None and wants_tokens(cfg):
+        size = checkpoint_input_size(cfg.backbone)   # a backbone pretrained here: the size it learnt at
+    return dataclasses.replace(cfg, image_size=sim.backbone_size if size is None else size,
                                policy_image_size=sim.frame_size if cfg.policy_image_size is None else cfg.policy_image_size)
 
 

@@ -264,6 +264,8 @@ def test_resume_is_exact_and_the_saved_aggregator_loads_as_a_backbone(sets_dir, 
         assert torch.equal(bb(images), ma.aggregator(images, bb.layers))
     with pytest.raises(ValueError, match="does not match the vggt-s aggregator layout"):
         load_backbone(a / "aggregator.safetensors", "even4", device="cpu", config="vggt-s")
+    from policy.weights_id import checkpoint_input_size
+    assert checkpoint_input_size(a / "aggregator.safetensors") == SIZE      # the sets' size, recorded with the weights
 
 
 def test_init_from_starts_at_that_aggregator_and_old_runs_load_their_patch_head(sets_dir, tmp_path):
@@ -351,6 +353,31 @@ def test_held_out_scenes_follow_the_pretraining_size(tmp_path):
     assert scenes["rgb"].shape == (2, 4, 154, 154, 3) and scenes["depth"].shape == (2, 4, 154, 154)
     assert scenes["oracle"].shape[-2] == 11 * 11          # one oracle token per 14 px patch of 154 px
     assert np.isclose(scenes["K"][0, 0, 0, 2], 77.0)       # the principal point at the image centre
+
+
+def test_features_feed_a_pretrained_backbone_the_size_it_learnt_at(tmp_path):
+    """A checkpoint's safetensors metadata `image_size` (written by make pretrain-backbone) is make features'
+    default input size; --image-size still wins; a checkpoint without it, vggt-1b and random weights keep the
+    simulator's 126 px; a broken header or size is a one-line error naming the file."""
+    from safetensors.torch import save_file
+
+    from pipeline.features import FeaturesConfig, resolved
+    from policy.weights_id import checkpoint_input_size
+    w = {"x": torch.zeros(2)}
+    at182, plain, bad, junk = (tmp_path / f"{n}.safetensors" for n in ("at182", "plain", "bad", "junk"))
+    save_file(w, str(at182), metadata={"image_size": "182", "config": "vggt-s"})
+    save_file(w, str(plain), metadata={"config": "vggt-s"})
+    save_file(w, str(bad), metadata={"image_size": "180"})
+    junk.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00not json at all!")
+    size = lambda backbone, **kw: resolved(FeaturesConfig(suite="object", backbone=str(backbone), **kw)).image_size
+    assert checkpoint_input_size(at182) == 182 and size(at182) == 182
+    assert size(at182, image_size=126) == 126
+    for other in (plain, "vggt-1b", "random:vggt-s", tmp_path / "missing.safetensors"):
+        assert checkpoint_input_size(other) is None and size(other) == 126
+    with pytest.raises(ValueError, match=r"bad.safetensors: metadata image_size='180' is not a positive multiple of 14"):
+        size(bad)
+    with pytest.raises(ValueError, match=r"junk.safetensors: not a safetensors file"):
+        size(junk)
 
 
 @pytest.mark.parametrize("args, message", [

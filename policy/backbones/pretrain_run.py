@@ -24,6 +24,7 @@ import torch
 
 from common.files import atomic_path, write_json
 
+from ..weights_id import INPUT_SIZE_KEY
 from .pretraining import PretrainModel, Target, normalise, total_loss
 from .vggt import CONFIGS, VGGTConfig
 
@@ -296,6 +297,7 @@ class Pretrainer:
     def save_final(self, model: PretrainModel, step: int) -> None:
         from safetensors.torch import save_file
         meta = {"config": self.spec.config, "steps": str(step), "data_digest": self.sets.digest,
+                INPUT_SIZE_KEY: str(self.sets.rgb.shape[2]),   # the input size the backbone learnt at: features' default
                 "format": "VGGT aggregator (facebook/VGGT-1B key names), pretrained by geoaware make pretrain-backbone"}
         with atomic_path(self.out / WEIGHTS) as tmp:
             save_file(model.aggregator_state(), str(tmp), metadata=meta)
