@@ -498,6 +498,9 @@ def run(cfg: FeaturesConfig, progress: bool = True) -> FeaturesResult:
         return FeaturesResult(done_store.path, 0, 0, 0.0, 0.0)
     src = collect_demos(suite, data, cfg.tasks, extra_view_names(cfg))
     model, device = build_backbone(cfg) if wants_tokens(cfg) else (None, "none (image-only store)")
+    if model is not None and not is_oracle(model) and cfg.image_size > src.source_image_size:
+        print(f"NOTE: the backbone reads {cfg.image_size} px, the demos were rendered at {src.source_image_size} px: "
+              f"their frames are upsampled (render demos at >= {cfg.image_size} px, or pass --image-size)")
     store = open_store(cfg, suite, data, src, model)
     done = store.done_flags()
     mine = [i for i in range(len(src.demos)) if i % world == rank]

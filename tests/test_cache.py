@@ -67,6 +67,15 @@ def test_tokens_read_back_equal_tokens_computed_directly(fp16_store, demo_dir):
     assert np.allclose(np.asarray(s.root["proprio"][2, :10]), d.proprio)
 
 
+def test_a_backbone_input_larger_than_the_demos_render_is_said(fp16_store, demo_dir, tmp_path, capsys):
+    """The default 126 px fits the demos' 128 px frames: no note; 140 px upsamples them: one NOTE naming both."""
+    run(cfg(demo_dir, tmp_path / "a.zarr", tasks="0"), progress=False)
+    assert "upsampled" not in capsys.readouterr().out
+    run(cfg(demo_dir, tmp_path / "b.zarr", tasks="0", image_size=140), progress=False)
+    out = capsys.readouterr().out
+    assert "NOTE: the backbone reads 140 px, the demos were rendered at 128 px" in out and out.count("upsampled") == 1
+
+
 def test_chunk_targets_and_masks_at_episode_end(fp16_store, demo_dir):
     b = TimestepBatches(fp16_store, batch_size=3, chunk=10)
     with DemoFile(next(demo_dir.glob("*.hdf5"))) as f:
