@@ -115,6 +115,8 @@ class TaskRun:
         if self.out.is_file():
             with DemoFile(self.out) as df:
                 self.existing = len(df)
+                if df.keys:
+                    self._check_size(df.frame_shape(df.keys[0])[0])
                 if self.existing >= self.n:
                     self.complete = True
                     return
@@ -152,6 +154,12 @@ class TaskRun:
             raise ValueError(f"{self.out}: data/{key} was made with seed / noise / placement {(seed, noise, placement)}, "
                              f"this run asks for {(self.cfg.seed, self.cfg.noise, self.cfg.placement)}; rerun with those "
                              f"or delete the file")
+
+    def _check_size(self, size: int) -> None:
+        """A task file is rendered at one size: asking for another is refused, never skipped as complete."""
+        if size != self.cfg.image_size:
+            raise ValueError(f"{self.out}: its demos are rendered at {size} px, this run asks for {self.cfg.image_size} px; "
+                             f"write them to another folder (--data) or delete the file")
 
     def part(self, k: int) -> Path:
         return self.parts / f"try_{k:05d}.hdf5"

@@ -140,6 +140,7 @@ class LearnCheckConfig:
     tasks: Optional[str] = field(default=None, metadata={"help": "tasks (default: object 0,1; calvin open_drawer,move_slider_left)"})
     n: int = field(default=50, metadata={"help": "scripted demos per task (50: after the reset fix, with the 8,000-step controls, the state control solved 90% of the held-out wide placements with 50; README)"})
     noise: Optional[float] = field(default=None, metadata={"help": "demo action noise (DART: executed, the expert's correction is the label; default: object 0.1, calvin 0)"})
+    demo_size: Optional[int] = field(default=None, metadata={"help": "demo render size (default: the simulator's, LIBERO 128, CALVIN 200): a backbone pretrained at a larger input (its file records it; make features feeds it that) needs demos at least that large; a folder holds one size"})
     policies: str = field(default="state,blind,geoaware", metadata={"help": "comma-separated: state and blind (controls, quick: no tokens read), geoaware, geoaware_random (GeoAware on the random-init twin of a pretrained --backbone: the method's floor), oracle (GeoAware on the oracle backbone: the geometry ceiling, DIAGNOSTIC), baku, evo0"})
     steps: int = field(default=8000, metadata={"help": "training steps of every policy, unless --state-steps / --baku-steps override them (8000: the controls' budget since the reset fix; every trunk-based policy gets the same)"})
     baku_steps: Optional[int] = field(default=None, metadata={"help": "training steps of BAKU and Evo-0 BAKU (default: --steps; BAKU at 64 px and batch 32: 10000 steps in 69 min on 2 cores, 30% of the held-out wide placements; README)"})
@@ -210,10 +211,10 @@ class Stages:
         print(f"{self.tag}: {name} took {took / 60:.1f} min")
         return out
 
-    def demos(self, tasks: str, n: int, noise: float, workers: int) -> None:
+    def demos(self, tasks: str, n: int, noise: float, workers: int, size: int | None = None) -> None:
         from .demos import DemosConfig, generate
         self("demos", lambda: generate(DemosConfig(suite=self.suite, tasks=tasks, n=n, noise=noise, workers=workers,
-                                                   placement=self.placement, artifacts=str(self.root))))
+                                                   placement=self.placement, image_size=size, artifacts=str(self.root))))
 
     def features(self, tasks: str, backbone: str, progress: bool, name: str = "features") -> Path:
         from .features import FeaturesConfig, run
@@ -415,7 +416,7 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
     root.mkdir(parents=True, exist_ok=True)
     print(f"learn-check: {banner(cfg.backbone, policies)}\nlearn-check: {cfg.suite}, protocol {cfg.protocol}, everything under {root}")
     stages = Stages("learn-check", root, cfg.protocol, cfg.suite)
-    stages.demos(cfg.tasks, cfg.n, cfg.noise, cfg.workers)
+    stages.demos(cfg.tasks, cfg.n, cfg.noise, cfg.workers, cfg.demo_size)
     reused = reused_controls(cfg, policies, root) if cfg.controls_from else {}   # checked before anything is built
     store = stages.features(cfg.tasks, cfg.backbone, progress)
     stores = {p: store for p in policies}

@@ -238,6 +238,10 @@ def test_a_task_that_gives_up_after_some_successes_keeps_them_and_a_rerun_resume
     with DemoFile(demo_path(out, task0.name)) as f:
         assert [f.attrs(k)["expert_try"] for k in f.keys] == [0, 2, 5]
     assert not list(parts.glob("try_*.hdf5"))                    # the used parts are removed
+    # a complete 128 px file is not "complete" for a run at another size: refused in one line, file kept
+    with pytest.raises(ValueError, match=r"rendered at 128 px, this run asks for 182 px; write them to another folder"):
+        TaskRun(task1, demo_path(out, task1.name), resolved(DemosConfig(suite="object", n=1, image_size=182)))
+    assert TaskRun(task1, demo_path(out, task1.name), resolved(DemosConfig(suite="object", n=1))).complete
 
 
 # ---- expert geometry without a simulator (stub env / scene) ------------------------------------

@@ -2,6 +2,7 @@
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -310,6 +311,24 @@ def test_an_interrupted_stage_keeps_its_time_and_the_run_that_completes_it_adds_
     assert json.loads((tmp_path / "times_partial.json").read_text()) == {}
     lc.Stages("t", tmp_path)("demos", lambda: None)                     # found complete (1 s): keeps 900
     assert json.loads((tmp_path / "times.json").read_text()) == {"demos": 900.0}
+
+
+def test_demo_size_reaches_the_demos_stage_and_make_maps_image_size_onto_it(tmp_path, monkeypatch):
+    """learn-check --demo-size 182 renders the demos at 182 px (the default: the simulator's, None here);
+    `make learn-check IMAGE_SIZE=182` passes --demo-size 182."""
+    import subprocess
+
+    import pipeline.demos as demos
+    import pipeline.learn_check as lc
+    seen = []
+    monkeypatch.setattr(demos, "generate", lambda cfg: seen.append(cfg.image_size))
+    stages = lc.Stages("t", tmp_path, "wide")
+    stages.demos("0,1", 2, 0.1, 1, 182)
+    stages.demos("0,1", 2, 0.1, 1)
+    assert seen == [182, None]
+    dry = subprocess.run(["make", "-n", "learn-check", "IMAGE_SIZE=182"], cwd=Path(__file__).resolve().parent.parent,
+                         capture_output=True, text=True).stdout
+    assert "--demo-size 182" in dry.splitlines()[-1], dry
 
 
 def test_fit_diagnostic_sets_training_placements_against_held_out_with_an_unpaired_interval(tmp_path):
