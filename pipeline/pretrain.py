@@ -29,14 +29,15 @@ from .paths import artifacts_root
 
 SUITES = ("spatial", "object", "goal", "long")
 HELD_OUT = "object:0,1"      # the learning check's default tasks (pipeline/learn_check.SUITE_DEFAULTS)
+HELD_OUT_CALVIN = "calvin:open_drawer,move_slider_left"   # its CALVIN tasks (SUITES=calvin: a folder of its own)
 SIZE = BACKBONE_IMAGE_SIZE   # the sets' default image size: the size features and rollouts feed the backbone (126 px)
 
 
 @dataclass
 class PretrainDataConfig:
     """Multi-view sets of LIBERO scenes for pretraining (sims/libero/multiview.py)."""
-    suites: str = field(default=",".join(SUITES), metadata={"help": "LIBERO suites, comma-separated"})
-    held_out: str = field(default=HELD_OUT, metadata={"help": "tasks kept out, suite:i,j[;suite:k]"})
+    suites: str = field(default=",".join(SUITES), metadata={"help": "LIBERO suites, comma-separated, or calvin (CALVIN env D's scene: sets of their own, in DATA or $ARTIFACTS/pretrain/sets_calvin)"})
+    held_out: str | None = field(default=None, metadata={"help": f"tasks kept out, suite:i,j[;suite:k] (indices or names; default: the learning check's, {HELD_OUT}, with calvin {HELD_OUT_CALVIN})"})
     episodes: int = field(default=4, metadata={"help": "episodes (wide placements) per task"})
     states: int = field(default=6, metadata={"help": "sets per episode: the placement, then every STRIDE expert steps"})
     stride: int = field(default=20, metadata={"help": "expert steps between two sets of an episode"})
@@ -51,37 +52,70 @@ class PretrainDataConfig:
     retry_failed: bool = field(default=False, metadata={"help": "retry the episodes data.json lists as failed (their seeds are the same)"})
 
 
-def parse_held_out(spec: str) -> dict[str, set[int]]:
-    out: dict[str, set[int]] = {}
+def parse_held_out(spec: str) -> dict[str, set[int | str]]:
+    """{suite: task indices and names} of `suite:i,j[;suite:k]`."""
+    out: dict[str, set[int | str]] = {}
     for part in filter(None, (p.strip() for p in spec.replace(";", " ").split())):
-        suite, _, idx = part.partition(":")
-        try:
-            out.setdefault(suite, set()).update(int(i) for i in idx.split(",") if i.strip())
-        except ValueError:
-            raise ValueError(f"held-out {spec!r}: expected suite:i,j (e.g. object:0,1)") from None
+        suite, sep, idx = part.partition(":")
+        names = [i.strip() for i in idx.split(",") if i.strip()]
+        if not sep or not suite or not names:
+            raise ValueError(f"held-out {spec!r}: expected suite:i,j (task indices or names, e.g. object:0,1)")
+        out.setdefault(suite, set()).update(int(i) if i.isdigit() else i for i in names)
     return out
 
 
-def data_dir(data: str | None, artifacts: str | None = None) -> Path:
-    """DATA= if given, else $ARTIFACTS/pretrain/sets."""
-    return Path(data).expanduser().resolve() if data else artifacts_root(artifacts) / "pretrain" / "sets"
+def suite_list(cfg: PretrainDataConfig) -> list[str]:
+    """The suites of cfg.suites: LIBERO's, or calvin alone (its classes are not LIBERO's: a folder of its own)."""
+    suites = list(filter(None, (s.strip() for s in cfg.suites.split(","))))
+    for suite in suites:
+        if suite not in SUITES and suite not in ("90", "calvin"):
+            raise ValueError(f"suite {suite!r}: pretraining sets come from LIBERO or CALVIN; valid: {', '.join(SUITES)}, 90, "
+                             f"or calvin alone")
+    if "calvin" in suites and len(suites) > 1:
+        raise ValueError(f"suites {cfg.suites!r}: calvin sets go in a folder of their own (their classes are not "
+                         f"LIBERO's); make them with --suites calvin")
+    return suites
+
+
+def family(cfg: PretrainDataConfig) -> str:
+    """'calvin' or 'libero': the simulator the sets come from (sims/<family>/multiview.py)."""
+    return "calvin" if suite_list(cfg) == ["calvin"] else "libero"
+
+
+def held_out_of(cfg: PretrainDataConfig) -> str:
+    return cfg.held_out if cfg.held_out is not None else HELD_OUT_CALVIN if family(cfg) == "calvin" else HELD_OUT
+
+
+def data_dir(data: str | None, artifacts: str | None = None, family: str = "libero") -> Path:
+    """DATA= if given, else $ARTIFACTS/pretrain/sets (LIBERO) or $ARTIFACTS/pretrain/sets_calvin."""
+    if data:
+        return Path(data).expanduser().resolve()
+    return artifacts_root(artifacts) / "pretrain" / ("sets" if family == "libero" else f"sets_{family}")
+
+
+def multiview(family: str):
+    """The simulator's multi-view module: sims.libero.multiview or sims.calvin.multiview."""
+    import importlib
+    return importlib.import_module(f"sims.{family}.multiview")
 
 
 def jobs_of(cfg: PretrainDataConfig) -> list[tuple]:
     from sims.suites import list_tasks
-    held = parse_held_out(cfg.held_out)
+    held = parse_held_out(held_out_of(cfg))
     if cfg.size % 14 or cfg.size <= 0:
         raise ValueError(f"size {cfg.size}: must be a positive multiple of the patch size 14 (e.g. 126)")
     if cfg.views < 2:
         raise ValueError(f"views {cfg.views}: at least 2 (the agentview and wrist cameras)")
     jobs = []
-    for suite in filter(None, (s.strip() for s in cfg.suites.split(","))):
-        if suite not in SUITES and suite != "90":
-            raise ValueError(f"suite {suite!r}: pretraining sets come from LIBERO; valid: {', '.join(SUITES)}, 90")
+    for suite in suite_list(cfg):
         tasks = list_tasks(suite)
+        names = {t.name for t in tasks}
+        unknown = sorted(str(h) for h in held.get(suite, set()) if isinstance(h, str) and h not in names)
+        if unknown:
+            raise ValueError(f"held-out task {unknown[0]!r} of suite {suite!r}: unknown; its tasks: {', '.join(sorted(names))}")
         n = len(tasks) if not cfg.tasks else min(cfg.tasks, len(tasks))
         for t in range(n):
-            if t in held.get(suite, set()):
+            if t in held.get(suite, set()) or tasks[t].name in held.get(suite, set()):
                 continue
             for e in range(cfg.episodes):
                 jobs.append((suite, t, tasks[t].name, e, cfg.seed))
@@ -95,13 +129,13 @@ def shard_path(folder: Path, suite: str, task_name: str, episode: int) -> Path:
 def make_shard(item: tuple) -> dict:
     """One episode's sets into its shard (a pool worker; the env is cached per task): item = (job, cfg, folder)."""
     job, cfg, folder = item
-    from sims.libero import multiview as mv
     from sims.pool import EnvSpec
     from sims.pool import env as pool_env
     suite, task, name, episode, seed = job
+    mv = multiview("calvin" if suite == "calvin" else "libero")
     t0 = time.perf_counter()
     env = pool_env(EnvSpec(suite, task, image_size=cfg["size"], hard_reset=False, options=(("rgb", False),)))
-    if env._camera_default is None:
+    if env.camera_default is None:
         env.reset(0)
     ep_seed = _stable_seed(seed, name, episode)
     sets = mv.episode_sets(env, ep_seed, cfg["states"], cfg["stride"], cfg["views"], cfg["size"])
@@ -123,9 +157,9 @@ def _stable_seed(seed: int, name: str, episode: int) -> int:
 def make_data(cfg: PretrainDataConfig) -> Path:
     from tqdm import tqdm
 
-    from sims.libero import multiview as mv
     from sims.pool import SimPool
-    folder = data_dir(cfg.data, cfg.artifacts)
+    folder = data_dir(cfg.data, cfg.artifacts, family(cfg))
+    mv = multiview(family(cfg))
     jobs = jobs_of(cfg)
     old = folder / "data.json"
     known_failed = json.loads(old.read_text()).get("failed", []) if old.exists() and not cfg.retry_failed else []
@@ -133,7 +167,7 @@ def make_data(cfg: PretrainDataConfig) -> Path:
     todo = [j for j in jobs if not shard_path(folder, j[0], j[2], j[3]).exists()
             and f"{j[0]} task {j[1]} episode {j[3]}" not in failed_keys]
     folder.mkdir(parents=True, exist_ok=True)
-    meta = {"suites": cfg.suites, "held_out": cfg.held_out, "episodes": cfg.episodes, "states": cfg.states,
+    meta = {"suites": cfg.suites, "held_out": held_out_of(cfg), "episodes": cfg.episodes, "states": cfg.states,
             "stride": cfg.stride, "views": cfg.views, "size": cfg.size, "seed": cfg.seed, "tasks": cfg.tasks,
             "categories": list(mv.categories()), "min_angle_deg": mv.MIN_ANGLE_DEG}
     if old.exists():

@@ -309,3 +309,87 @@ def test_level5a_moves_the_camera_out_to_twice_the_distance(cenv):
     after = cenv.render_state(state)
     assert np.linalg.norm(cenv.camera().pos - pivot) == pytest.approx(2.0 * d0, rel=1e-6)
     assert np.abs(before["agentview"].astype(int) - after["agentview"]).mean() > 10
+
+
+# ---- multi-view pretraining sets of CALVIN scenes (sims/calvin/multiview.py, make pretrain-data SUITES=calvin)
+def test_calvin_sets_lift_onto_the_surfaces_pybullet_reports_and_agree_across_views(cenv):
+    """A set of the original, wrist and two drawn cameras at SIZE px. (a) Pixels of the table's top lifted with
+    their depth, K and world_from_camera lie where PyBullet's rayTest through the pixel centre hits it (an
+    independent distance; the table's body is the surface whose collision shape is its visual one): 95% within
+    1.1 cm, median within 4 mm (measured: median 1.0-3.8 mm, 95% 3.5-10.3 mm; float16 depth keeps 2 mm steps
+    at the static camera's 4 m), and no pixel-centre slip (median lateral offset under 0.1 px). (b) The original view's pixels lifted and projected into each other view land where that view's
+    depth says (median within 1 cm where not occluded). (c) Each block's centre projects onto its own class."""
+    from sims.calvin import multiview as mv
+    from sims.multiview import draw_views
+    p = cenv._p
+    state = cenv.reset(cenv.initial_state(4, placement="wide"))["state"]
+    s = mv.render_set(cenv, state, ["original", mv.WRIST, *draw_views(cenv, np.random.default_rng(3), 2)], SIZE)
+    assert s.rgb.shape == (4, SIZE, SIZE, 3) and s.depth.dtype == np.float16 and cenv.view.name == "original"
+    grid = np.stack(np.meshgrid(np.arange(SIZE), np.arange(SIZE)), -1).reshape(-1, 2)
+
+    def lift(i):
+        K, T, d = s.K[i].astype(np.float64), s.T[i].astype(np.float64), s.depth[i].astype(np.float64).reshape(-1)
+        rays = np.c_[(grid + 0.5 - K[:2, 2]) / np.diag(K)[:2], np.ones(len(grid))]
+        return T[:3, 3] + (rays * d[:, None]) @ T[:3, :3].T, d
+
+    for i in range(4):
+        pts, d = lift(i)
+        T = s.T[i].astype(np.float64)
+        img = d.reshape(SIZE, SIZE)
+        flat = np.zeros((SIZE, SIZE), bool)                   # off depth edges: both second differences small
+        flat[1:-1, 1:-1] = ((np.abs(img[1:-1, :-2] + img[1:-1, 2:] - 2 * img[1:-1, 1:-1]) < 0.006)
+                            & (np.abs(img[:-2, 1:-1] + img[2:, 1:-1] - 2 * img[1:-1, 1:-1]) < 0.006))
+        sample = np.flatnonzero((grid % 5 == 2).all(1) & (d < 7.9) & flat.reshape(-1))
+        ends = T[:3, 3] + 10 * (pts[sample] - T[:3, 3]) / np.linalg.norm(pts[sample] - T[:3, 3], axis=1, keepdims=True)
+        hits = p.rayTestBatch([T[:3, 3].tolist()] * len(sample), ends.tolist(), physicsClientId=cenv.cid)
+        on_top = [k for k, h in enumerate(hits) if h[0] == cenv.table_uid and h[1] == -1]
+        diff = np.array([np.array(hits[k][3]) - pts[sample[k]] for k in on_top]) @ T[:3, :3]   # camera frame
+        err, z = np.linalg.norm(diff, axis=1), d[sample[on_top]]
+        assert len(err) > 20 and np.quantile(err, 0.95) < 0.011 and np.median(err) < 0.004, (s.views[i], len(err), err)
+        lateral_px = np.median(diff[:, :2] / z[:, None] * np.diag(s.K[i])[:2], axis=0)   # a pixel-centre slip: 0.5
+        assert np.abs(lateral_px).max() < 0.1, (s.views[i], lateral_px)
+    pts, d0 = lift(0)
+    for j in range(1, 4):
+        K, T = s.K[j].astype(np.float64), s.T[j].astype(np.float64)
+        cam = (pts - T[:3, 3]) @ T[:3, :3]
+        uv = cam[:, :2] / cam[:, 2:] * np.diag(K)[:2] + K[:2, 2] - 0.5
+        px = np.round(uv).astype(int)
+        ok = (cam[:, 2] > 0.05) & (px >= 0).all(1) & (px < SIZE).all(1) & (d0 < 7.9)
+        seen = s.depth[j].astype(np.float64)[px[ok, 1], px[ok, 0]]
+        visible = np.abs(seen - cam[ok, 2]) < 0.05                 # the rest is occluded in view j
+        assert visible.sum() > 50, (s.views[j], visible.sum())
+        assert np.median(np.abs(seen - cam[ok, 2])[visible]) < 0.01, s.views[j]
+    K, T = s.K[0].astype(np.float64), s.T[0].astype(np.float64)
+    hits = 0
+    for o in cenv.scene.movable_objects:
+        c = (np.array(p.getBasePositionAndOrientation(o.uid, physicsClientId=cenv.cid)[0]) - T[:3, 3]) @ T[:3, :3]
+        u, v = np.round(c[:2] / c[2] * np.diag(K)[:2] + K[:2, 2] - 0.5).astype(int)
+        if 0 <= u < SIZE and 0 <= v < SIZE and abs(s.depth[0, v, u] - c[2]) < 0.05:   # in view, not hidden
+            assert mv.categories()[s.seg[0, v, u]] == o.name, o.name
+            hits += 1
+    assert hits >= 1
+    assert {0, 1} <= set(np.unique(s.seg)) and len(np.unique(s.seg)) > 4
+
+
+def test_calvin_sets_keep_their_cameras_and_tasks_held_out(cenv, tmp_path):
+    """No drawn camera within 10 deg of CALVIN's evaluation views; make pretrain-data SUITES=calvin holds the
+    learning check's CALVIN tasks out and writes its own folder; CALVIN beside LIBERO suites and an unknown
+    held-out name are one-line errors."""
+    from pipeline.learn_check import SUITE_DEFAULTS
+    from pipeline.pretrain import HELD_OUT_CALVIN, PretrainDataConfig, data_dir, family, jobs_of, parse_held_out
+    from sims.multiview import MIN_ANGLE_DEG, angular_distance, camera_angles, draw_views, reference_angles
+    ref = reference_angles(cenv)
+    assert set(ref) >= set(CALVIN_UNSEEN) and len(ref) >= 3
+    views = draw_views(cenv, np.random.default_rng(0), 200, ref, tries=3000)
+    nearest = min(max(angular_distance(camera_angles(cenv, v), r)) for v in views for r in ref.values())
+    assert nearest >= MIN_ANGLE_DEG, nearest
+    cenv.set_view("original")
+    assert parse_held_out(HELD_OUT_CALVIN) == {"calvin": set(SUITE_DEFAULTS["calvin"]["tasks"].split(","))}
+    cfg = PretrainDataConfig(suites="calvin", episodes=2)
+    jobs = jobs_of(cfg)
+    assert {j[2] for j in jobs} == set(TASKS) - {"open_drawer", "move_slider_left"} and len(jobs) == 2 * (len(TASKS) - 2)
+    assert family(cfg) == "calvin" and data_dir(None, str(tmp_path), "calvin") == tmp_path / "pretrain" / "sets_calvin"
+    with pytest.raises(ValueError, match="calvin sets go in a folder of their own"):
+        jobs_of(PretrainDataConfig(suites="object,calvin"))
+    with pytest.raises(ValueError, match="held-out task 'open_drawr' of suite 'calvin': unknown"):
+        jobs_of(PretrainDataConfig(suites="calvin", held_out="calvin:open_drawr"))

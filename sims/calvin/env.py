@@ -321,6 +321,12 @@ def build_config(paths: CalvinPaths, image_size: int):
     return cfg
 
 
+def segmentation_ids(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PyBullet's segmentation mask (uid + (link + 1) << 24, -1 for nothing) -> (body uid or -1, link or -2)."""
+    seg = np.asarray(seg, dtype=np.int64)
+    return np.where(seg >= 0, seg & ((1 << 24) - 1), -1), np.where(seg >= 0, (seg >> 24) - 1, -2)
+
+
 @dataclass(frozen=True)
 class _StaticDefault:
     view_matrix: tuple        # calvin_env's own (column-major 16-tuple)
@@ -330,6 +336,11 @@ class _StaticDefault:
     near: float
     far: float
     pivot: np.ndarray
+
+    @property
+    def quat(self) -> np.ndarray:
+        """MuJoCo's (w, x, y, z) of R (the same axes: x right, y up, looks along -z), as sims/views.py's poses take."""
+        return mat_to_quat(self.R)
 
 
 def _view_matrix(pos: np.ndarray, R: np.ndarray) -> tuple:
@@ -720,8 +731,7 @@ class CalvinEnv(ViewedEnv):
     def _roles(self, seg: np.ndarray) -> np.ndarray:
         """PyBullet's segmentation (uid + (link + 1) << 24, -1 for nothing) -> role codes."""
         from sims.geometry import ROLE_CODE
-        seg = np.asarray(seg, dtype=np.int64)
-        uid, link = np.where(seg >= 0, seg & ((1 << 24) - 1), -1), np.where(seg >= 0, (seg >> 24) - 1, -2)
+        uid, link = segmentation_ids(seg)
         roles = np.zeros(seg.shape, dtype=np.uint8)
         roles[uid == self.robot.robot_uid] = ROLE_CODE["robot"]
         for o in self.scene.movable_objects:
@@ -732,25 +742,38 @@ class CalvinEnv(ViewedEnv):
         return roles
 
     def _geometry(self, size: int, cam_pose: tuple, hand: np.ndarray) -> list:
-        """Depth (metres) and roles of the static and gripper cameras at `size` px, TinyRenderer with
-        its segmentation mask (PyBullet's images are upright: no flip); `hand`: the TCP position (state[:3])."""
+        """Depth (metres) and roles of the static and gripper cameras at `size` px (`camera_images`);
+        `hand`: the TCP position (state[:3])."""
+        from sims.geometry import Geometry
+        return [Geometry(depth, self._roles(seg), info, hand=np.array(hand, dtype=np.float64))
+                for _, depth, seg, info in self.camera_images(size, cam_pose)]
+
+    def camera_images(self, size: int, cam_pose: tuple | None = None, cameras=("agentview", "wrist")) -> list:
+        """[(rgb, depth in metres, PyBullet's segmentation (uid + (link + 1) << 24, -1 for nothing), CameraInfo)]
+        of `cameras` (the static camera at the current view, the gripper camera at `cam_pose`, default: now) at
+        `size` px, one TinyRenderer call each (PyBullet's images are upright: no flip)."""
         import dataclasses
-        from sims.geometry import Geometry, finish_depth, gl_depth_to_metric
+        from sims.geometry import finish_depth, gl_depth_to_metric
         p, flags = self._p, self._p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX
         d, cam = self._static_default, self._gripper_cam
-        wrist_view, wrist_proj = self._wrist_matrices(cam_pose)
-        wrist_pos, wrist_R = self._gripper_pose(cam_pose)
+        cam_pose = self._read()[1] if cam_pose is None else cam_pose
         out = []
-        for name, view, proj, near, far in (("agentview", self._static_view_matrix, self._static_proj, d.near, d.far),
-                                            ("wrist", wrist_view, wrist_proj, cam.nearval, cam.farval)):
+        for name in cameras:
+            if name == "agentview":
+                view, proj, near, far = self._static_view_matrix, self._static_proj, d.near, d.far
+                info = self.camera("agentview")
+            elif name == "wrist":
+                (view, proj), near, far = self._wrist_matrices(cam_pose), cam.nearval, cam.farval
+                wrist_pos, wrist_R = self._gripper_pose(cam_pose)
+                info = CameraInfo("gripper", size, size, float(cam.fov), wrist_pos, mat_to_quat(wrist_R))
+            else:
+                raise ValueError(f"unknown camera {name!r}; valid: agentview, wrist")
             img = p.getCameraImage(size, size, viewMatrix=view, projectionMatrix=proj, flags=flags,
                                    renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid)
+            rgb = np.ascontiguousarray(np.reshape(img[2], (size, size, 4))[:, :, :3], dtype=np.uint8)
             z = np.reshape(img[3], (size, size))
-            info = (self.camera(name) if name == "agentview" else
-                    CameraInfo("gripper", size, size, float(cam.fov), wrist_pos, mat_to_quat(wrist_R)))
-            info = dataclasses.replace(info, width=size, height=size)
-            out.append(Geometry(finish_depth(gl_depth_to_metric(z, near, far)), self._roles(np.reshape(img[4], (size, size))),
-                                info, hand=np.array(hand, dtype=np.float64)))
+            out.append((rgb, finish_depth(gl_depth_to_metric(z, near, far)), np.reshape(img[4], (size, size)),
+                        dataclasses.replace(info, width=size, height=size)))
         return out
 
     # privileged scene facts (the scripted expert, tests)

@@ -222,6 +222,11 @@ class LiberoEnv(ViewedEnv):
         model.cam_fovy[cid] = d.fovy if self._view.fovy is None else self._view.fovy
         self.sim.forward()
 
+    @property
+    def camera_default(self) -> CameraDefault | None:
+        """The agentview camera's default pose (pos, quat, fovy) and view pivot; None before the first reset."""
+        return self._camera_default
+
     def camera(self, name: str = MOVABLE_CAMERA) -> CameraInfo:
         """Intrinsics and world-from-camera extrinsics of a camera as it renders now."""
         if self._camera_default is None:
