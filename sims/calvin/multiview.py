@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sims.multiview import MIN_ANGLE_DEG, WRIST, ViewSet, stack_views  # noqa: F401 (MIN_ANGLE_DEG: re-exported)
+from sims.multiview import MIN_ANGLE_DEG, WRIST, ViewSet, stack_views
 from sims.multiview import episode_sets as _episode_sets
 
 BLOCK_CLASSES = ("block_blue", "block_pink", "block_red")
@@ -83,3 +83,6 @@ def episode_sets(env, seed: int, n_states: int, stride: int, n_views: int, size:
                  reference: dict | None = None) -> list[ViewSet]:
     """Every set of one episode (sims/multiview.py), a pure function of (task, seed)."""
     return _episode_sets(env, seed, n_states, stride, n_views, size, episode_states, render_set, reference)
+
+
+__all__ = ["MIN_ANGLE_DEG", "WRIST", "ViewSet", "categories", "classes", "episode_sets", "episode_states", "render_set"]

@@ -13,11 +13,11 @@ from __future__ import annotations
 import numpy as np
 
 from common.conventions import MOVABLE_CAMERA
-from sims.multiview import (DRAW_DIST, DRAW_ELEV, DRAW_TURN, DRAW_YAW, MIN_ANGLE_DEG, WRIST, ViewSet,  # noqa: F401
+from sims.multiview import (DRAW_DIST, DRAW_ELEV, DRAW_TURN, DRAW_YAW, MIN_ANGLE_DEG, WRIST, ViewSet,
                             angular_distance, camera_angles, check_camera_held_out, draw_views, evaluation_views,
                             reference_angles, stack_views)
 from sims.multiview import episode_sets as _episode_sets
-from sims.views import ADAPT3R  # noqa: F401 (re-exported)
+from sims.views import ADAPT3R
 
 WRIST_CAMERA = "robot0_eye_in_hand"
 PLACEMENT_TRIES = 10
@@ -112,6 +112,6 @@ def episode_sets(env, seed: int, n_states: int, stride: int, n_views: int, size:
     return _episode_sets(env, seed, n_states, stride, n_views, size, episode_states, render_set, reference)
 
 
-__all__ = ["ADAPT3R", "MIN_ANGLE_DEG", "WRIST", "ViewSet", "camera_angles", "categories", "check_camera_held_out",
-           "draw_views", "episode_sets", "episode_states", "evaluation_views", "geom_classes", "reference_angles",
-           "render_set"]
+__all__ = ["ADAPT3R", "DRAW_DIST", "DRAW_ELEV", "DRAW_TURN", "DRAW_YAW", "MIN_ANGLE_DEG", "WRIST", "ViewSet",
+           "angular_distance", "camera_angles", "categories", "check_camera_held_out", "draw_views", "episode_sets",
+           "episode_states", "evaluation_views", "geom_classes", "reference_angles", "render_set"]
