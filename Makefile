@@ -111,7 +111,7 @@ help:
 	@echo "make render SUITE=object VIEWS=unseen [DATA=dir]   re-render stored demos at other camera views"
 	@echo "make views                       contact sheet of every named view (docs/views.png)"
 	@echo "make bench                       benchmarks (simulator wrapper overhead, backbone speed)"
-	@echo "make pretrain-data [SUITES=spatial,object,goal,long] [EPISODES=4] [WORKERS=2] [DATA=dir] [IMAGE_SIZE=126]   multi-view LIBERO sets (RGB, depth, segmentation, cameras); the learning check's tasks held out"
+	@echo "make pretrain-data [SUITES=spatial,object,goal,long|calvin] [EPISODES=4] [WORKERS=2] [DATA=dir] [IMAGE_SIZE=126]   multi-view LIBERO (or CALVIN) sets (RGB, depth, segmentation, cameras); the learning check's tasks held out"
 	@echo "make pretrain-backbone [CONFIG=vggt-s|vggt-m|vggt-tiny] [STEPS=3000] [BATCH=4] [NAME=..] [SEG_WEIGHT=1] [SEG_OBJECT_WEIGHT=1] [POINT_WEIGHT=0] [DEPTH_HEAD=dpt|patch] [INIT_FROM=aggregator file] [FREEZE_AGGREGATOR=1] [PRECISION=fp32|bf16] [BUDGET_S=..]   pretrain a small VGGT on them (data first when missing; resumes)"
 	@echo "make backbone-eval BACKBONE=<run folder> [VIEWS=unseen_left,unseen_right,unseen_high] [N=40]   depth, camera, segmentation and probe errors on held-out scenes and cameras"
 	@echo "make gpu-check [OUT=dir] [BUDGET_S=480]   the one prepared GPU check (backbone, features, train, eval; GPU_CHECK_DRY=1: on the CPU, tiny, < 5 min)"
