@@ -477,7 +477,7 @@ def drawn_views(cfg: LearnCheckConfig, root: Path) -> list:
         rec = json.loads(path.read_text())
         if rec["n"] == cfg.baku_extra_views and rec["seed"] == cfg.seed:
             return [View(**v) for v in rec["views"]]
-    from sims.libero.multiview import draw_views
+    from sims.multiview import draw_views
     from sims.suites import make_env, parse_tasks
     with make_env(cfg.suite, parse_tasks(cfg.suite, cfg.tasks)[0], rgb=False) as env:
         env.reset(0)
