@@ -149,7 +149,7 @@ class LearnCheckConfig:
     baku_lr: Optional[float] = field(default=None, metadata={"help": "peak learning rate of BAKU and Evo-0 BAKU (default: lr)"})
     baku_schedule: str = field(default="constant", metadata={"help": "learning-rate schedule of BAKU and Evo-0 BAKU: constant (BAKU's) or cosine (linear warm-up over baku_warmup steps, then cosine decay to 0)"})
     baku_warmup: int = field(default=500, metadata={"help": "warm-up steps of baku_schedule cosine"})
-    baku_extra_views: int = field(default=4, metadata={"help": "baku_views: how many extra cameras the demos are re-rendered at (drawn once, seeded, like the pretraining cameras: sims/libero/multiview.draw_views, none within 10 degrees of an evaluation view)"})
+    baku_extra_views: int = field(default=4, metadata={"help": "baku_views: how many extra cameras the demos are re-rendered at (drawn once, seeded, like the pretraining cameras: sims/multiview.draw_views, none within 10 degrees of an evaluation view)"})
     baku_image_size: int = field(default=64, metadata={"help": "frame size of BAKU and Evo-0 BAKU (64: a step costs 0.42 s at batch 32 on 2 cores against 1.3 s at the paper's 128, so 3.3x the steps fit the budget; README)"})
     state_steps: Optional[int] = field(default=None, metadata={"help": "training steps of each control (default: --steps; at 4000 the state control solved 70% of the held-out wide placements after the reset fix, at 8000 95%; README)"})
     proj_norm: str = field(default="none", metadata={"help": "token normalisation before the projector's conv of the token policies (geoaware, oracle): none (the paper's) or layernorm (per layer, as VGGT's own heads)"})
@@ -467,7 +467,7 @@ def run_check(cfg: LearnCheckConfig, argv: list[str] | None = None, progress: bo
 
 def drawn_views(cfg: LearnCheckConfig, root: Path) -> list:
     """baku_views' `baku_extra_views` cameras: drawn once, seeded (`--seed`), from the pretraining cameras' orbit
-    family with its held-out rule (sims/libero/multiview.draw_views: none within 10 degrees of a named
+    family with its held-out rule (sims/multiview.draw_views: none within 10 degrees of a named
     evaluation view), in the first task's scene; kept in <root>/extra_views.json so every later stage and
     rerun uses the same cameras."""
     import numpy as np
@@ -483,7 +483,7 @@ def drawn_views(cfg: LearnCheckConfig, root: Path) -> list:
         env.reset(0)
         views = draw_views(env, np.random.default_rng([cfg.seed, 17]), cfg.baku_extra_views)
     write_json(path, {"n": cfg.baku_extra_views, "seed": cfg.seed, "views": [asdict(v) for v in views],
-                      "rule": "sims/libero/multiview.draw_views: the orbit family of the pretraining cameras, none within "
+                      "rule": "sims/multiview.draw_views: the orbit family of the pretraining cameras, none within "
                               "10 degrees (azimuth and elevation) of a named evaluation view"})
     return views
 
