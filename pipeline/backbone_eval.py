@@ -18,7 +18,9 @@ mean depth map per view slot, mean relative camera, the commonest class per patc
                                    tokens of the policy's two views, regressing the target's table (x, y),
                                    trained on 2/3 of the scenes, error on the rest; also for the oracle
 writes backbone_eval.json and backbone_eval.png (input / true depth / predicted depth) in the run folder
-(or OUT=).
+(or OUT=). A run pretrained on CALVIN sets (`make pretrain-data SUITES=calvin`; known by its classes) is
+measured the same way on the CALVIN learning check's tasks (open_drawer, move_slider_left) at wide placements,
+in eval_sets_calvin/, its probe regressing the task's fixture link (the drawer, the slider).
 """
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ from common.files import atomic_path, write_json
 
 from .config import parse
 from .paths import artifacts_root, relative
-from .pretrain import HELD_OUT, SIZE, data_dir, parse_held_out
+from .pretrain import HELD_OUT, HELD_OUT_CALVIN, SIZE, data_dir, data_family, parse_held_out
 
 DEFAULT_VIEWS = "unseen_left,unseen_right,unseen_high"
 
@@ -43,11 +45,11 @@ class BackboneEvalConfig:
     """Depth, camera, segmentation and probe errors of a pretrained backbone on held-out scenes and views."""
     backbone: str = field(default="", metadata={"help": "a make pretrain-backbone folder, or its aggregator.safetensors"})
     views: str = field(default=DEFAULT_VIEWS, metadata={"help": "held-out named views, used two per scene in turn"})
-    held_out: str = field(default=HELD_OUT, metadata={"help": "held-out tasks, suite:i,j"})
+    held_out: str | None = field(default=None, metadata={"help": f"held-out tasks, suite:i,j (default: the learning check's, {HELD_OUT}; for a backbone pretrained on CALVIN sets {HELD_OUT_CALVIN})"})
     n: int = field(default=40, metadata={"help": "wide placements per held-out task"})
     first: int = field(default=100000, metadata={"help": "first placement seed"})
     random_init: str | None = field(default=None, metadata={"help": "heads-only run on the frozen random init (default <folder>-random-init beside it)"})
-    data: str | None = field(default=None, metadata={"help": "the pretraining sets (for the trivial predictor; default $ARTIFACTS/pretrain/sets)"})
+    data: str | None = field(default=None, metadata={"help": "the pretraining sets (for the trivial predictor; default $ARTIFACTS/pretrain/sets, or sets_calvin for a CALVIN backbone)"})
     out: str | None = field(default=None, metadata={"help": "output folder (default: the run folder)"})
     workers: int = field(default=2, metadata={"help": "simulator processes for the held-out scenes"})
     artifacts: str | None = field(default=None, metadata={"help": "data root (default $ARTIFACTS or ./artifacts)"})
@@ -56,23 +58,30 @@ class BackboneEvalConfig:
 
 # ---- held-out scenes -------------------------------------------------------------------------------------
 def eval_scene(item: tuple) -> dict:
-    """One held-out scene (pool worker): its set, the target's (x, y), the oracle's tokens."""
+    """One held-out scene (pool worker): its set, the target's (x, y), the oracle's tokens. LIBERO: the target
+    is the task's first object of interest; CALVIN: the task's fixture link (the drawer, the slider, ..)."""
     (suite, task, name, seed, pair), folder, size = item
     from policy.backbones.oracle import VERSION, oracle_tokens
-    from sims.libero import multiview as mv
-    from sims.libero.placement import reset
     from sims.pool import EnvSpec
     from sims.pool import env as pool_env
     env = pool_env(EnvSpec(suite, task, image_size=size, hard_reset=False, options=(("rgb", False),)))
-    reset(env, "wide", seed)
-    state = env.sim_state().copy()
-    s = mv.render_set(env, state, ["original", mv.WRIST, *pair], size)
+    if suite == "calvin":
+        from sims.calvin import multiview as mv
+        from sims.calvin.env import TARGET_LINKS
+        state = env.reset(env.initial_state(seed, placement="wide"))["state"]
+        s = mv.render_set(env, state, ["original", mv.WRIST, *pair], size)
+        xy = np.array(env.link_pose(TARGET_LINKS[name])[0][:2], dtype=np.float32)
+    else:
+        from sims.geometry import owner_of
+        from sims.libero import multiview as mv
+        from sims.libero.placement import reset
+        reset(env, "wide", seed)
+        state = env.sim_state().copy()
+        s = mv.render_set(env, state, ["original", mv.WRIST, *pair], size)
+        inner = env._env.env                   # the target's table position: its body's (x, y)
+        owner = owner_of(env.objects_of_interest[0], list(inner.objects_dict) + list(inner.fixtures_dict))
+        xy = np.array(env.sim.data.body_xpos[inner.obj_body_id[owner]][:2], dtype=np.float32)
     oracle = oracle_tokens(env.render_geometry(state, size))
-    inner = env._env.env                   # the target's table position: its body's (x, y)
-    name0 = env.objects_of_interest[0]
-    from sims.geometry import owner_of
-    owner = owner_of(name0, list(inner.objects_dict) + list(inner.fixtures_dict))
-    xy = np.array(env.sim.data.body_xpos[inner.obj_body_id[owner]][:2], dtype=np.float32)
     path = Path(folder) / suite / f"{name}_{seed}.npz"
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
@@ -81,7 +90,7 @@ def eval_scene(item: tuple) -> dict:
     return {"path": str(path)}
 
 
-def parse_views(spec: str) -> list[str]:
+def parse_views(spec: str, family: str | None = None) -> list[str]:
     from sims.views import get_view
     views = [v.strip() for v in spec.split(",") if v.strip()]
     if len(views) < 2:
@@ -89,7 +98,7 @@ def parse_views(spec: str) -> list[str]:
     for v in views:
         if v == "original" or "=" in v:
             raise ValueError(f"view {v!r}: backbone-eval measures on named evaluation views other than original")
-        get_view(v)   # one-line error for an unknown view
+        get_view(v, family)   # one-line error for an unknown view
     return views
 
 
@@ -100,24 +109,36 @@ def data_size(data: str | Path) -> int:
     return int(json.loads(meta.read_text()).get("size", SIZE)) if meta.exists() else SIZE
 
 
-def eval_folder(artifacts: str | None, size: int) -> Path:
-    """$ARTIFACTS/pretrain/eval_sets (SIZE, 126 px) or eval_sets_<size>px: scenes of two sizes never mix."""
+def eval_folder(artifacts: str | None, size: int, family: str = "libero") -> Path:
+    """$ARTIFACTS/pretrain/eval_sets (SIZE, 126 px) or eval_sets_<size>px (eval_sets_calvin[_<size>px] for
+    CALVIN): scenes of two sizes or simulators never mix."""
     root = artifacts_root(artifacts) / "pretrain"
-    return root / ("eval_sets" if size == SIZE else f"eval_sets_{size}px")
+    return root / ("eval_sets" + ("" if family == "libero" else f"_{family}") + ("" if size == SIZE else f"_{size}px"))
 
 
-def held_out_scenes(cfg: BackboneEvalConfig, size: int = SIZE) -> list[Path]:
+def held_out_spec(cfg: BackboneEvalConfig, family: str) -> str:
+    return cfg.held_out if cfg.held_out is not None else HELD_OUT_CALVIN if family == "calvin" else HELD_OUT
+
+
+def held_out_scenes(cfg: BackboneEvalConfig, size: int = SIZE, family: str = "libero") -> list[Path]:
     from tqdm import tqdm
 
     from sims.pool import SimPool
     from sims.suites import list_tasks
-    views = parse_views(cfg.views)
+    views = parse_views(cfg.views, family)
     pairs = [(views[i % len(views)], views[(i + 1) % len(views)]) for i in range(len(views))]
-    folder = eval_folder(cfg.artifacts, size)
+    folder = eval_folder(cfg.artifacts, size, family)
     jobs = []
-    for suite, tasks in parse_held_out(cfg.held_out).items():
+    for suite, tasks in parse_held_out(held_out_spec(cfg, family)).items():
+        if (suite == "calvin") != (family == "calvin"):
+            raise ValueError(f"held-out {held_out_spec(cfg, family)!r}: a backbone pretrained on {family} sets is measured "
+                             f"on {family} scenes")
         names = list_tasks(suite)
-        for t in sorted(tasks):
+        index = {t.name: t.index for t in names}
+        unknown = sorted(str(t) for t in tasks if isinstance(t, str) and t not in index)
+        if unknown:
+            raise ValueError(f"held-out task {unknown[0]!r} of suite {suite!r}: unknown; its tasks: {', '.join(sorted(index))}")
+        for t in sorted(index.get(t, t) for t in tasks):
             for i in range(cfg.n):
                 seed = cfg.first + i
                 jobs.append(((suite, t, names[t].name, seed, pairs[i % len(pairs)]), str(folder), size))
@@ -254,12 +275,17 @@ def run(cfg: BackboneEvalConfig) -> Path:
     from policy.backbones.pretrain_run import build_model, load_pretrained
     from policy.backbones.probe import probe_error
     t0 = time.perf_counter()
-    parse_views(cfg.views)
+    try:                                   # before anything is loaded: a view of LIBERO's or CALVIN's family
+        parse_views(cfg.views)
+    except ValueError:
+        parse_views(cfg.views, "calvin")
     folder = resolve_run(cfg.backbone)
     model, spec = load_pretrained(folder)
-    data = data_dir(cfg.data, cfg.artifacts)
+    family = data_family(spec.categories)
+    parse_views(cfg.views, family)
+    data = data_dir(cfg.data, cfg.artifacts, family)
     size = data_size(data)
-    paths = held_out_scenes(cfg, size)
+    paths = held_out_scenes(cfg, size, family)
     scenes = load_scenes(paths)
     N = len(paths)
     rng = np.random.default_rng(0)
@@ -292,7 +318,7 @@ def run(cfg: BackboneEvalConfig) -> Path:
                         "note": "the oracle backbone's tokens (simulator geometry, privileged) through the same probe"}
     result["meta"] = {"backbone": relative(folder, cfg.artifacts), "config": spec.config, "steps": spec.steps, "data_digest": spec.data_digest,
                       "scenes": N, "size": size, "probe_train": len(train_idx), "probe_test": len(test_idx), "views": cfg.views,
-                      "held_out": cfg.held_out, "seconds": round(time.perf_counter() - t0, 1),
+                      "held_out": held_out_spec(cfg, family), "family": family, "seconds": round(time.perf_counter() - t0, 1),
                       "units": "depth and translation in scene units (mean point distance 1, as VGGT), probe in cm"}
     out = Path(cfg.out).expanduser() if cfg.out else folder
     write_json(out / "backbone_eval.json", result)

@@ -82,6 +82,12 @@ def family(cfg: PretrainDataConfig) -> str:
     return "calvin" if suite_list(cfg) == ["calvin"] else "libero"
 
 
+def data_family(categories) -> str:
+    """'calvin' when a run's or a folder's class list is CALVIN's (sims/calvin/multiview.py), else 'libero'."""
+    from sims.calvin.multiview import categories as calvin_categories
+    return "calvin" if tuple(categories or ()) == calvin_categories() else "libero"
+
+
 def held_out_of(cfg: PretrainDataConfig) -> str:
     return cfg.held_out if cfg.held_out is not None else HELD_OUT_CALVIN if family(cfg) == "calvin" else HELD_OUT
 

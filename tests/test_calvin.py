@@ -393,3 +393,31 @@ def test_calvin_sets_keep_their_cameras_and_tasks_held_out(cenv, tmp_path):
         jobs_of(PretrainDataConfig(suites="object,calvin"))
     with pytest.raises(ValueError, match="held-out task 'open_drawr' of suite 'calvin': unknown"):
         jobs_of(PretrainDataConfig(suites="calvin", held_out="calvin:open_drawr"))
+
+
+def test_a_backbone_pretrained_on_calvin_sets_is_measured_on_held_out_calvin_scenes(tmp_path):
+    """make pretrain-data SUITES=calvin (2 tasks, 1 episode) -> a few vggt-tiny steps -> make backbone-eval: the
+    run's classes say CALVIN, so the held-out scenes are the CALVIN learning check's tasks (open_drawer,
+    move_slider_left) at wide placements, in eval_sets_calvin/, every row finite; the probe's target is the
+    task's fixture (the drawer's and the slider's link positions differ between the two tasks' scenes)."""
+    import json
+
+    from pipeline.backbone_eval import BackboneEvalConfig, run
+    from pipeline.pretrain import PretrainDataConfig, make_data
+    from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, load_sets
+    sets = make_data(PretrainDataConfig(suites="calvin", tasks=3, episodes=1, states=3, workers=1, progress=False,
+                                        data=str(tmp_path / "sets")))
+    run_dir = tmp_path / "backbones" / "tiny"
+    Pretrainer(PretrainSpec(config="vggt-tiny", steps=4, batch=2, val_sets=0, log_every=2), load_sets(sets, 4),
+               run_dir, progress=False).run()
+    out = run(BackboneEvalConfig(backbone=str(run_dir), n=3, workers=1, data=str(sets), artifacts=str(tmp_path),
+                                 progress=False))
+    r = json.loads(out.read_text())
+    for row in ("model", "random_init", "trivial"):
+        assert all(np.isfinite(r[row][k]) for k in ("depth_absrel", "rot_err_deg", "seg_acc", "probe_err_cm")), row
+    assert r["meta"]["family"] == "calvin" and r["meta"]["held_out"] == "calvin:open_drawer,move_slider_left"
+    assert r["meta"]["scenes"] == 6 and set(r["model"]["depth_absrel_by_view"]) >= {"original", "unseen_left"}
+    scenes = sorted((tmp_path / "pretrain" / "eval_sets_calvin" / "calvin").glob("*.npz"))
+    assert [p.name.rsplit("_", 1)[0] for p in scenes] == ["move_slider_left"] * 3 + ["open_drawer"] * 3
+    xy = np.stack([np.load(p)["xy"] for p in scenes])
+    assert np.abs(xy[:3].mean(0) - xy[3:].mean(0)).max() > 0.05
