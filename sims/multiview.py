@@ -119,6 +119,21 @@ def stack_views(views: list) -> ViewSet:
                    np.stack(K).astype(np.float32), np.stack(T).astype(np.float32), list(names))
 
 
+def expert_states(env, expert, obs: dict, state, n_states: int, stride: int, max_steps: int) -> list[np.ndarray]:
+    """The reset scene's flat state (`state()`), then the scripted `expert`'s episode from `obs` every `stride`
+    steps until it succeeds, ends or fails, `n_states` in all at most."""
+    states = [state().copy()]
+    for step in range(1, max_steps + 1):
+        if len(states) >= n_states:
+            break
+        obs, success, done = env.step(expert.act(obs))
+        if step % stride == 0:
+            states.append(state().copy())
+        if success or done or expert.failure is not None:
+            break
+    return states
+
+
 def episode_sets(env, seed: int, n_states: int, stride: int, n_views: int, size: int,
                  states: Callable, render: Callable, reference: dict | None = None) -> list[ViewSet]:
     """Every set of one episode, a pure function of (task, seed): `states(env, seed, n_states, stride)` the

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sims.multiview import MIN_ANGLE_DEG, WRIST, ViewSet, stack_views
+from sims.multiview import MIN_ANGLE_DEG, WRIST, ViewSet, expert_states, stack_views
 from sims.multiview import episode_sets as _episode_sets
 
 BLOCK_CLASSES = ("block_blue", "block_pink", "block_red")
@@ -67,16 +67,7 @@ def episode_states(env, seed: int, n_states: int, stride: int, max_steps: int = 
     obs = env.reset(env.initial_state(seed, placement="wide"))
     expert = CalvinExpert(env)
     expert.reset()
-    states = [env.get_state().copy()]
-    for step in range(1, max_steps + 1):
-        if len(states) >= n_states:
-            break
-        obs, success, done = env.step(expert.act(obs))
-        if step % stride == 0:
-            states.append(env.get_state().copy())
-        if success or done or expert.failure is not None:
-            break
-    return states
+    return expert_states(env, expert, obs, env.get_state, n_states, stride, max_steps)
 
 
 def episode_sets(env, seed: int, n_states: int, stride: int, n_views: int, size: int,

@@ -15,7 +15,7 @@ import numpy as np
 from common.conventions import MOVABLE_CAMERA
 from sims.multiview import (DRAW_DIST, DRAW_ELEV, DRAW_TURN, DRAW_YAW, MIN_ANGLE_DEG, WRIST, ViewSet,
                             angular_distance, camera_angles, check_camera_held_out, draw_views, evaluation_views,
-                            reference_angles, stack_views)
+                            expert_states, reference_angles, stack_views)
 from sims.multiview import episode_sets as _episode_sets
 from sims.views import ADAPT3R
 
@@ -94,16 +94,7 @@ def episode_states(env, seed: int, n_states: int, stride: int, max_steps: int = 
     obs = reset_env(env, p.state, p.seed)
     expert = Expert(env)
     expert.reset()
-    states = [env.sim_state().copy()]
-    for step in range(1, max_steps + 1):
-        if len(states) >= n_states:
-            break
-        obs, success, done = env.step(expert.act(obs))
-        if step % stride == 0:
-            states.append(env.sim_state().copy())
-        if success or done or expert.failure is not None:
-            break
-    return states
+    return expert_states(env, expert, obs, env.sim_state, n_states, stride, max_steps)
 
 
 def episode_sets(env, seed: int, n_states: int, stride: int, n_views: int, size: int,
