@@ -326,9 +326,10 @@ def test_demo_size_reaches_the_demos_stage_and_make_maps_image_size_onto_it(tmp_
     stages.demos("0,1", 2, 0.1, 1, 182)
     stages.demos("0,1", 2, 0.1, 1)
     assert seen == [182, None]
-    dry = subprocess.run(["make", "-n", "learn-check", "IMAGE_SIZE=182"], cwd=Path(__file__).resolve().parent.parent,
-                         capture_output=True, text=True).stdout
-    assert "--demo-size 182" in dry.splitlines()[-1], dry
+    dry = subprocess.run(["make", "-n", "--no-print-directory", "learn-check", "IMAGE_SIZE=182"],
+                         cwd=Path(__file__).resolve().parent.parent, capture_output=True, text=True).stdout
+    line = [x for x in dry.splitlines() if "-m pipeline learn-check" in x]   # make test runs it inside make
+    assert len(line) == 1 and "--demo-size 182" in line[0], dry
 
 
 def test_fit_diagnostic_sets_training_placements_against_held_out_with_an_unpaired_interval(tmp_path):
