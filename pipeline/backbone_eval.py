@@ -35,7 +35,7 @@ from common.files import atomic_path, write_json
 
 from .config import parse
 from .paths import artifacts_root, relative
-from .pretrain import HELD_OUT, HELD_OUT_CALVIN, SIZE, data_dir, data_family, parse_held_out
+from .pretrain import HELD_OUT, HELD_OUT_CALVIN, SIZE, data_dir, data_family, held_out_indices, parse_held_out
 
 DEFAULT_VIEWS = "unseen_left,unseen_right,unseen_high"
 
@@ -134,11 +134,7 @@ def held_out_scenes(cfg: BackboneEvalConfig, size: int = SIZE, family: str = "li
             raise ValueError(f"held-out {held_out_spec(cfg, family)!r}: a backbone pretrained on {family} sets is measured "
                              f"on {family} scenes")
         names = list_tasks(suite)
-        index = {t.name: t.index for t in names}
-        unknown = sorted(str(t) for t in tasks if isinstance(t, str) and t not in index)
-        if unknown:
-            raise ValueError(f"held-out task {unknown[0]!r} of suite {suite!r}: unknown; its tasks: {', '.join(sorted(index))}")
-        for t in sorted(index.get(t, t) for t in tasks):
+        for t in held_out_indices(suite, tasks):
             for i in range(cfg.n):
                 seed = cfg.first + i
                 jobs.append(((suite, t, names[t].name, seed, pairs[i % len(pairs)]), str(folder), size))

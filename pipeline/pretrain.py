@@ -64,6 +64,16 @@ def parse_held_out(spec: str) -> dict[str, set[int | str]]:
     return out
 
 
+def held_out_indices(suite: str, tasks: set[int | str]) -> list[int]:
+    """The task indices of parse_held_out's indices and names for `suite`, sorted; an unknown name: one line."""
+    from sims.suites import list_tasks
+    index = {t.name: t.index for t in list_tasks(suite)}
+    unknown = sorted(str(t) for t in tasks if isinstance(t, str) and t not in index)
+    if unknown:
+        raise ValueError(f"held-out task {unknown[0]!r} of suite {suite!r}: unknown; its tasks: {', '.join(sorted(index))}")
+    return sorted(index.get(t, t) for t in tasks)
+
+
 def suite_list(cfg: PretrainDataConfig) -> list[str]:
     """The suites of cfg.suites: LIBERO's, or calvin alone (its classes are not LIBERO's: a folder of its own)."""
     suites = list(filter(None, (s.strip() for s in cfg.suites.split(","))))
@@ -115,13 +125,10 @@ def jobs_of(cfg: PretrainDataConfig) -> list[tuple]:
     jobs = []
     for suite in suite_list(cfg):
         tasks = list_tasks(suite)
-        names = {t.name for t in tasks}
-        unknown = sorted(str(h) for h in held.get(suite, set()) if isinstance(h, str) and h not in names)
-        if unknown:
-            raise ValueError(f"held-out task {unknown[0]!r} of suite {suite!r}: unknown; its tasks: {', '.join(sorted(names))}")
+        kept_out = held_out_indices(suite, held.get(suite, set()))
         n = len(tasks) if not cfg.tasks else min(cfg.tasks, len(tasks))
         for t in range(n):
-            if t in held.get(suite, set()) or tasks[t].name in held.get(suite, set()):
+            if t in kept_out:
                 continue
             for e in range(cfg.episodes):
                 jobs.append((suite, t, tasks[t].name, e, cfg.seed))
