@@ -185,6 +185,55 @@ def test_the_point_head_learns_saves_and_resumes_exactly(sets_dir, tmp_path):
         Pretrainer(replace(spec(), seg_object_weight=5.0), sets, b, progress=False).run()
 
 
+def test_layout_targets_are_each_class_s_mean_lifted_point_and_absent_classes_are_masked():
+    """class_centroids against a loop over the pixels: each class's mean valid point over the views, present at
+    >= LAYOUT_MIN_PIXELS pixels, never the scene; an invalid (too far) pixel does not count."""
+    from policy.backbones.pretraining import LAYOUT_MIN_PIXELS, class_centroids
+    g = torch.Generator().manual_seed(3)
+    B, S, H, W, n = 2, 3, 6, 5, 5
+    pts = torch.randn(B, S, H, W, 3, generator=g)
+    seg = torch.randint(0, 4, (B, S, H, W), generator=g)          # class 4 never shows
+    seg[1, :, :, :] = torch.where(seg[1] == 3, 0, seg[1])
+    seg[1, 0, 0, :LAYOUT_MIN_PIXELS - 1] = 3                       # class 3 in set 1: one pixel too few
+    valid = torch.rand(B, S, H, W, generator=g) > 0.2
+    cen, present = class_centroids(pts, valid, seg, n)
+    for b in range(B):
+        for c in range(n):
+            m = (seg[b] == c) & valid[b]
+            assert bool(present[b, c]) == (c > 0 and int(m.sum()) >= LAYOUT_MIN_PIXELS), (b, c)
+            if m.any():
+                assert torch.allclose(cen[b, c], pts[b][m].mean(0), atol=1e-5), (b, c)
+    assert not present[:, 0].any() and not present[:, 4].any() and not present[1, 3] and present[0, 3]
+
+
+def test_the_layout_head_learns_saves_and_resumes_exactly(sets_dir, tmp_path):
+    """LAYOUT_WEIGHT > 0 builds the pooled layout head: over 30 steps its centroid error falls (measured 0.4x
+    of the first steps'); a stop and a rerun give the same weights as a straight run, layout head included;
+    load_pretrained rebuilds it; a resume with another layout weight is refused."""
+    import json
+    from dataclasses import replace
+
+    from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, load_pretrained, load_sets
+    sets = load_sets(sets_dir, 4)
+    spec = lambda: PretrainSpec(config="vggt-tiny", steps=30, batch=2, lr=2e-3, warmup=5, val_sets=0, save_every=1000,
+                                log_every=1, depth_head="patch", layout_weight=1.0)
+    a, b = tmp_path / "a", tmp_path / "b"
+    Pretrainer(spec(), sets, a, progress=False).run()
+    rows = [json.loads(ln) for ln in (a / "metrics.jsonl").read_text().splitlines()]
+    first, last = np.mean([r["layout_l1"] for r in rows[:3]]), np.mean([r["layout_l1"] for r in rows[-8:]])
+    assert last < 0.7 * first, (first, last)
+    assert all(r["layout_cm"] > 0 for r in rows)
+    assert Pretrainer(spec(), sets, b, progress=False).run(stop_at=15) is None
+    Pretrainer(spec(), sets, b, progress=False).run()
+    ma, sa = load_pretrained(a)
+    mb, _ = load_pretrained(b)
+    assert sa.layout_weight == 1.0 and ma.layout_head is not None and ma.point_head is None
+    for (k, va), (_, vb) in zip(ma.state_dict().items(), mb.state_dict().items()):
+        assert torch.equal(va, vb), k
+    with pytest.raises(ValueError, match="layout_weight 1.0 of the run there differs from 0.0"):
+        Pretrainer(replace(spec(), layout_weight=0.0), sets, b, progress=False).run()
+
+
 def test_the_object_weighted_segmentation_loss_weighs_object_patches_and_is_plain_at_1():
     """SEG_OBJECT_WEIGHT=w: a weighted mean of the patches' cross-entropies, a patch weighing 1 + (w - 1) x its
     object pixels' fraction. At w = 1 the loss is the plain mean, bit for bit (the runs before the option);
@@ -383,6 +432,7 @@ def test_features_feed_a_pretrained_backbone_the_size_it_learnt_at(tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["pretrain-backbone", "--config", "vggt-xl"], "config 'vggt-xl': unknown; valid: vggt-1b, vggt-tiny, vggt-s, vggt-m"),
     (["pretrain-backbone", "--point-weight", "-1"], "point-weight -1.0: a loss weight must be >= 0"),
+    (["pretrain-backbone", "--layout-weight", "-2"], "layout-weight -2.0: a loss weight must be >= 0"),
     (["pretrain-backbone", "--seg-object-weight", "0.5"], "seg-object-weight 0.5: must be >= 1 (1: every patch alike)"),
     (["pretrain-data", "--suites", "robocasa"], "suite 'robocasa': pretraining sets come from LIBERO or CALVIN"),
     (["pretrain-data", "--suites", "object,calvin"], "calvin sets go in a folder of their own"),

@@ -25,7 +25,15 @@ Facts: ../shared/docs/pretraining.md (VGGT paper and release). What is kept and 
   VGGT's `inv_log` activation (sign(x) (exp|x| - 1)), confidence 1 + exp. Unlike depth, which each view
   predicts in its own camera, it makes every view's tokens say where a surface is in one frame shared by
   the views.
-* **Losses**: total = 5 x camera + depth + seg_weight x segmentation + point_weight x points. Camera: L1 on
+* **Layout head** (beyond VGGT, off by default; `layout_weight` > 0 builds it): where each object is, read the
+  way the policy's projector reads tokens (policy/projector.py): per stored layer a LayerNorm, a pointwise linear
+  map + ReLU, the mean over the view's patch tokens, then one linear map to every class's centroid (x, y, z in the
+  first camera's frame, scene units, as the point map) and a presence logit. The truth: the mean of the lifted
+  valid pixels of each class (>= 1, not the scene) over the set's views, present when at least
+  LAYOUT_MIN_PIXELS pixels show it. Dense heads make a token say what its own patch is; this one makes the
+  pooled tokens of every view say where the objects are, the form a pooled read-out of a frozen backbone needs.
+* **Losses**: total = 5 x camera + depth + seg_weight x segmentation + point_weight x points + layout_weight x
+  layout (L1 of the present classes' centroids, summed over x y z, + binary cross-entropy of presence). Camera: L1 on
   T, R and 0.5 x FoV (the release's weights). Depth: |d - d_gt| c - 0.2 log c over valid pixels, plus the
   confidence-weighted gradient of the depth error at 3 scales. Points: the same with the Euclidean norm of
   the point error. Segmentation: soft cross-entropy per patch; `seg_object_weight` > 1 weighs a patch by
@@ -49,6 +57,7 @@ VALID_MAX_M = 7.99          # depth is clipped at 8 m (sims/geometry.MAX_DEPTH_M
 CONF_REG = 0.2
 GRAD_SCALES = (1, 2, 4)
 CAMERA_WEIGHT = 5.0
+LAYOUT_MIN_PIXELS = 4        # a class counts as present in a set when at least this many valid pixels show it
 
 
 # ---- geometry of the ground truth ------------------------------------------------------------------
@@ -104,6 +113,8 @@ class Target:
     scale: torch.Tensor     # [B] metres -> scene units
     rel: torch.Tensor       # [B, S, 4, 4] camera_i from camera_0 (metres)
     points: torch.Tensor    # [B, S, H, W, 3] each pixel's point in camera 0's frame, scene units (the point map)
+    layout: torch.Tensor    # [B, n_classes, 3] each class's centroid over the set's views, camera 0's frame, scene units
+    present: torch.Tensor   # [B, n_classes] bool: the class shows on >= LAYOUT_MIN_PIXELS valid pixels (never the scene)
 
 
 def normalise(depth_m: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor, seg: torch.Tensor, n_classes: int,
@@ -126,8 +137,26 @@ def normalise(depth_m: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor, seg: t
     fov_h = 2 * torch.atan((H / 2) / K[..., 1, 1])
     fov_w = 2 * torch.atan((W / 2) / K[..., 0, 0])
     pose = torch.cat([t, quat, fov_h[..., None], fov_w[..., None]], dim=-1)
+    points = p0 * scale[:, None, None, None, None]
+    layout, present = class_centroids(points, valid, seg, n_classes)
     return Target(pose, depth_m * scale[:, None, None, None], valid, patch_fractions(seg, n_classes, patch), scale, rel,
-                  p0 * scale[:, None, None, None, None])
+                  points, layout, present)
+
+
+def class_centroids(points: torch.Tensor, valid: torch.Tensor, seg: torch.Tensor, n_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """points [B, S, H, W, 3], valid [B, S, H, W], seg class ids [B, S, H, W] -> the mean point of each class's
+    valid pixels over the views [B, n_classes, 3] and its presence [B, n_classes] (>= LAYOUT_MIN_PIXELS pixels;
+    the scene, class 0, never)."""
+    B = points.shape[0]
+    cls = seg.long().reshape(B, -1).clamp(max=n_classes - 1) + n_classes * torch.arange(B, device=seg.device)[:, None]
+    v = valid.reshape(B, -1)
+    idx, pts = cls[v], points.reshape(B, -1, 3)[v]
+    sums = torch.zeros(B * n_classes, 3, device=points.device, dtype=points.dtype).index_add_(0, idx, pts)
+    counts = torch.zeros(B * n_classes, device=points.device, dtype=points.dtype).index_add_(0, idx, torch.ones_like(idx, dtype=points.dtype))
+    centroid = (sums / counts.clamp(min=1)[:, None]).reshape(B, n_classes, 3)
+    present = (counts >= LAYOUT_MIN_PIXELS).reshape(B, n_classes)
+    present[:, 0] = False
+    return centroid, present
 
 
 def patch_fractions(seg: torch.Tensor, n_classes: int, patch: int) -> torch.Tensor:
@@ -289,13 +318,33 @@ class SegHead(nn.Module):
         return self.net(patch_tokens)             # [B, S, h*w, n_classes] logits
 
 
+class LayoutHead(nn.Module):
+    """Every class's centroid and presence from each view's pooled tokens (the projector's read-out shape)."""
+
+    def __init__(self, cfg: VGGTConfig, n_layers: int, n_classes: int, width: int = 64):
+        super().__init__()
+        C2 = 2 * cfg.embed_dim
+        self.norms = nn.ModuleList(nn.LayerNorm(C2) for _ in range(n_layers))
+        self.maps = nn.ModuleList(nn.Linear(C2, width) for _ in range(n_layers))
+        self.out = nn.Linear(n_layers * width, 4 * n_classes)
+        self.n_classes = n_classes
+
+    def forward(self, patch_tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """patch_tokens [B, S, L, h*w, 2C] -> centroids [B, S, n_classes, 3], presence logits [B, S, n_classes]."""
+        B, S, L = patch_tokens.shape[:3]
+        pooled = [torch.relu(self.maps[l](self.norms[l](patch_tokens[:, :, l]))).mean(dim=2) for l in range(L)]
+        y = self.out(torch.cat(pooled, dim=-1)).reshape(B, S, self.n_classes, 4)
+        return y[..., :3], y[..., 3]
+
+
 class PretrainModel(nn.Module):
     """The aggregator (trainable) and the pretraining-only heads (dropped when the backbone is frozen).
     `freeze_aggregator`: train the heads only (the random-init baseline of `make backbone-eval`); `point_head`:
-    also VGGT's point-map head (built after the others: their seeded init is the same with or without it)."""
+    also VGGT's point-map head; `layout_head`: the pooled object-layout head (each built after the others: their
+    seeded init is the same with or without it)."""
 
     def __init__(self, cfg: VGGTConfig, n_classes: int, freeze_aggregator: bool = False, depth_head: str = "dpt",
-                 point_head: bool = False):
+                 point_head: bool = False, layout_head: bool = False):
         super().__init__()
         if depth_head not in DEPTH_HEADS:
             raise ValueError(f"unknown depth head {depth_head!r}; valid: {', '.join(DEPTH_HEADS)}")
@@ -306,6 +355,7 @@ class PretrainModel(nn.Module):
         self.depth_head = DEPTH_HEADS[depth_head](cfg, len(cfg.even4))
         self.seg_head = SegHead(cfg, n_classes)
         self.point_head = PointHead(cfg, len(cfg.even4)) if point_head else None
+        self.layout_head = LayoutHead(cfg, len(cfg.even4), n_classes) if layout_head else None
         self.n_classes = n_classes
         self.freeze_aggregator = freeze_aggregator
         if freeze_aggregator:
@@ -334,6 +384,8 @@ class PretrainModel(nn.Module):
                "seg": self.seg_head(last[:, :, ps:])}
         if self.point_head is not None:
             out["points"], out["point_conf"] = self.point_head(dense, images, h, w)
+        if self.layout_head is not None:
+            out["layout"], out["layout_logit"] = self.layout_head(dense)
         return out
 
 
@@ -400,8 +452,21 @@ def seg_loss(logits: torch.Tensor, frac: torch.Tensor, object_weight: float = 1.
     return (w * ce).sum() / w.sum()
 
 
+def layout_loss(xyz: torch.Tensor, logit: torch.Tensor, target: Target) -> tuple[torch.Tensor, dict]:
+    """xyz [B, S, n, 3], logit [B, S, n] (every view predicts the set's layout): L1 of the present classes'
+    centroids (summed over x y z, averaged over present class-views) + presence cross-entropy; `layout_cm`: the
+    mean centroid error in centimetres (scene units back to metres)."""
+    m = target.present[:, None, :].expand_as(logit).float()
+    diff = xyz.float() - target.layout[:, None]
+    n = m.sum().clamp(min=1)
+    l1 = (diff.abs().sum(-1) * m).sum() / n
+    bce = F.binary_cross_entropy_with_logits(logit.float(), m)
+    cm = (diff.detach().norm(dim=-1) / target.scale[:, None, None] * m).sum() / n * 100
+    return l1 + bce, {"layout_l1": float(l1.detach()), "layout_presence": float(bce.detach()), "layout_cm": float(cm)}
+
+
 def total_loss(out: dict, target: Target, seg_weight: float, point_weight: float = 0.0,
-               seg_object_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
+               seg_object_weight: float = 1.0, layout_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
     cam, parts = camera_loss(out["pose"], target.pose)
     dep, dparts = depth_loss(out["depth"], out["conf"], target.depth, target.valid)
     seg = seg_loss(out["seg"], target.seg, seg_object_weight)
@@ -411,6 +476,10 @@ def total_loss(out: dict, target: Target, seg_weight: float, point_weight: float
         pts, extra = point_loss(out["points"].float(), out["point_conf"].float(), target.points, target.valid)
         loss = loss + point_weight * pts
         extra["point"] = float(pts.detach())
+    if "layout" in out:
+        lay, lparts = layout_loss(out["layout"], out["layout_logit"], target)
+        loss = loss + layout_weight * lay
+        extra.update(lparts, layout=float(lay.detach()))
     return loss, {"loss": float(loss.detach()), "camera": float(cam.detach()), "depth": float(dep.detach()),
                   "seg": float(seg.detach()), **parts, **dparts, **extra}
 
