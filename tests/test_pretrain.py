@@ -207,7 +207,7 @@ def test_layout_targets_are_each_class_s_mean_lifted_point_and_absent_classes_ar
 
 
 def test_the_layout_head_learns_saves_and_resumes_exactly(sets_dir, tmp_path):
-    """LAYOUT_WEIGHT > 0 builds the pooled layout head: over 30 steps its centroid error falls (measured 0.4x
+    """LAYOUT_WEIGHT > 0 builds the pooled layout head: over 30 steps its centroid error falls below half (measured 0.12x
     of the first steps'); a stop and a rerun give the same weights as a straight run, layout head included;
     load_pretrained rebuilds it; a resume with another layout weight is refused."""
     import json
@@ -221,7 +221,7 @@ def test_the_layout_head_learns_saves_and_resumes_exactly(sets_dir, tmp_path):
     Pretrainer(spec(), sets, a, progress=False).run()
     rows = [json.loads(ln) for ln in (a / "metrics.jsonl").read_text().splitlines()]
     first, last = np.mean([r["layout_l1"] for r in rows[:3]]), np.mean([r["layout_l1"] for r in rows[-8:]])
-    assert last < 0.7 * first, (first, last)
+    assert last < 0.5 * first, (first, last)
     assert all(r["layout_cm"] > 0 for r in rows)
     assert Pretrainer(spec(), sets, b, progress=False).run(stop_at=15) is None
     Pretrainer(spec(), sets, b, progress=False).run()
