@@ -14,6 +14,9 @@ mean depth map per view slot, mean relative camera, the commonest class per patc
     depth_absrel, depth_delta1     frames of every view, scene units (VGGT's normalisation of the truth)
     rot_err_deg, trans_err         cameras 1..3 relative to the first
     seg_acc, seg_acc_objects       patch class (majority) accuracy; over object patches
+    layout_cm, layout_cm_objects   a run with the layout head (LAYOUT_WEIGHT > 0): its own centroid error on the
+                                   held-out sets (cm; every present class, the objects'), beside the trivial row's
+                                   (each class's mean centroid of the pretraining sets)
     probe_err_cm                   the projector-shaped probe (policy/backbones/probe.py) on the frozen
                                    tokens of the policy's two views, regressing the target's table (x, y),
                                    trained on 2/3 of the scenes, error on the rest; also for the oracle
@@ -205,13 +208,19 @@ def predict(model, scenes: dict, n_classes: int, batch: int = 4) -> dict:
             keep["valid"].append(target.valid)
             keep["gt_seg"].append(target.seg)
             keep["tokens"].append(out["tokens"][:, :2][:, :, layers].numpy())   # the policy's two views, even4
+            if "layout" in out:                                                 # a run with the layout head
+                for k, v in (("layout", out["layout"]), ("gt_layout", target.layout), ("present", target.present),
+                             ("scale", target.scale)):
+                    keep.setdefault(k, []).append(v)
     return {k: (np.concatenate(v) if k == "tokens" else torch.cat(v)) for k, v in keep.items()}
 
 
 def measure(pred: dict, view_names: np.ndarray) -> dict:
-    from policy.backbones.pretraining import camera_metrics, depth_metrics, seg_metrics
+    from policy.backbones.pretraining import camera_metrics, depth_metrics, layout_metrics, seg_metrics
     m = {**depth_metrics(pred["depth"], pred["gt_depth"], pred["valid"]), **camera_metrics(pred["pose"], pred["gt_pose"]),
          **seg_metrics(pred["seg"], pred["gt_seg"])}
+    if "layout" in pred:
+        m.update(layout_metrics(pred["layout"], pred["gt_layout"], pred["present"], pred["scale"]))
     per_view = {}
     for name in sorted(set(view_names.reshape(-1)) - {"wrist"}):
         sel = view_names == name                           # [N, S]
@@ -227,6 +236,7 @@ def trivial(train_data: str | Path, scenes: dict, n_classes: int, patch: int) ->
     from policy.backbones.pretrain_run import batch_tensors, load_sets
     sets = load_sets(train_data, scenes["rgb"].shape[1])
     depth_sum, valid_sum, pose_sum, seg_sum, n = 0.0, 0.0, 0.0, 0.0, 0
+    layout_sum, layout_n = 0.0, 0.0
     for i in range(0, len(sets), 64):
         idx = np.arange(i, min(i + 64, len(sets)))
         _, t = batch_tensors(sets, idx, n_classes, patch)
@@ -234,14 +244,18 @@ def trivial(train_data: str | Path, scenes: dict, n_classes: int, patch: int) ->
         valid_sum = valid_sum + t.valid.sum(0)
         pose_sum = pose_sum + t.pose.sum(0)
         seg_sum = seg_sum + t.seg.sum(0)
+        layout_sum = layout_sum + (t.layout * t.present[..., None]).sum(0)
+        layout_n = layout_n + t.present.sum(0)
         n += len(idx)
     N = len(scenes["rgb"])
     mean_depth = (depth_sum / valid_sum.clamp(min=1)).clamp(min=1e-3)
     pose = pose_sum / n
     pose[..., 3:7] = torch.nn.functional.normalize(pose[..., 3:7], dim=-1)
     seg = torch.log((seg_sum / n).clamp(min=1e-6))
+    layout = layout_sum / layout_n.clamp(min=1)[:, None]            # each class's mean centroid [n, 3]
+    S = scenes["rgb"].shape[1]
     return {"pose": pose.expand(N, *pose.shape), "depth": mean_depth.expand(N, *mean_depth.shape),
-            "seg": seg.expand(N, *seg.shape)}
+            "seg": seg.expand(N, *seg.shape), "layout": layout.expand(N, S, *layout.shape)}
 
 
 def plot(path: Path, scenes: dict, preds: dict, k: int = 4) -> None:
@@ -306,6 +320,10 @@ def run(cfg: BackboneEvalConfig) -> Path:
     depths["random init"] = rpred["depth"].numpy()
     triv = trivial(data, scenes, spec.n_classes, model.cfg.patch_size)
     tpred = {**{k: pred[k] for k in ("gt_pose", "gt_depth", "valid", "gt_seg")}, **triv}
+    if "gt_layout" in pred:                # the layout's trivial row: each class's mean centroid of the pretraining sets
+        tpred.update({k: pred[k] for k in ("gt_layout", "present", "scale")})
+    else:
+        tpred.pop("layout")
     result["trivial"] = {**measure(tpred, scenes["views"]), "probe_err_cm": result["model"]["probe_mean_cm"],
                          "note": "mean depth map and mean relative camera per view slot, commonest class per patch, "
                                  "of the pretraining sets; its probe_err_cm is the mean target position's"}
@@ -325,7 +343,7 @@ def run(cfg: BackboneEvalConfig) -> Path:
 
 
 def summary(result: dict) -> str:
-    keys = ("depth_absrel", "depth_delta1", "rot_err_deg", "trans_err", "seg_acc", "seg_acc_objects", "probe_err_cm")
+    keys = ("depth_absrel", "depth_delta1", "rot_err_deg", "trans_err", "seg_acc", "seg_acc_objects", "probe_err_cm", "layout_cm_objects")
     lines = ["| | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
     for row in ("model", "random_init", "trivial", "oracle"):
         r = result[row]

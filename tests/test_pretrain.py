@@ -369,6 +369,16 @@ def test_backbone_eval_writes_every_row_and_key(sets_dir, tmp_path):
     assert np.isfinite(r["oracle"]["probe_err_cm"]) and "untrained" in r["random_init"]["note"]
     assert set(r["model"]["depth_absrel_by_view"]) == {"original", "unseen_left", "unseen_right", "unseen_high"}
     assert (run_dir / "backbone_eval.png").stat().st_size > 10_000 and r["meta"]["scenes"] == 6
+    assert all("layout_cm" not in r[row] for row in ("model", "random_init", "trivial"))     # no layout head
+    # a run with the layout head: its own held-out centroid error, beside the trivial row's per-class means
+    lay_dir = tmp_path / "backbones" / "tiny-layout"
+    Pretrainer(PretrainSpec(config="vggt-tiny", steps=4, batch=2, val_sets=0, log_every=2, layout_weight=1.0),
+               load_sets(sets_dir, 4), lay_dir, progress=False).run()
+    lay = json.loads(run(BackboneEvalConfig(backbone=str(lay_dir), n=3, workers=1, data=str(sets_dir),
+                                            artifacts=str(tmp_path), progress=False)).read_text())
+    for row in ("model", "trivial"):
+        assert 0 < lay[row]["layout_cm_objects"] < 1000 and 0 < lay[row]["layout_cm"] < 1000, (row, lay[row])
+    assert lay["model"]["layout_cm"] != lay["trivial"]["layout_cm"]
     # a scene file of another oracle version (the layout of its tokens differs) is made again, the rest kept
     from pipeline.backbone_eval import held_out_scenes, load_scenes
     cfg = BackboneEvalConfig(backbone=str(run_dir), n=3, workers=1, artifacts=str(tmp_path), progress=False)

@@ -508,3 +508,15 @@ def seg_metrics(logits: torch.Tensor, frac: torch.Tensor) -> dict:
     obj = true >= 2
     return {"seg_acc": float((pred == true).double().mean()),
             "seg_acc_objects": float((pred[obj] == true[obj]).double().mean()) if obj.any() else math.nan}
+
+
+def layout_metrics(xyz: torch.Tensor, gt: torch.Tensor, present: torch.Tensor, scale: torch.Tensor) -> dict:
+    """xyz [N, S, n, 3] (each view's estimate), gt [N, n, 3], present [N, n], scale [N]: the mean centroid error in
+    cm over present class-views (`layout_cm`) and over the objects' (classes >= 2: not the robot,
+    `layout_cm_objects`)."""
+    err = (xyz.double() - gt[:, None].double()).norm(dim=-1) / scale[:, None, None].double() * 100   # [N, S, n]
+    m = present[:, None, :].expand_as(err)
+    obj = m.clone()
+    obj[..., :2] = False
+    return {"layout_cm": float(err[m].mean()) if m.any() else math.nan,
+            "layout_cm_objects": float(err[obj].mean()) if obj.any() else math.nan}
