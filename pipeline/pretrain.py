@@ -230,6 +230,7 @@ class PretrainConfig(PretrainDataConfig):
     seg_object_weight: float = field(default=1.0, metadata={"help": "> 1: the segmentation loss weighs each patch 1 + (w - 1) x its object pixels' fraction (objects count more than the table; 1: plain)"})
     point_weight: float = field(default=0.0, metadata={"help": "weight of VGGT's point-map loss (each pixel's 3-D point in the first camera's frame; 0, as VGGT's release: no point head)"})
     layout_weight: float = field(default=0.0, metadata={"help": "weight of the pooled object-layout loss (every class's centroid and presence from each view's pooled tokens, the projector's read-out shape; 0: no layout head)"})
+    layout_width: int = field(default=256, metadata={"help": "the layout head's channels per stored layer before pooling (256: the policy's projector's D_conv)"})
     depth_head: str = field(default="dpt", metadata={"help": "depth head: dpt (a smaller DPT, as VGGT's) or patch (a per-patch MLP, the first runs')"})
     precision: str = field(default="fp32", metadata={"help": "fp32 or bf16 (autocast; `make bench-pretrain` measures both)"})
     freeze_aggregator: bool = field(default=False, metadata={"help": "train the heads only on the frozen random init (the baseline of make backbone-eval)"})
@@ -255,6 +256,8 @@ def pretrain(cfg: PretrainConfig) -> Path:
     for name in ("seg_weight", "point_weight", "layout_weight"):
         if not getattr(cfg, name) >= 0:
             raise ValueError(f"{name.replace('_', '-')} {getattr(cfg, name)!r}: a loss weight must be >= 0")
+    if cfg.layout_width < 1:
+        raise ValueError(f"layout-width {cfg.layout_width!r}: must be >= 1 (channels per layer)")
     if not cfg.seg_object_weight >= 1:
         raise ValueError(f"seg-object-weight {cfg.seg_object_weight!r}: must be >= 1 (1: every patch alike)")
     if cfg.threads:
@@ -266,7 +269,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
     sets = load_sets(folder, cfg.views)
     spec = PretrainSpec(config=cfg.config, steps=cfg.steps, batch=cfg.batch, views=cfg.views, lr=cfg.lr,
                         seg_weight=cfg.seg_weight, seg_object_weight=cfg.seg_object_weight, point_weight=cfg.point_weight,
-                        layout_weight=cfg.layout_weight, depth_head=cfg.depth_head, seed=cfg.seed, precision=cfg.precision,
+                        layout_weight=cfg.layout_weight, layout_width=cfg.layout_width, depth_head=cfg.depth_head, seed=cfg.seed, precision=cfg.precision,
                         freeze_aggregator=cfg.freeze_aggregator, init_from=cfg.init_from, save_every=cfg.save_every, val_every=cfg.val_every)
     out = run_dir(cfg)
     print(f"pretrain-backbone: {cfg.config}, {len(sets)} sets of {cfg.views} views from {folder}, {cfg.steps} steps "

@@ -232,6 +232,12 @@ def test_the_layout_head_learns_saves_and_resumes_exactly(sets_dir, tmp_path):
         assert torch.equal(va, vb), k
     with pytest.raises(ValueError, match="layout_weight 1.0 of the run there differs from 0.0"):
         Pretrainer(replace(spec(), layout_weight=0.0), sets, b, progress=False).run()
+    with pytest.raises(ValueError, match="layout_width 256 of the run there differs from 64"):
+        Pretrainer(replace(spec(), layout_width=64), sets, b, progress=False).run()
+    c = tmp_path / "c"                                 # a wider head: its width rebuilt from heads.pt's spec
+    Pretrainer(replace(spec(), steps=2, layout_width=96), sets, c, progress=False).run()
+    mc, sc = load_pretrained(c)
+    assert sc.layout_width == 96 and mc.layout_head.maps[0].out_features == 96
 
 
 def test_the_object_weighted_segmentation_loss_weighs_object_patches_and_is_plain_at_1():
@@ -443,6 +449,7 @@ def test_features_feed_a_pretrained_backbone_the_size_it_learnt_at(tmp_path):
     (["pretrain-backbone", "--config", "vggt-xl"], "config 'vggt-xl': unknown; valid: vggt-1b, vggt-tiny, vggt-s, vggt-m"),
     (["pretrain-backbone", "--point-weight", "-1"], "point-weight -1.0: a loss weight must be >= 0"),
     (["pretrain-backbone", "--layout-weight", "-2"], "layout-weight -2.0: a loss weight must be >= 0"),
+    (["pretrain-backbone", "--layout-width", "0"], "layout-width 0: must be >= 1"),
     (["pretrain-backbone", "--seg-object-weight", "0.5"], "seg-object-weight 0.5: must be >= 1 (1: every patch alike)"),
     (["pretrain-data", "--suites", "robocasa"], "suite 'robocasa': pretraining sets come from LIBERO or CALVIN"),
     (["pretrain-data", "--suites", "object,calvin"], "calvin sets go in a folder of their own"),

@@ -48,6 +48,7 @@ class PretrainSpec:
     seg_object_weight: float = 1.0   # > 1: the segmentation loss weighs object patches more (pretraining.seg_loss)
     point_weight: float = 0.0   # VGGT's point-map objective (off in VGGT's release config); > 0 builds its head
     layout_weight: float = 0.0  # the pooled object-layout objective (pretraining.LayoutHead); > 0 builds its head
+    layout_width: int = 256     # the layout head's channels per layer (the policy's projector's D_conv; runs before the option: 64)
     depth_head: str = "dpt"     # pretraining.DEPTH_HEADS; runs before the option have "patch" (load_pretrained)
     seed: int = 0
     precision: str = "fp32"
@@ -160,7 +161,7 @@ def build_model(spec: PretrainSpec) -> PretrainModel:
     cfg = CONFIGS[spec.config]
     torch.manual_seed(spec.init_seed)
     model = PretrainModel(cfg, spec.n_classes, freeze_aggregator=spec.freeze_aggregator, depth_head=spec.depth_head,
-                          point_head=spec.point_weight > 0, layout_head=spec.layout_weight > 0)
+                          point_head=spec.point_weight > 0, layout_width=spec.layout_width if spec.layout_weight > 0 else 0)
     if spec.init_from:      # fine-tune, or (with freeze_aggregator) train new heads on a pretrained aggregator
         from safetensors.torch import load_file
         path = Path(spec.init_from)
@@ -193,8 +194,8 @@ class Pretrainer:
 
     def check_resumable(self, saved: dict) -> None:
         mine, theirs = asdict(self.spec), saved["spec"]
-        old = {"depth_head": "patch", "init_from": "", "point_weight": 0.0, "seg_object_weight": 1.0, "layout_weight": 0.0}  # what runs before these options had
-        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "seg_object_weight", "point_weight", "layout_weight", "depth_head", "freeze_aggregator",
+        old = {"depth_head": "patch", "init_from": "", "point_weight": 0.0, "seg_object_weight": 1.0, "layout_weight": 0.0, "layout_width": 64}  # what runs before these options had
+        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "seg_object_weight", "point_weight", "layout_weight", "layout_width", "depth_head", "freeze_aggregator",
                     "data_digest", "init_seed", "init_from"):
             if mine[key] != theirs.get(key, old.get(key)):
                 raise ValueError(f"{self.out / STATE}: {key} {theirs.get(key)!r} of the run there differs from "
@@ -316,9 +317,9 @@ def load_pretrained(folder: str | Path) -> tuple[PretrainModel, PretrainSpec]:
         raise FileNotFoundError(f"{folder}: no finished pretraining run ({WEIGHTS} and {HEADS}); "
                                 f"run `make pretrain-backbone` (it resumes) first")
     saved = torch.load(folder / HEADS, map_location="cpu", weights_only=False)
-    spec = PretrainSpec(**{"depth_head": "patch", **saved["spec"]})     # runs before the option: the patch head
+    spec = PretrainSpec(**{"depth_head": "patch", "layout_width": 64, **saved["spec"]})   # runs before these options
     model = PretrainModel(CONFIGS[spec.config], spec.n_classes, freeze_aggregator=True, depth_head=spec.depth_head,
-                          point_head=spec.point_weight > 0, layout_head=spec.layout_weight > 0)
+                          point_head=spec.point_weight > 0, layout_width=spec.layout_width if spec.layout_weight > 0 else 0)
     model.load_aggregator(load_file(str(folder / WEIGHTS)))
     missing = model.load_state_dict(saved["heads"], strict=False)
     if missing.unexpected_keys or any(not k.startswith("aggregator.") for k in missing.missing_keys):

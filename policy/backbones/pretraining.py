@@ -340,11 +340,12 @@ class LayoutHead(nn.Module):
 class PretrainModel(nn.Module):
     """The aggregator (trainable) and the pretraining-only heads (dropped when the backbone is frozen).
     `freeze_aggregator`: train the heads only (the random-init baseline of `make backbone-eval`); `point_head`:
-    also VGGT's point-map head; `layout_head`: the pooled object-layout head (each built after the others: their
+    also VGGT's point-map head; `layout_width` > 0: the pooled object-layout head, that many channels per layer
+    (each built after the others: their
     seeded init is the same with or without it)."""
 
     def __init__(self, cfg: VGGTConfig, n_classes: int, freeze_aggregator: bool = False, depth_head: str = "dpt",
-                 point_head: bool = False, layout_head: bool = False):
+                 point_head: bool = False, layout_width: int = 0):
         super().__init__()
         if depth_head not in DEPTH_HEADS:
             raise ValueError(f"unknown depth head {depth_head!r}; valid: {', '.join(DEPTH_HEADS)}")
@@ -355,7 +356,7 @@ class PretrainModel(nn.Module):
         self.depth_head = DEPTH_HEADS[depth_head](cfg, len(cfg.even4))
         self.seg_head = SegHead(cfg, n_classes)
         self.point_head = PointHead(cfg, len(cfg.even4)) if point_head else None
-        self.layout_head = LayoutHead(cfg, len(cfg.even4), n_classes) if layout_head else None
+        self.layout_head = LayoutHead(cfg, len(cfg.even4), n_classes, layout_width) if layout_width > 0 else None
         self.n_classes = n_classes
         self.freeze_aggregator = freeze_aggregator
         if freeze_aggregator:
