@@ -27,7 +27,8 @@ Facts: ../shared/docs/pretraining.md (VGGT paper and release). What is kept and 
   the views.
 * **Layout head** (beyond VGGT, off by default; `layout_weight` > 0 builds it): where each object is, read the
   way the policy's projector reads tokens (policy/projector.py): per stored layer a LayerNorm, a pointwise linear
-  map + ReLU, the mean over the view's patch tokens, then one linear map to every class's centroid (x, y, z in the
+  map to `layout_width` channels (256, the projector's D_conv; the first run's 64) + ReLU, the mean over the view's
+  patch tokens, then one linear map to every class's centroid (x, y, z in the
   first camera's frame, scene units, as the point map) and a presence logit. The truth: the mean of the lifted
   valid pixels of each class (>= 1, not the scene) over the set's views, present when at least
   LAYOUT_MIN_PIXELS pixels show it. Dense heads make a token say what its own patch is; this one makes the
@@ -321,7 +322,7 @@ class SegHead(nn.Module):
 class LayoutHead(nn.Module):
     """Every class's centroid and presence from each view's pooled tokens (the projector's read-out shape)."""
 
-    def __init__(self, cfg: VGGTConfig, n_layers: int, n_classes: int, width: int = 64):
+    def __init__(self, cfg: VGGTConfig, n_layers: int, n_classes: int, width: int):
         super().__init__()
         C2 = 2 * cfg.embed_dim
         self.norms = nn.ModuleList(nn.LayerNorm(C2) for _ in range(n_layers))
