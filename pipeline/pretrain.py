@@ -231,6 +231,7 @@ class PretrainConfig(PretrainDataConfig):
     point_weight: float = field(default=0.0, metadata={"help": "weight of VGGT's point-map loss (each pixel's 3-D point in the first camera's frame; 0, as VGGT's release: no point head)"})
     layout_weight: float = field(default=0.0, metadata={"help": "weight of the pooled object-layout loss (every class's centroid and presence from each view's pooled tokens, the projector's read-out shape; 0: no layout head)"})
     layout_width: int = field(default=256, metadata={"help": "the layout head's channels per stored layer before pooling (256: the policy's projector's D_conv)"})
+    token_point_weight: float = field(default=0.0, metadata={"help": "weight of the per-token class-weighted point loss (each patch token, by one linear map per stored layer, to every class's share of its pixels x their mean 3-D point; 0: no such head)"})
     depth_head: str = field(default="dpt", metadata={"help": "depth head: dpt (a smaller DPT, as VGGT's) or patch (a per-patch MLP, the first runs')"})
     precision: str = field(default="fp32", metadata={"help": "fp32 or bf16 (autocast; `make bench-pretrain` measures both)"})
     freeze_aggregator: bool = field(default=False, metadata={"help": "train the heads only on the frozen random init (the baseline of make backbone-eval)"})
@@ -253,7 +254,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
     from policy.backbones.vggt import CONFIGS
     if cfg.config not in CONFIGS:
         raise ValueError(f"config {cfg.config!r}: unknown; valid: {', '.join(CONFIGS)}")
-    for name in ("seg_weight", "point_weight", "layout_weight"):
+    for name in ("seg_weight", "point_weight", "layout_weight", "token_point_weight"):
         if not getattr(cfg, name) >= 0:
             raise ValueError(f"{name.replace('_', '-')} {getattr(cfg, name)!r}: a loss weight must be >= 0")
     if cfg.layout_width < 1:
@@ -269,7 +270,8 @@ def pretrain(cfg: PretrainConfig) -> Path:
     sets = load_sets(folder, cfg.views)
     spec = PretrainSpec(config=cfg.config, steps=cfg.steps, batch=cfg.batch, views=cfg.views, lr=cfg.lr,
                         seg_weight=cfg.seg_weight, seg_object_weight=cfg.seg_object_weight, point_weight=cfg.point_weight,
-                        layout_weight=cfg.layout_weight, layout_width=cfg.layout_width, depth_head=cfg.depth_head, seed=cfg.seed, precision=cfg.precision,
+                        layout_weight=cfg.layout_weight, layout_width=cfg.layout_width,
+                        token_point_weight=cfg.token_point_weight, depth_head=cfg.depth_head, seed=cfg.seed, precision=cfg.precision,
                         freeze_aggregator=cfg.freeze_aggregator, init_from=cfg.init_from, save_every=cfg.save_every, val_every=cfg.val_every)
     out = run_dir(cfg)
     print(f"pretrain-backbone: {cfg.config}, {len(sets)} sets of {cfg.views} views from {folder}, {cfg.steps} steps "

@@ -240,6 +240,58 @@ def test_the_layout_head_learns_saves_and_resumes_exactly(sets_dir, tmp_path):
     assert sc.layout_width == 96 and mc.layout_head.maps[0].out_features == 96
 
 
+def test_token_point_targets_are_each_class_s_share_times_its_mean_point_per_patch():
+    """class_points against a loop over the patches: for every class, the sum of its valid points over the patch's
+    pixels / the patch's pixel count (= share x mean point); an absent class and an invalid pixel add nothing."""
+    from policy.backbones.pretraining import class_points
+    g = torch.Generator().manual_seed(5)
+    B, S, P, h, w, n = 2, 2, 3, 2, 3, 6
+    pts = torch.randn(B, S, h * P, w * P, 3, generator=g)
+    seg = torch.randint(0, 4, (B, S, h * P, w * P), generator=g)     # classes 4, 5 never show
+    valid = torch.rand(B, S, h * P, w * P, generator=g) > 0.25
+    cp = class_points(pts, valid, seg, n, P)
+    assert cp.shape == (B, S, h * w, n, 3)
+    for b in range(B):
+        for s_ in range(S):
+            for i in range(h):
+                for j in range(w):
+                    sl = (b, s_, slice(i * P, (i + 1) * P), slice(j * P, (j + 1) * P))
+                    for c in range(n):
+                        m = (seg[sl] == c) & valid[sl]
+                        want = pts[sl][m].sum(0) / (P * P) if m.any() else torch.zeros(3)
+                        assert torch.allclose(cp[b, s_, i * w + j, c], want, atol=1e-5), (b, s_, i, j, c)
+    assert float(cp[..., 4:, :].abs().max()) == 0.0
+    assert float(cp.abs().sum()) > 0
+
+
+def test_the_token_point_head_learns_saves_and_resumes_exactly(sets_dir, tmp_path):
+    """TOKEN_POINT_WEIGHT > 0 builds the per-token class-weighted point head: over 30 steps its loss falls below
+    0.3x of the first steps' (measured 0.07x); a stop and a rerun give the same weights as a straight run;
+    load_pretrained rebuilds it; a resume with another weight is refused."""
+    import json
+    from dataclasses import replace
+
+    from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, load_pretrained, load_sets
+    sets = load_sets(sets_dir, 4)
+    spec = lambda: PretrainSpec(config="vggt-tiny", steps=30, batch=2, lr=2e-3, warmup=5, val_sets=0, save_every=1000,
+                                log_every=1, depth_head="patch", token_point_weight=1.0, seg_object_weight=5.0)
+    a, b = tmp_path / "a", tmp_path / "b"
+    Pretrainer(spec(), sets, a, progress=False).run()
+    rows = [json.loads(ln) for ln in (a / "metrics.jsonl").read_text().splitlines()]
+    first, last = np.mean([r["token_point"] for r in rows[:3]]), np.mean([r["token_point"] for r in rows[-8:]])
+    assert last < 0.3 * first, (first, last)
+    assert all(r["token_point_cm"] > 0 for r in rows)
+    assert Pretrainer(spec(), sets, b, progress=False).run(stop_at=15) is None
+    Pretrainer(spec(), sets, b, progress=False).run()
+    ma, sa = load_pretrained(a)
+    mb, _ = load_pretrained(b)
+    assert sa.token_point_weight == 1.0 and ma.token_point_head is not None and ma.layout_head is None
+    for (k, va), (_, vb) in zip(ma.state_dict().items(), mb.state_dict().items()):
+        assert torch.equal(va, vb), k
+    with pytest.raises(ValueError, match="token_point_weight 1.0 of the run there differs from 0.0"):
+        Pretrainer(replace(spec(), token_point_weight=0.0), sets, b, progress=False).run()
+
+
 def test_the_object_weighted_segmentation_loss_weighs_object_patches_and_is_plain_at_1():
     """SEG_OBJECT_WEIGHT=w: a weighted mean of the patches' cross-entropies, a patch weighing 1 + (w - 1) x its
     object pixels' fraction. At w = 1 the loss is the plain mean, bit for bit (the runs before the option);
@@ -449,6 +501,7 @@ def test_features_feed_a_pretrained_backbone_the_size_it_learnt_at(tmp_path):
     (["pretrain-backbone", "--config", "vggt-xl"], "config 'vggt-xl': unknown; valid: vggt-1b, vggt-tiny, vggt-s, vggt-m"),
     (["pretrain-backbone", "--point-weight", "-1"], "point-weight -1.0: a loss weight must be >= 0"),
     (["pretrain-backbone", "--layout-weight", "-2"], "layout-weight -2.0: a loss weight must be >= 0"),
+    (["pretrain-backbone", "--token-point-weight", "-1"], "token-point-weight -1.0: a loss weight must be >= 0"),
     (["pretrain-backbone", "--layout-width", "0"], "layout-width 0: must be >= 1"),
     (["pretrain-backbone", "--seg-object-weight", "0.5"], "seg-object-weight 0.5: must be >= 1 (1: every patch alike)"),
     (["pretrain-data", "--suites", "robocasa"], "suite 'robocasa': pretraining sets come from LIBERO or CALVIN"),

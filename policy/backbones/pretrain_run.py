@@ -5,7 +5,7 @@
 
 `out_dir` (`$ARTIFACTS/backbones/<name>/`) holds after a run: `aggregator.safetensors` (the aggregator
 alone, VGGT-1B's key names: `make features BACKBONE=<that file>` loads it), `heads.pt` (camera, depth
-and segmentation heads, the point head when `point_weight` > 0, the layout head when `layout_weight` > 0), `config.json`, `metrics.jsonl`, `loss.png`, and while it runs `state.pt` (the
+and segmentation heads, the point head when `point_weight` > 0, the layout head when `layout_weight` > 0, the token point head when `token_point_weight` > 0), `config.json`, `metrics.jsonl`, `loss.png`, and while it runs `state.pt` (the
 whole training state, rewritten every `save_every` steps and on a stop signal): a rerun resumes from it.
 Step t's batch is drawn from a generator seeded by (seed, t), so a resumed run draws what an unbroken
 one would.
@@ -49,6 +49,7 @@ class PretrainSpec:
     point_weight: float = 0.0   # VGGT's point-map objective (off in VGGT's release config); > 0 builds its head
     layout_weight: float = 0.0  # the pooled object-layout objective (pretraining.LayoutHead); > 0 builds its head
     layout_width: int = 256     # the layout head's channels per layer (the policy's projector's D_conv; runs before the option: 64)
+    token_point_weight: float = 0.0   # the per-token class-weighted point objective (pretraining.TokenPointHead); > 0 builds its head
     depth_head: str = "dpt"     # pretraining.DEPTH_HEADS; runs before the option have "patch" (load_pretrained)
     seed: int = 0
     precision: str = "fp32"
@@ -161,7 +162,8 @@ def build_model(spec: PretrainSpec) -> PretrainModel:
     cfg = CONFIGS[spec.config]
     torch.manual_seed(spec.init_seed)
     model = PretrainModel(cfg, spec.n_classes, freeze_aggregator=spec.freeze_aggregator, depth_head=spec.depth_head,
-                          point_head=spec.point_weight > 0, layout_width=spec.layout_width if spec.layout_weight > 0 else 0)
+                          point_head=spec.point_weight > 0, layout_width=spec.layout_width if spec.layout_weight > 0 else 0,
+                          token_points=spec.token_point_weight > 0)
     if spec.init_from:      # fine-tune, or (with freeze_aggregator) train new heads on a pretrained aggregator
         from safetensors.torch import load_file
         path = Path(spec.init_from)
@@ -194,8 +196,9 @@ class Pretrainer:
 
     def check_resumable(self, saved: dict) -> None:
         mine, theirs = asdict(self.spec), saved["spec"]
-        old = {"depth_head": "patch", "init_from": "", "point_weight": 0.0, "seg_object_weight": 1.0, "layout_weight": 0.0, "layout_width": 64}  # what runs before these options had
-        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "seg_object_weight", "point_weight", "layout_weight", "layout_width", "depth_head", "freeze_aggregator",
+        old = {"depth_head": "patch", "init_from": "", "point_weight": 0.0, "seg_object_weight": 1.0, "layout_weight": 0.0, "layout_width": 64,
+               "token_point_weight": 0.0}  # what runs before these options had
+        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "seg_object_weight", "point_weight", "layout_weight", "layout_width", "token_point_weight", "depth_head", "freeze_aggregator",
                     "data_digest", "init_seed", "init_from"):
             if mine[key] != theirs.get(key, old.get(key)):
                 raise ValueError(f"{self.out / STATE}: {key} {theirs.get(key)!r} of the run there differs from "
@@ -241,7 +244,7 @@ class Pretrainer:
                 with autocast(spec.precision, self.device):
                     out = model(images)
                 loss, parts = total_loss(out, target, spec.seg_weight, spec.point_weight, spec.seg_object_weight,
-                                         spec.layout_weight)
+                                         spec.layout_weight, spec.token_point_weight)
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"pretraining loss is {float(loss)} at step {step}; lower LR=")
                 opt.zero_grad(set_to_none=True)
@@ -286,7 +289,7 @@ class Pretrainer:
             with autocast(self.spec.precision, self.device):
                 out = model(images)
             _, parts = total_loss(out, target, self.spec.seg_weight, self.spec.point_weight,
-                                  self.spec.seg_object_weight, self.spec.layout_weight)
+                                  self.spec.seg_object_weight, self.spec.layout_weight, self.spec.token_point_weight)
             parts["loss_total"] = parts.pop("loss")
             for k, v in parts.items():
                 sums[k] = sums.get(k, 0.0) + v * len(idx)
@@ -319,7 +322,8 @@ def load_pretrained(folder: str | Path) -> tuple[PretrainModel, PretrainSpec]:
     saved = torch.load(folder / HEADS, map_location="cpu", weights_only=False)
     spec = PretrainSpec(**{"depth_head": "patch", "layout_width": 64, **saved["spec"]})   # runs before these options
     model = PretrainModel(CONFIGS[spec.config], spec.n_classes, freeze_aggregator=True, depth_head=spec.depth_head,
-                          point_head=spec.point_weight > 0, layout_width=spec.layout_width if spec.layout_weight > 0 else 0)
+                          point_head=spec.point_weight > 0, layout_width=spec.layout_width if spec.layout_weight > 0 else 0,
+                          token_points=spec.token_point_weight > 0)
     model.load_aggregator(load_file(str(folder / WEIGHTS)))
     missing = model.load_state_dict(saved["heads"], strict=False)
     if missing.unexpected_keys or any(not k.startswith("aggregator.") for k in missing.missing_keys):

@@ -33,8 +33,17 @@ Facts: ../shared/docs/pretraining.md (VGGT paper and release). What is kept and 
   valid pixels of each class (>= 1, not the scene) over the set's views, present when at least
   LAYOUT_MIN_PIXELS pixels show it. Dense heads make a token say what its own patch is; this one makes the
   pooled tokens of every view say where the objects are, the form a pooled read-out of a frozen backbone needs.
+* **Token point head** (beyond VGGT, off by default; `token_point_weight` > 0 builds it): what a token says
+  about its own patch, linearly, in the form a pooled read-out keeps: per stored layer a LayerNorm and one linear
+  map of each patch token to, for every class c, (c's share of the patch's pixels) x (the mean point of those
+  pixels), x y z in the first camera's frame, scene units (the oracle backbone's role-weighted points, with the
+  classes for roles; `class_points`). Linear in the token and summed over a view's patches it is (each class's
+  visible area) x (its centroid), so the projector's pointwise map and average pool can read where each object
+  is; the DPT heads leave the where to their convolutions and the layout head to a pooled map trained once per set.
 * **Losses**: total = 5 x camera + depth + seg_weight x segmentation + point_weight x points + layout_weight x
-  layout (L1 of the present classes' centroids, summed over x y z, + binary cross-entropy of presence). Camera: L1 on
+  layout (L1 of the present classes' centroids, summed over x y z, + binary cross-entropy of presence) +
+  token_point_weight x token points (L1 summed over classes and x y z, per patch, averaged over patches and
+  layers, each patch weighed as the segmentation loss weighs it). Camera: L1 on
   T, R and 0.5 x FoV (the release's weights). Depth: |d - d_gt| c - 0.2 log c over valid pixels, plus the
   confidence-weighted gradient of the depth error at 3 scales. Points: the same with the Euclidean norm of
   the point error. Segmentation: soft cross-entropy per patch; `seg_object_weight` > 1 weighs a patch by
@@ -116,6 +125,7 @@ class Target:
     points: torch.Tensor    # [B, S, H, W, 3] each pixel's point in camera 0's frame, scene units (the point map)
     layout: torch.Tensor    # [B, n_classes, 3] each class's centroid over the set's views, camera 0's frame, scene units
     present: torch.Tensor   # [B, n_classes] bool: the class shows on >= LAYOUT_MIN_PIXELS valid pixels (never the scene)
+    class_points: torch.Tensor   # [B, S, h*w, n_classes, 3] per patch: each class's valid-pixel share x their mean point (camera 0, scene units)
 
 
 def normalise(depth_m: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor, seg: torch.Tensor, n_classes: int,
@@ -141,7 +151,21 @@ def normalise(depth_m: torch.Tensor, K: torch.Tensor, T_wc: torch.Tensor, seg: t
     points = p0 * scale[:, None, None, None, None]
     layout, present = class_centroids(points, valid, seg, n_classes)
     return Target(pose, depth_m * scale[:, None, None, None], valid, patch_fractions(seg, n_classes, patch), scale, rel,
-                  points, layout, present)
+                  points, layout, present, class_points(points, valid, seg, n_classes, patch))
+
+
+def class_points(points: torch.Tensor, valid: torch.Tensor, seg: torch.Tensor, n_classes: int, patch: int) -> torch.Tensor:
+    """points [B, S, H, W, 3], valid [B, S, H, W], seg class ids [B, S, H, W] -> [B, S, h*w, n_classes, 3]: per
+    patch, the sum of each class's valid points over the patch's patch x patch pixels, divided by that pixel count
+    (= the class's valid share of the patch x the mean of its points; 0 where the class is absent)."""
+    B, S, H, W = seg.shape
+    h, w = H // patch, W // patch
+    tile = lambda x: x.reshape(B * S, h, patch, w, patch, *x.shape[4:]).transpose(2, 3).reshape(B * S * h * w, patch * patch, *x.shape[4:])
+    cls = tile(seg.long().clamp(max=n_classes - 1))                                   # [BS hw, pp]
+    idx = (cls + n_classes * torch.arange(cls.shape[0], device=seg.device)[:, None]).reshape(-1)
+    pts = (tile(points) * tile(valid)[..., None].to(points.dtype)).reshape(-1, 3)
+    out = torch.zeros(cls.shape[0] * n_classes, 3, device=points.device, dtype=points.dtype).index_add_(0, idx, pts)
+    return out.reshape(B, S, h * w, n_classes, 3) / (patch * patch)
 
 
 def class_centroids(points: torch.Tensor, valid: torch.Tensor, seg: torch.Tensor, n_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -338,15 +362,32 @@ class LayoutHead(nn.Module):
         return y[..., :3], y[..., 3]
 
 
+class TokenPointHead(nn.Module):
+    """Per stored layer, each patch token's class-weighted points (class_points) by one linear map."""
+
+    def __init__(self, cfg: VGGTConfig, n_layers: int, n_classes: int):
+        super().__init__()
+        C2 = 2 * cfg.embed_dim
+        self.norms = nn.ModuleList(nn.LayerNorm(C2) for _ in range(n_layers))
+        self.maps = nn.ModuleList(nn.Linear(C2, 3 * n_classes) for _ in range(n_layers))
+        self.n_classes = n_classes
+
+    def forward(self, patch_tokens: torch.Tensor) -> torch.Tensor:
+        """patch_tokens [B, S, L, h*w, 2C] -> [B, S, L, h*w, n_classes, 3]."""
+        L = patch_tokens.shape[2]
+        y = torch.stack([self.maps[l](self.norms[l](patch_tokens[:, :, l])) for l in range(L)], dim=2)
+        return y.reshape(*y.shape[:-1], self.n_classes, 3)
+
+
 class PretrainModel(nn.Module):
     """The aggregator (trainable) and the pretraining-only heads (dropped when the backbone is frozen).
     `freeze_aggregator`: train the heads only (the random-init baseline of `make backbone-eval`); `point_head`:
-    also VGGT's point-map head; `layout_width` > 0: the pooled object-layout head, that many channels per layer
-    (each built after the others: their
-    seeded init is the same with or without it)."""
+    also VGGT's point-map head; `layout_width` > 0: the pooled object-layout head, that many channels per layer;
+    `token_points`: the per-token class-weighted point head (each built after the others: their seeded init is
+    the same with or without it)."""
 
     def __init__(self, cfg: VGGTConfig, n_classes: int, freeze_aggregator: bool = False, depth_head: str = "dpt",
-                 point_head: bool = False, layout_width: int = 0):
+                 point_head: bool = False, layout_width: int = 0, token_points: bool = False):
         super().__init__()
         if depth_head not in DEPTH_HEADS:
             raise ValueError(f"unknown depth head {depth_head!r}; valid: {', '.join(DEPTH_HEADS)}")
@@ -358,6 +399,7 @@ class PretrainModel(nn.Module):
         self.seg_head = SegHead(cfg, n_classes)
         self.point_head = PointHead(cfg, len(cfg.even4)) if point_head else None
         self.layout_head = LayoutHead(cfg, len(cfg.even4), n_classes, layout_width) if layout_width > 0 else None
+        self.token_point_head = TokenPointHead(cfg, len(cfg.even4), n_classes) if token_points else None
         self.n_classes = n_classes
         self.freeze_aggregator = freeze_aggregator
         if freeze_aggregator:
@@ -388,6 +430,8 @@ class PretrainModel(nn.Module):
             out["points"], out["point_conf"] = self.point_head(dense, images, h, w)
         if self.layout_head is not None:
             out["layout"], out["layout_logit"] = self.layout_head(dense)
+        if self.token_point_head is not None:
+            out["token_points"] = self.token_point_head(dense)
         return out
 
 
@@ -467,8 +511,25 @@ def layout_loss(xyz: torch.Tensor, logit: torch.Tensor, target: Target) -> tuple
     return l1 + bce, {"layout_l1": float(l1.detach()), "layout_presence": float(bce.detach()), "layout_cm": float(cm)}
 
 
+def token_point_loss(pred: torch.Tensor, target: Target, object_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
+    """pred [B, S, L, h*w, n, 3]: L1 summed over classes and x y z per patch, averaged over layers and patches,
+    each patch weighed 1 + (object_weight - 1) x its object pixels' fraction (as seg_loss); `token_point_cm`: the
+    mean per-patch error of the objects' channels (classes >= 2) on patches that show an object, in cm."""
+    diff = pred.float() - target.class_points[:, :, None]                  # [B, S, L, hw, n, 3]
+    per_patch = diff.abs().sum(dim=(-1, -2)).mean(dim=2)                   # [B, S, hw]
+    obj_frac = target.seg[..., 2:].sum(-1)                                 # [B, S, hw]
+    w = 1.0 + (object_weight - 1.0) * obj_frac
+    loss = (w * per_patch).sum() / w.sum()
+    with torch.no_grad():
+        err = diff[..., 2:, :].norm(dim=-1).sum(-1).mean(dim=2) / target.scale[:, None, None] * 100   # [B, S, hw]
+        m = obj_frac > 0
+        cm = err[m].mean() if m.any() else torch.tensor(math.nan)
+    return loss, {"token_point_cm": float(cm)}
+
+
 def total_loss(out: dict, target: Target, seg_weight: float, point_weight: float = 0.0,
-               seg_object_weight: float = 1.0, layout_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
+               seg_object_weight: float = 1.0, layout_weight: float = 0.0,
+               token_point_weight: float = 0.0) -> tuple[torch.Tensor, dict]:
     cam, parts = camera_loss(out["pose"], target.pose)
     dep, dparts = depth_loss(out["depth"], out["conf"], target.depth, target.valid)
     seg = seg_loss(out["seg"], target.seg, seg_object_weight)
@@ -482,6 +543,10 @@ def total_loss(out: dict, target: Target, seg_weight: float, point_weight: float
         lay, lparts = layout_loss(out["layout"], out["layout_logit"], target)
         loss = loss + layout_weight * lay
         extra.update(lparts, layout=float(lay.detach()))
+    if "token_points" in out:
+        tp, tparts = token_point_loss(out["token_points"], target, seg_object_weight)
+        loss = loss + token_point_weight * tp
+        extra.update(tparts, token_point=float(tp.detach()))
     return loss, {"loss": float(loss.detach()), "camera": float(cam.detach()), "depth": float(dep.detach()),
                   "seg": float(seg.detach()), **parts, **dparts, **extra}
 
