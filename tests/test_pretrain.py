@@ -265,8 +265,9 @@ def test_token_point_targets_are_each_class_s_share_times_its_mean_point_per_pat
 
 
 def test_the_token_point_head_learns_saves_and_resumes_exactly(sets_dir, tmp_path):
-    """TOKEN_POINT_WEIGHT > 0 builds the per-token class-weighted point head: over 30 steps its loss falls below
-    0.3x of the first steps' (measured 0.07x); a stop and a rerun give the same weights as a straight run;
+    """TOKEN_POINT_WEIGHT > 0 builds the per-token class-weighted point head, zero at the start (its first loss is
+    the all-zero guess's): over 30 steps its loss falls below 0.85x of that (measured 0.66x); a stop and a rerun
+    give the same weights as a straight run;
     load_pretrained rebuilds it; a resume with another weight is refused."""
     import json
     from dataclasses import replace
@@ -279,7 +280,7 @@ def test_the_token_point_head_learns_saves_and_resumes_exactly(sets_dir, tmp_pat
     Pretrainer(spec(), sets, a, progress=False).run()
     rows = [json.loads(ln) for ln in (a / "metrics.jsonl").read_text().splitlines()]
     first, last = np.mean([r["token_point"] for r in rows[:3]]), np.mean([r["token_point"] for r in rows[-8:]])
-    assert last < 0.3 * first, (first, last)
+    assert last < 0.85 * first, (first, last)
     assert all(r["token_point_cm"] > 0 for r in rows)
     assert Pretrainer(spec(), sets, b, progress=False).run(stop_at=15) is None
     Pretrainer(spec(), sets, b, progress=False).run()

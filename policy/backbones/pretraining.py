@@ -370,6 +370,9 @@ class TokenPointHead(nn.Module):
         C2 = 2 * cfg.embed_dim
         self.norms = nn.ModuleList(nn.LayerNorm(C2) for _ in range(n_layers))
         self.maps = nn.ModuleList(nn.Linear(C2, 3 * n_classes) for _ in range(n_layers))
+        for m in self.maps:      # zero at the start: the truth is 0 on every channel of a class the patch does not show
+            nn.init.zeros_(m.weight)   # (a random map starts ~60x the all-zero guess's error; its gradient, clipped
+            nn.init.zeros_(m.bias)     # with the others', starved the other heads: measured, seg 3.4 against 1.2 at step 90)
         self.n_classes = n_classes
 
     def forward(self, patch_tokens: torch.Tensor) -> torch.Tensor:
