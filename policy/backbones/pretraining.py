@@ -371,7 +371,7 @@ class TokenPointHead(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(C2) for _ in range(n_layers))
         self.maps = nn.ModuleList(nn.Linear(C2, 3 * n_classes) for _ in range(n_layers))
         for m in self.maps:      # zero at the start: the truth is 0 on every channel of a class the patch does not show
-            nn.init.zeros_(m.weight)   # (a random map starts ~60x the all-zero guess's error; its gradient, clipped
+            nn.init.zeros_(m.weight)   # (a random map starts ~70x the all-zero guess's error; its gradient, clipped
             nn.init.zeros_(m.bias)     # with the others', starved the other heads: measured, seg 3.4 against 1.2 at step 90)
         self.n_classes = n_classes
 
@@ -497,8 +497,14 @@ def seg_loss(logits: torch.Tensor, frac: torch.Tensor, object_weight: float = 1.
     ce = -(frac * F.log_softmax(logits.float(), dim=-1)).sum(-1)
     if object_weight == 1.0:
         return ce.mean()
-    w = 1.0 + (object_weight - 1.0) * frac[..., 2:].sum(-1)
+    w = patch_weights(frac, object_weight)
     return (w * ce).sum() / w.sum()
+
+
+def patch_weights(frac: torch.Tensor, object_weight: float) -> torch.Tensor:
+    """frac [..., n_classes] class fractions per patch -> each patch's weight 1 + (object_weight - 1) x its
+    object pixels' fraction (classes >= 2): the one convention of SEG_OBJECT_WEIGHT, for every loss it weighs."""
+    return 1.0 + (object_weight - 1.0) * frac[..., 2:].sum(-1)
 
 
 def layout_loss(xyz: torch.Tensor, logit: torch.Tensor, target: Target) -> tuple[torch.Tensor, dict]:
@@ -520,12 +526,11 @@ def token_point_loss(pred: torch.Tensor, target: Target, object_weight: float = 
     mean per-patch error of the objects' channels (classes >= 2) on patches that show an object, in cm."""
     diff = pred.float() - target.class_points[:, :, None]                  # [B, S, L, hw, n, 3]
     per_patch = diff.abs().sum(dim=(-1, -2)).mean(dim=2)                   # [B, S, hw]
-    obj_frac = target.seg[..., 2:].sum(-1)                                 # [B, S, hw]
-    w = 1.0 + (object_weight - 1.0) * obj_frac
+    w = patch_weights(target.seg, object_weight)                           # [B, S, hw]
     loss = (w * per_patch).sum() / w.sum()
     with torch.no_grad():
         err = diff[..., 2:, :].norm(dim=-1).sum(-1).mean(dim=2) / target.scale[:, None, None] * 100   # [B, S, hw]
-        m = obj_frac > 0
+        m = target.seg[..., 2:].sum(-1) > 0
         cm = err[m].mean() if m.any() else torch.tensor(math.nan)
     return loss, {"token_point_cm": float(cm)}
 
