@@ -17,6 +17,10 @@ mean depth map per view slot, mean relative camera, the commonest class per patc
     layout_cm, layout_cm_objects   a run with the layout head (LAYOUT_WEIGHT > 0): its own centroid error on the
                                    held-out sets (cm; every present class, the objects'), beside the trivial row's
                                    (each class's mean centroid of the pretraining sets)
+    token_point_cm,                a run with the token point head (TOKEN_POINT_WEIGHT > 0): its own per-patch error
+    token_layout_cm_objects[_true_share]  on the held-out sets (cm), and each object's centroid per view read from its
+                                   pooled output (divided by the segmentation head's class shares, or by the true
+                                   ones), beside the trivial row's (the all-zero guess; each class's mean centroid)
     probe_err_cm                   the projector-shaped probe (policy/backbones/probe.py) on the frozen
                                    tokens of the policy's two views, regressing the target's table (x, y),
                                    trained on 2/3 of the scenes, error on the rest; also for the oracle
@@ -212,15 +216,23 @@ def predict(model, scenes: dict, n_classes: int, batch: int = 4) -> dict:
                 for k, v in (("layout", out["layout"]), ("gt_layout", target.layout), ("present", target.present),
                              ("scale", target.scale)):
                     keep.setdefault(k, []).append(v)
+            if "token_points" in out:                                           # a run with the token point head
+                for k, v in (("token_points", out["token_points"].mean(dim=2)), ("gt_class_points", target.class_points),
+                             ("scale_tp", target.scale)):
+                    keep.setdefault(k, []).append(v)
     return {k: (np.concatenate(v) if k == "tokens" else torch.cat(v)) for k, v in keep.items()}
 
 
 def measure(pred: dict, view_names: np.ndarray) -> dict:
-    from policy.backbones.pretraining import camera_metrics, depth_metrics, layout_metrics, seg_metrics
+    from policy.backbones.pretraining import camera_metrics, depth_metrics, layout_metrics, seg_metrics, token_point_metrics
     m = {**depth_metrics(pred["depth"], pred["gt_depth"], pred["valid"]), **camera_metrics(pred["pose"], pred["gt_pose"]),
          **seg_metrics(pred["seg"], pred["gt_seg"])}
     if "layout" in pred:
         m.update(layout_metrics(pred["layout"], pred["gt_layout"], pred["present"], pred["scale"]))
+    if "gt_class_points" in pred:          # the token point head's own read of held-out scenes (or the trivial row's guess)
+        H, W = pred["gt_depth"].shape[-2:]
+        m.update(token_point_metrics(pred.get("token_points"), pred["seg"], pred["gt_class_points"], pred["gt_seg"],
+                                     pred["scale_tp"], H * W // pred["gt_seg"].shape[2], guess=pred.get("centroid_guess")))
     per_view = {}
     for name in sorted(set(view_names.reshape(-1)) - {"wrist"}):
         sel = view_names == name                           # [N, S]
@@ -324,6 +336,8 @@ def run(cfg: BackboneEvalConfig) -> Path:
         tpred.update({k: pred[k] for k in ("gt_layout", "present", "scale")})
     else:
         tpred.pop("layout")
+    if "gt_class_points" in pred:          # the token points' trivial row: the all-zero guess; each class's mean centroid
+        tpred.update({k: pred[k] for k in ("gt_class_points", "scale_tp")}, centroid_guess=triv["layout"])
     result["trivial"] = {**measure(tpred, scenes["views"]), "probe_err_cm": result["model"]["probe_mean_cm"],
                          "note": "mean depth map and mean relative camera per view slot, commonest class per patch, "
                                  "of the pretraining sets; its probe_err_cm is the mean target position's"}

@@ -264,6 +264,41 @@ def test_token_point_targets_are_each_class_s_share_times_its_mean_point_per_pat
     assert float(cp.abs().sum()) > 0
 
 
+def test_token_point_metrics_read_each_object_s_centroid_from_the_pooled_head():
+    """token_point_metrics on made-up truth: the truth itself reads 0 cm; a head off by share x d on one object's
+    channels reads |d| / scale (x 100) as that object's centroid error with the true shares and with a confident
+    segmentation head; the all-zero guess's per-patch error is the truth's own norm; a class-mean guess is measured
+    over the same object class-views."""
+    from policy.backbones.pretraining import class_points, patch_fractions, token_point_metrics
+    g = torch.Generator().manual_seed(3)
+    N, S, P, h, w, n = 2, 2, 4, 3, 3, 5
+    pts = torch.randn(N, S, h * P, w * P, 3, generator=g)
+    seg = torch.zeros(N, S, h * P, w * P, dtype=torch.long)
+    seg[..., :5, :6] = 3                                   # one object (class 3) in every view, 30 pixels
+    seg[..., 8:, 8:] = 1                                   # the robot: never measured
+    valid = torch.ones_like(seg, dtype=torch.bool)
+    cp, frac = class_points(pts, valid, seg, n, P), patch_fractions(seg, n, P)
+    scale = torch.tensor([2.0, 0.5])
+    logits = torch.log(frac.clamp(min=1e-9))               # a segmentation head sure of the true shares
+    m0 = token_point_metrics(cp, logits, cp, frac, scale, P * P)
+    assert m0["token_point_cm"] == 0 and m0["token_layout_cm_objects_true_share"] < 1e-9 and m0["token_layout_cm_objects"] < 1e-6
+    d = torch.tensor([0.03, -0.04, 0.0])                   # |d| = 0.05 scene units
+    off = cp.clone()
+    off[..., 3, :] += frac[..., 3, None] * d
+    m = token_point_metrics(off, logits, cp, frac, scale, P * P)
+    want = float(np.mean([0.05 / 2.0 * 100] * S + [0.05 / 0.5 * 100] * S))     # 2.5 cm and 10 cm, two views each
+    assert abs(m["token_layout_cm_objects_true_share"] - want) < 1e-6 and abs(m["token_layout_cm_objects"] - want) < 1e-4
+    assert m["token_point_cm"] > 0
+    zero = token_point_metrics(None, None, cp, frac, scale, P * P)
+    obj = frac[..., 2:].sum(-1) > 0
+    norms = cp[..., 2:, :].double().norm(dim=-1).sum(-1) / scale.double()[:, None, None] * 100
+    assert abs(zero["token_point_cm"] - float(norms[obj].mean())) < 1e-9 and "token_layout_cm_objects" not in zero
+    guess = torch.zeros(N, S, n, 3)
+    truth3 = cp[..., 3, :].double().sum(2) / frac[..., 3].double().sum(2)[..., None]   # class 3's centroid per view
+    g_ = token_point_metrics(None, None, cp, frac, scale, P * P, guess=guess)
+    assert abs(g_["token_layout_cm_objects"] - float((truth3.norm(dim=-1) / scale.double()[:, None] * 100).mean())) < 1e-9
+
+
 def test_the_token_point_head_learns_saves_and_resumes_exactly(sets_dir, tmp_path):
     """TOKEN_POINT_WEIGHT > 0 builds the per-token class-weighted point head, zero at the start (its first loss is
     the all-zero guess's): over 30 steps its loss falls below 0.85x of that (measured 0.66x); a stop and a rerun
@@ -438,6 +473,17 @@ def test_backbone_eval_writes_every_row_and_key(sets_dir, tmp_path):
     for row in ("model", "trivial"):
         assert 0 < lay[row]["layout_cm_objects"] < 1000 and 0 < lay[row]["layout_cm"] < 1000, (row, lay[row])
     assert lay["model"]["layout_cm"] != lay["trivial"]["layout_cm"]
+    # a run with the token point head: its own held-out per-patch and centroid errors, beside the trivial row's
+    tp_dir = tmp_path / "backbones" / "tiny-tokpt"
+    Pretrainer(PretrainSpec(config="vggt-tiny", steps=4, batch=2, val_sets=0, log_every=2, token_point_weight=1.0),
+               load_sets(sets_dir, 4), tp_dir, progress=False).run()
+    tp = json.loads(run(BackboneEvalConfig(backbone=str(tp_dir), n=3, workers=1, data=str(sets_dir),
+                                           artifacts=str(tmp_path), progress=False)).read_text())
+    tkeys = ("token_point_cm", "token_layout_cm_objects", "token_layout_cm_objects_true_share")
+    for row in ("model", "trivial"):
+        assert all(0 < tp[row][k] < 1000 for k in tkeys), (row, tp[row])
+    assert tp["model"]["token_point_cm"] != tp["trivial"]["token_point_cm"]
+    assert all("token_point_cm" not in lay[row] for row in ("model", "trivial"))
     # a scene file of another oracle version (the layout of its tokens differs) is made again, the rest kept
     from pipeline.backbone_eval import held_out_scenes, load_scenes
     cfg = BackboneEvalConfig(backbone=str(run_dir), n=3, workers=1, artifacts=str(tmp_path), progress=False)

@@ -529,10 +529,49 @@ def token_point_loss(pred: torch.Tensor, target: Target, object_weight: float = 
     w = patch_weights(target.seg, object_weight)                           # [B, S, hw]
     loss = (w * per_patch).sum() / w.sum()
     with torch.no_grad():
-        err = diff[..., 2:, :].norm(dim=-1).sum(-1).mean(dim=2) / target.scale[:, None, None] * 100   # [B, S, hw]
-        m = target.seg[..., 2:].sum(-1) > 0
-        cm = err[m].mean() if m.any() else torch.tensor(math.nan)
-    return loss, {"token_point_cm": float(cm)}
+        cm = token_point_cm(diff, target.seg, target.scale)
+    return loss, {"token_point_cm": cm}
+
+
+def token_point_cm(diff: torch.Tensor, frac: torch.Tensor, scale: torch.Tensor) -> float:
+    """diff [B, S, (L,) hw, n, 3] (prediction - class_points; L layers: their mean error), frac [B, S, hw, n] patch
+    class fractions, scale [B]: the mean per-patch error of the objects' channels (classes >= 2, summed) on patches
+    that show an object, in cm."""
+    err = diff[..., 2:, :].double().norm(dim=-1).sum(-1)
+    err = (err.mean(dim=2) if err.dim() == 4 else err) / scale[:, None, None].double() * 100   # [B, S, hw]
+    m = frac[..., 2:].sum(-1) > 0
+    return float(err[m].mean()) if m.any() else math.nan
+
+
+def view_centroids(points: torch.Tensor, share: torch.Tensor) -> torch.Tensor:
+    """points [N, S, hw, n, 3] class-weighted points per patch (class_points' form), share [N, S, hw, n] each
+    class's share of each patch -> [N, S, n, 3]: each class's centroid in each view (sum of points / sum of shares)."""
+    return points.double().sum(2) / share.double().sum(2).clamp(min=1e-6)[..., None]
+
+
+def token_point_metrics(pred: torch.Tensor | None, seg_logits: torch.Tensor | None, class_pts: torch.Tensor,
+                        frac: torch.Tensor, scale: torch.Tensor, patch_pixels: int,
+                        guess: torch.Tensor | None = None) -> dict:
+    """What the token point head says of held-out scenes (pred [N, S, hw, n, 3], the stored layers' mean; None: the
+    all-zero guess), against the truth class_pts [N, S, hw, n, 3] and frac [N, S, hw, n] (patches of patch_pixels
+    pixels), scale [N]: `token_point_cm`
+    (token_point_loss's part); and each object's centroid per view read from the pooled head, in cm, over the
+    class-views that show >= LAYOUT_MIN_PIXELS pixels of it: `token_layout_cm_objects` with the shares the model's
+    segmentation head gives (the model alone), `token_layout_cm_objects_true_share` with the true shares (the where
+    without the which). `guess` [N, S, n, 3]: a centroid guess in place of the head's (the trivial row)."""
+    truth = view_centroids(class_pts, frac)
+    shown = frac.sum(2) * patch_pixels >= LAYOUT_MIN_PIXELS                 # [N, S, n]
+    shown[..., :2] = False                                                   # objects only: not the scene, not the robot
+    cm = lambda xyz: float(((xyz.double() - truth).norm(dim=-1) / scale.double()[:, None, None] * 100)[shown].mean()) \
+        if shown.any() else math.nan
+    if pred is None:
+        out = {"token_point_cm": token_point_cm(-class_pts, frac, scale)}
+        if guess is not None:
+            out["token_layout_cm_objects"] = out["token_layout_cm_objects_true_share"] = cm(guess)
+        return out
+    return {"token_point_cm": token_point_cm(pred - class_pts, frac, scale),
+            "token_layout_cm_objects": cm(view_centroids(pred, torch.softmax(seg_logits.double(), dim=-1))),
+            "token_layout_cm_objects_true_share": cm(view_centroids(pred, frac))}
 
 
 def total_loss(out: dict, target: Target, seg_weight: float, point_weight: float = 0.0,
