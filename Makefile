@@ -89,6 +89,7 @@ POINT_WEIGHT ?=
 LAYOUT_WEIGHT ?=
 LAYOUT_WIDTH ?=
 TOKEN_POINT_WEIGHT ?=
+TOKEN_POINT_GROUPS ?=
 DEPTH_HEAD ?=
 INIT_FROM ?=
 FREEZE_AGGREGATOR ?=
@@ -115,7 +116,7 @@ help:
 	@echo "make views                       contact sheet of every named view (docs/views.png)"
 	@echo "make bench                       benchmarks (simulator wrapper overhead, backbone speed)"
 	@echo "make pretrain-data [SUITES=spatial,object,goal,long|calvin] [EPISODES=4] [WORKERS=2] [DATA=dir] [IMAGE_SIZE=126]   multi-view LIBERO (or CALVIN) sets (RGB, depth, segmentation, cameras); the learning check's tasks held out"
-	@echo "make pretrain-backbone [CONFIG=vggt-s|vggt-m|vggt-tiny] [STEPS=3000] [BATCH=4] [NAME=..] [SEG_WEIGHT=1] [SEG_OBJECT_WEIGHT=1] [POINT_WEIGHT=0] [LAYOUT_WEIGHT=0] [LAYOUT_WIDTH=256] [TOKEN_POINT_WEIGHT=0] [DEPTH_HEAD=dpt|patch] [INIT_FROM=aggregator file] [FREEZE_AGGREGATOR=1] [PRECISION=fp32|bf16] [BUDGET_S=..]   pretrain a small VGGT on them (data first when missing; resumes)"
+	@echo "make pretrain-backbone [CONFIG=vggt-s|vggt-m|vggt-tiny] [STEPS=3000] [BATCH=4] [NAME=..] [SEG_WEIGHT=1] [SEG_OBJECT_WEIGHT=1] [POINT_WEIGHT=0] [LAYOUT_WEIGHT=0] [LAYOUT_WIDTH=256] [TOKEN_POINT_WEIGHT=0] [TOKEN_POINT_GROUPS=classes|roles] [DEPTH_HEAD=dpt|patch] [INIT_FROM=aggregator file] [FREEZE_AGGREGATOR=1] [PRECISION=fp32|bf16] [BUDGET_S=..]   pretrain a small VGGT on them (data first when missing; resumes)"
 	@echo "make backbone-eval BACKBONE=<run folder> [VIEWS=unseen_left,unseen_right,unseen_high] [N=40]   depth, camera, segmentation and probe errors on held-out scenes and cameras"
 	@echo "make gpu-check [OUT=dir] [BUDGET_S=480]   the one prepared GPU check (backbone, features, train, eval; GPU_CHECK_DRY=1: on the CPU, tiny, < 5 min)"
 	@echo "make demos SUITE=object [TASKS=0,3] [N=50] [SEED=0] [WORKERS=2] [NOISE=0.0] [PLACEMENT=fixed|sampled|wide]   scripted-expert demos"
@@ -268,7 +269,7 @@ pretrain-data: setup
 	$(PY) -m pipeline pretrain-data $(PRETRAIN_DATA_ARGS)
 
 pretrain-backbone: setup
-	$(PY) -m pipeline pretrain-backbone $(PRETRAIN_DATA_ARGS) $(call opt,config,$(CONFIG)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,name,$(NAME)) $(call opt,seg-weight,$(SEG_WEIGHT)) $(call opt,seg-object-weight,$(SEG_OBJECT_WEIGHT)) $(call opt,point-weight,$(POINT_WEIGHT)) $(call opt,layout-weight,$(LAYOUT_WEIGHT)) $(call opt,layout-width,$(LAYOUT_WIDTH)) $(call opt,token-point-weight,$(TOKEN_POINT_WEIGHT)) $(call opt,depth-head,$(DEPTH_HEAD)) $(call opt,init-from,$(INIT_FROM)) $(call opt,freeze-aggregator,$(FREEZE_AGGREGATOR)) $(call opt,precision,$(PRECISION)) $(call opt,budget-s,$(BUDGET_S))
+	$(PY) -m pipeline pretrain-backbone $(PRETRAIN_DATA_ARGS) $(call opt,config,$(CONFIG)) $(call opt,steps,$(STEPS)) $(call opt,batch,$(BATCH)) $(call opt,lr,$(LR)) $(call opt,name,$(NAME)) $(call opt,seg-weight,$(SEG_WEIGHT)) $(call opt,seg-object-weight,$(SEG_OBJECT_WEIGHT)) $(call opt,point-weight,$(POINT_WEIGHT)) $(call opt,layout-weight,$(LAYOUT_WEIGHT)) $(call opt,layout-width,$(LAYOUT_WIDTH)) $(call opt,token-point-weight,$(TOKEN_POINT_WEIGHT)) $(call opt,token-point-groups,$(TOKEN_POINT_GROUPS)) $(call opt,depth-head,$(DEPTH_HEAD)) $(call opt,init-from,$(INIT_FROM)) $(call opt,freeze-aggregator,$(FREEZE_AGGREGATOR)) $(call opt,precision,$(PRECISION)) $(call opt,budget-s,$(BUDGET_S))
 
 backbone-eval: setup
 	$(PY) -m pipeline backbone-eval $(call opt,backbone,$(BACKBONE)) $(call opt,views,$(VIEWS)) $(call opt,n,$(N)) $(call opt,data,$(DATA)) $(call opt,workers,$(WORKERS)) $(call opt,out,$(OUT))

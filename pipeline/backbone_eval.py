@@ -220,7 +220,10 @@ def predict(model, scenes: dict, n_classes: int, batch: int = 4) -> dict:
                 for k, v in (("token_points", out["token_points"].mean(dim=2)), ("gt_class_points", target.class_points),
                              ("scale_tp", target.scale)):
                     keep.setdefault(k, []).append(v)
-    return {k: (np.concatenate(v) if k == "tokens" else torch.cat(v)) for k, v in keep.items()}
+    pred = {k: (np.concatenate(v) if k == "tokens" else torch.cat(v)) for k, v in keep.items()}
+    if "token_points" in pred:
+        pred["token_roles"] = pred["token_points"].shape[-2] != n_classes     # a head of the 3 roles
+    return pred
 
 
 def measure(pred: dict, view_names: np.ndarray) -> dict:
@@ -232,7 +235,8 @@ def measure(pred: dict, view_names: np.ndarray) -> dict:
     if "gt_class_points" in pred:          # the token point head's own read of held-out scenes (or the trivial row's guess)
         H, W = pred["gt_depth"].shape[-2:]
         m.update(token_point_metrics(pred.get("token_points"), pred["seg"], pred["gt_class_points"], pred["gt_seg"],
-                                     pred["scale_tp"], H * W // pred["gt_seg"].shape[2], guess=pred.get("centroid_guess")))
+                                     pred["scale_tp"], H * W // pred["gt_seg"].shape[2], guess=pred.get("centroid_guess"),
+                                     roles=pred["token_roles"]))
     per_view = {}
     for name in sorted(set(view_names.reshape(-1)) - {"wrist"}):
         sel = view_names == name                           # [N, S]
@@ -337,7 +341,9 @@ def run(cfg: BackboneEvalConfig) -> Path:
     else:
         tpred.pop("layout")
     if "gt_class_points" in pred:          # the token points' trivial row: the all-zero guess; each class's mean centroid
-        tpred.update({k: pred[k] for k in ("gt_class_points", "scale_tp")}, centroid_guess=triv["layout"])
+        tpred.update({k: pred[k] for k in ("gt_class_points", "scale_tp", "token_roles")})
+        if not pred["token_roles"]:
+            tpred["centroid_guess"] = triv["layout"]
     result["trivial"] = {**measure(tpred, scenes["views"]), "probe_err_cm": result["model"]["probe_mean_cm"],
                          "note": "mean depth map and mean relative camera per view slot, commonest class per patch, "
                                  "of the pretraining sets; its probe_err_cm is the mean target position's"}

@@ -232,6 +232,7 @@ class PretrainConfig(PretrainDataConfig):
     layout_weight: float = field(default=0.0, metadata={"help": "weight of the pooled object-layout loss (every class's centroid and presence from each view's pooled tokens, the projector's read-out shape; 0: no layout head)"})
     layout_width: int = field(default=256, metadata={"help": "the layout head's channels per stored layer before pooling (256: the policy's projector's D_conv)"})
     token_point_weight: float = field(default=0.0, metadata={"help": "weight of the per-token class-weighted point loss (each patch token, by one linear map per stored layer, to every class's share of its pixels x their mean 3-D point; 0: no such head)"})
+    token_point_groups: str = field(default="classes", metadata={"help": "the token point head's groups: classes (every class) or roles (the scene, the robot, every object together)"})
     depth_head: str = field(default="dpt", metadata={"help": "depth head: dpt (a smaller DPT, as VGGT's) or patch (a per-patch MLP, the first runs')"})
     precision: str = field(default="fp32", metadata={"help": "fp32 or bf16 (autocast; `make bench-pretrain` measures both)"})
     freeze_aggregator: bool = field(default=False, metadata={"help": "train the heads only on the frozen random init (the baseline of make backbone-eval)"})
@@ -257,6 +258,9 @@ def pretrain(cfg: PretrainConfig) -> Path:
     for name in ("seg_weight", "point_weight", "layout_weight", "token_point_weight"):
         if not getattr(cfg, name) >= 0:
             raise ValueError(f"{name.replace('_', '-')} {getattr(cfg, name)!r}: a loss weight must be >= 0")
+    from policy.backbones.pretraining import TOKEN_POINT_GROUPS
+    if cfg.token_point_groups not in TOKEN_POINT_GROUPS:
+        raise ValueError(f"token-point-groups {cfg.token_point_groups!r}: unknown; valid: {', '.join(TOKEN_POINT_GROUPS)}")
     if cfg.layout_width < 1:
         raise ValueError(f"layout-width {cfg.layout_width!r}: must be >= 1 (channels per layer)")
     if not cfg.seg_object_weight >= 1:
@@ -271,7 +275,7 @@ def pretrain(cfg: PretrainConfig) -> Path:
     spec = PretrainSpec(config=cfg.config, steps=cfg.steps, batch=cfg.batch, views=cfg.views, lr=cfg.lr,
                         seg_weight=cfg.seg_weight, seg_object_weight=cfg.seg_object_weight, point_weight=cfg.point_weight,
                         layout_weight=cfg.layout_weight, layout_width=cfg.layout_width,
-                        token_point_weight=cfg.token_point_weight, depth_head=cfg.depth_head, seed=cfg.seed, precision=cfg.precision,
+                        token_point_weight=cfg.token_point_weight, token_point_groups=cfg.token_point_groups, depth_head=cfg.depth_head, seed=cfg.seed, precision=cfg.precision,
                         freeze_aggregator=cfg.freeze_aggregator, init_from=cfg.init_from, save_every=cfg.save_every, val_every=cfg.val_every)
     out = run_dir(cfg)
     print(f"pretrain-backbone: {cfg.config}, {len(sets)} sets of {cfg.views} views from {folder}, {cfg.steps} steps "

@@ -328,6 +328,40 @@ def test_the_token_point_head_learns_saves_and_resumes_exactly(sets_dir, tmp_pat
         Pretrainer(replace(spec(), token_point_weight=0.0), sets, b, progress=False).run()
 
 
+def test_token_points_of_the_three_roles_are_the_classes_summed_and_their_head_learns(sets_dir, tmp_path):
+    """TOKEN_POINT_GROUPS=roles: the truth is the scene's, the robot's and every object's together (class_points of
+    the seg with classes >= 2 merged, exactly); the head has 3 groups, its loss falls below 0.85x of the all-zero
+    guess's in 30 steps; load_pretrained rebuilds it; a resume with the classes is refused; the held-out read
+    of the exact truth is 0 cm."""
+    import json
+    from dataclasses import replace
+
+    from policy.backbones.pretrain_run import PretrainSpec, Pretrainer, load_pretrained, load_sets
+    from policy.backbones.pretraining import class_points, patch_fractions, role_groups, token_point_metrics
+    g = torch.Generator().manual_seed(2)
+    pts = torch.randn(2, 2, 6, 6, 3, generator=g)
+    seg = torch.randint(0, 7, (2, 2, 6, 6), generator=g)
+    valid = torch.rand(2, 2, 6, 6, generator=g) > 0.2
+    merged = class_points(pts, valid, seg.clamp(max=2), 3, 3)
+    assert torch.allclose(role_groups(class_points(pts, valid, seg, 7, 3), -2), merged, atol=1e-6)
+    frac = patch_fractions(seg, 7, 3)
+    assert torch.allclose(role_groups(frac, -1), patch_fractions(seg.clamp(max=2), 3, 3))
+    cp = class_points(pts, valid, seg, 7, 3)
+    m = token_point_metrics(merged, torch.log(frac.clamp(min=1e-9)), cp, frac, torch.ones(2), 9, roles=True)
+    assert m["token_point_cm"] < 1e-4 and m["token_layout_cm_objects_true_share"] < 1e-4     # float32 sums
+    sets = load_sets(sets_dir, 4)
+    spec = PretrainSpec(config="vggt-tiny", steps=30, batch=2, lr=2e-3, warmup=5, val_sets=0, save_every=1000,
+                        log_every=1, depth_head="patch", token_point_weight=1.0, token_point_groups="roles")
+    Pretrainer(spec, sets, tmp_path / "r", progress=False).run()
+    rows = [json.loads(ln) for ln in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    first, last = np.mean([r["token_point"] for r in rows[:3]]), np.mean([r["token_point"] for r in rows[-8:]])
+    assert last < 0.85 * first, (first, last)
+    model, sp = load_pretrained(tmp_path / "r")
+    assert sp.token_point_groups == "roles" and model.token_point_head.maps[0].out_features == 9
+    with pytest.raises(ValueError, match="token_point_groups 'roles' of the run there differs from 'classes'"):
+        Pretrainer(replace(spec, token_point_groups="classes", steps=31), sets, tmp_path / "r", progress=False).run()
+
+
 def test_the_object_weighted_segmentation_loss_weighs_object_patches_and_is_plain_at_1():
     """SEG_OBJECT_WEIGHT=w: a weighted mean of the patches' cross-entropies, a patch weighing 1 + (w - 1) x its
     object pixels' fraction. At w = 1 the loss is the plain mean, bit for bit (the runs before the option);
@@ -549,6 +583,7 @@ def test_features_feed_a_pretrained_backbone_the_size_it_learnt_at(tmp_path):
     (["pretrain-backbone", "--point-weight", "-1"], "point-weight -1.0: a loss weight must be >= 0"),
     (["pretrain-backbone", "--layout-weight", "-2"], "layout-weight -2.0: a loss weight must be >= 0"),
     (["pretrain-backbone", "--token-point-weight", "-1"], "token-point-weight -1.0: a loss weight must be >= 0"),
+    (["pretrain-backbone", "--token-point-groups", "objects"], "token-point-groups 'objects': unknown; valid: classes, roles"),
     (["pretrain-backbone", "--layout-width", "0"], "layout-width 0: must be >= 1"),
     (["pretrain-backbone", "--seg-object-weight", "0.5"], "seg-object-weight 0.5: must be >= 1 (1: every patch alike)"),
     (["pretrain-data", "--suites", "robocasa"], "suite 'robocasa': pretraining sets come from LIBERO or CALVIN"),

@@ -50,6 +50,7 @@ class PretrainSpec:
     layout_weight: float = 0.0  # the pooled object-layout objective (pretraining.LayoutHead); > 0 builds its head
     layout_width: int = 256     # the layout head's channels per layer (the policy's projector's D_conv; runs before the option: 64)
     token_point_weight: float = 0.0   # the per-token class-weighted point objective (pretraining.TokenPointHead); > 0 builds its head
+    token_point_groups: str = "classes"   # its groups: every class, or the 3 roles (scene, robot, the objects together)
     depth_head: str = "dpt"     # pretraining.DEPTH_HEADS; runs before the option have "patch" (load_pretrained)
     seed: int = 0
     precision: str = "fp32"
@@ -155,15 +156,20 @@ def autocast(precision: str, device: torch.device | str = "cpu"):
     return contextlib.nullcontext()
 
 
+def head_options(spec: PretrainSpec) -> dict:
+    """The PretrainModel options a spec's heads need (the same at a run's start and when it is loaded)."""
+    return {"depth_head": spec.depth_head, "point_head": spec.point_weight > 0,
+            "layout_width": spec.layout_width if spec.layout_weight > 0 else 0,
+            "token_points": spec.token_point_weight > 0, "token_point_groups": spec.token_point_groups}
+
+
 def build_model(spec: PretrainSpec) -> PretrainModel:
     """The model at its initialisation: the aggregator from the project's seeded random weights (as
     `random:<config>` builds it), the heads from torch's seeded init."""
     from .loading import random_state_dict
     cfg = CONFIGS[spec.config]
     torch.manual_seed(spec.init_seed)
-    model = PretrainModel(cfg, spec.n_classes, freeze_aggregator=spec.freeze_aggregator, depth_head=spec.depth_head,
-                          point_head=spec.point_weight > 0, layout_width=spec.layout_width if spec.layout_weight > 0 else 0,
-                          token_points=spec.token_point_weight > 0)
+    model = PretrainModel(cfg, spec.n_classes, freeze_aggregator=spec.freeze_aggregator, **head_options(spec))
     if spec.init_from:      # fine-tune, or (with freeze_aggregator) train new heads on a pretrained aggregator
         from safetensors.torch import load_file
         path = Path(spec.init_from)
@@ -197,8 +203,8 @@ class Pretrainer:
     def check_resumable(self, saved: dict) -> None:
         mine, theirs = asdict(self.spec), saved["spec"]
         old = {"depth_head": "patch", "init_from": "", "point_weight": 0.0, "seg_object_weight": 1.0, "layout_weight": 0.0, "layout_width": 64,
-               "token_point_weight": 0.0}  # what runs before these options had
-        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "seg_object_weight", "point_weight", "layout_weight", "layout_width", "token_point_weight", "depth_head", "freeze_aggregator",
+               "token_point_weight": 0.0, "token_point_groups": "classes"}  # what runs before these options had
+        for key in ("config", "batch", "views", "lr", "seed", "seg_weight", "seg_object_weight", "point_weight", "layout_weight", "layout_width", "token_point_weight", "token_point_groups", "depth_head", "freeze_aggregator",
                     "data_digest", "init_seed", "init_from"):
             if mine[key] != theirs.get(key, old.get(key)):
                 raise ValueError(f"{self.out / STATE}: {key} {theirs.get(key)!r} of the run there differs from "
@@ -321,9 +327,7 @@ def load_pretrained(folder: str | Path) -> tuple[PretrainModel, PretrainSpec]:
                                 f"run `make pretrain-backbone` (it resumes) first")
     saved = torch.load(folder / HEADS, map_location="cpu", weights_only=False)
     spec = PretrainSpec(**{"depth_head": "patch", "layout_width": 64, **saved["spec"]})   # runs before these options
-    model = PretrainModel(CONFIGS[spec.config], spec.n_classes, freeze_aggregator=True, depth_head=spec.depth_head,
-                          point_head=spec.point_weight > 0, layout_width=spec.layout_width if spec.layout_weight > 0 else 0,
-                          token_points=spec.token_point_weight > 0)
+    model = PretrainModel(CONFIGS[spec.config], spec.n_classes, freeze_aggregator=True, **head_options(spec))
     model.load_aggregator(load_file(str(folder / WEIGHTS)))
     missing = model.load_state_dict(saved["heads"], strict=False)
     if missing.unexpected_keys or any(not k.startswith("aggregator.") for k in missing.missing_keys):

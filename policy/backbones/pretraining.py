@@ -40,6 +40,8 @@ Facts: ../shared/docs/pretraining.md (VGGT paper and release). What is kept and 
   classes for roles; `class_points`). Linear in the token and summed over a view's patches it is (each class's
   visible area) x (its centroid), so the projector's pointwise map and average pool can read where each object
   is; the DPT heads leave the where to their convolutions and the layout head to a pooled map trained once per set.
+  `token_point_groups="roles"`: three groups instead of the classes, the scene, the robot and every object
+  together (`role_groups`): the where of "an object" without the which, trained on every object patch of every set.
 * **Losses**: total = 5 x camera + depth + seg_weight x segmentation + point_weight x points + layout_weight x
   layout (L1 of the present classes' centroids, summed over x y z, + binary cross-entropy of presence) +
   token_point_weight x token points (L1 summed over classes and x y z, per patch, averaged over patches and
@@ -166,6 +168,16 @@ def class_points(points: torch.Tensor, valid: torch.Tensor, seg: torch.Tensor, n
     pts = (tile(points) * tile(valid)[..., None].to(points.dtype)).reshape(-1, 3)
     out = torch.zeros(cls.shape[0] * n_classes, 3, device=points.device, dtype=points.dtype).index_add_(0, idx, pts)
     return out.reshape(B, S, h * w, n_classes, 3) / (patch * patch)
+
+
+TOKEN_POINT_GROUPS = ("classes", "roles")
+
+
+def role_groups(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Classes -> the three roles along dim: the scene (0), the robot (1), every object (classes >= 2) summed.
+    Exact for anything linear in the class indicator (class_points, patch fractions, class probabilities)."""
+    x = x.movedim(dim, -1)
+    return torch.cat([x[..., :2], x[..., 2:].sum(-1, keepdim=True)], dim=-1).movedim(-1, dim)
 
 
 def class_centroids(points: torch.Tensor, valid: torch.Tensor, seg: torch.Tensor, n_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -390,10 +402,13 @@ class PretrainModel(nn.Module):
     the same with or without it)."""
 
     def __init__(self, cfg: VGGTConfig, n_classes: int, freeze_aggregator: bool = False, depth_head: str = "dpt",
-                 point_head: bool = False, layout_width: int = 0, token_points: bool = False):
+                 point_head: bool = False, layout_width: int = 0, token_points: bool = False,
+                 token_point_groups: str = "classes"):
         super().__init__()
         if depth_head not in DEPTH_HEADS:
             raise ValueError(f"unknown depth head {depth_head!r}; valid: {', '.join(DEPTH_HEADS)}")
+        if token_point_groups not in TOKEN_POINT_GROUPS:
+            raise ValueError(f"unknown token point groups {token_point_groups!r}; valid: {', '.join(TOKEN_POINT_GROUPS)}")
         self.cfg = cfg
         self.aggregator = Aggregator(cfg)
         self.layers = tuple(sorted(set(cfg.even4) | {cfg.depth - 1}))
@@ -402,7 +417,8 @@ class PretrainModel(nn.Module):
         self.seg_head = SegHead(cfg, n_classes)
         self.point_head = PointHead(cfg, len(cfg.even4)) if point_head else None
         self.layout_head = LayoutHead(cfg, len(cfg.even4), n_classes, layout_width) if layout_width > 0 else None
-        self.token_point_head = TokenPointHead(cfg, len(cfg.even4), n_classes) if token_points else None
+        self.token_point_head = TokenPointHead(cfg, len(cfg.even4), 3 if token_point_groups == "roles" else n_classes) \
+            if token_points else None
         self.n_classes = n_classes
         self.freeze_aggregator = freeze_aggregator
         if freeze_aggregator:
@@ -521,16 +537,26 @@ def layout_loss(xyz: torch.Tensor, logit: torch.Tensor, target: Target) -> tuple
 
 
 def token_point_loss(pred: torch.Tensor, target: Target, object_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
-    """pred [B, S, L, h*w, n, 3]: L1 summed over classes and x y z per patch, averaged over layers and patches,
-    each patch weighed 1 + (object_weight - 1) x its object pixels' fraction (as seg_loss); `token_point_cm`: the
-    mean per-patch error of the objects' channels (classes >= 2) on patches that show an object, in cm."""
-    diff = pred.float() - target.class_points[:, :, None]                  # [B, S, L, hw, n, 3]
+    """pred [B, S, L, h*w, n, 3] (n: the classes, or the 3 roles: role_groups): L1 summed over classes and x y z per
+    patch, averaged over layers and patches, each patch weighed 1 + (object_weight - 1) x its object pixels'
+    fraction (as seg_loss); `token_point_cm`: the mean per-patch error of the objects' channels (classes >= 2) on
+    patches that show an object, in cm."""
+    diff = pred.float() - token_point_truth(target.class_points, pred.shape[-2])[:, :, None]   # [B, S, L, hw, n, 3]
     per_patch = diff.abs().sum(dim=(-1, -2)).mean(dim=2)                   # [B, S, hw]
     w = patch_weights(target.seg, object_weight)                           # [B, S, hw]
     loss = (w * per_patch).sum() / w.sum()
     with torch.no_grad():
         cm = token_point_cm(diff, target.seg, target.scale)
     return loss, {"token_point_cm": cm}
+
+
+def token_point_truth(class_pts: torch.Tensor, n: int) -> torch.Tensor:
+    """class_points [.., n_classes, 3] in the head's groups: as they are (n = n_classes) or the 3 roles."""
+    if n == class_pts.shape[-2]:
+        return class_pts
+    if n == 3:
+        return role_groups(class_pts, -2)
+    raise ValueError(f"a token point head of {n} groups: neither the {class_pts.shape[-2]} classes nor the 3 roles")
 
 
 def token_point_cm(diff: torch.Tensor, frac: torch.Tensor, scale: torch.Tensor) -> float:
@@ -551,14 +577,19 @@ def view_centroids(points: torch.Tensor, share: torch.Tensor) -> torch.Tensor:
 
 def token_point_metrics(pred: torch.Tensor | None, seg_logits: torch.Tensor | None, class_pts: torch.Tensor,
                         frac: torch.Tensor, scale: torch.Tensor, patch_pixels: int,
-                        guess: torch.Tensor | None = None) -> dict:
+                        guess: torch.Tensor | None = None, roles: bool = False) -> dict:
     """What the token point head says of held-out scenes (pred [N, S, hw, n, 3], the stored layers' mean; None: the
-    all-zero guess), against the truth class_pts [N, S, hw, n, 3] and frac [N, S, hw, n] (patches of patch_pixels
-    pixels), scale [N]: `token_point_cm`
+    all-zero guess; n: the classes, or the 3 roles, as `roles` says), against the truth class_pts [N, S, hw, n_classes,
+    3] and frac [N, S, hw, n_classes] (patches of patch_pixels pixels), scale [N]: `token_point_cm`
     (token_point_loss's part); and each object's centroid per view read from the pooled head, in cm, over the
     class-views that show >= LAYOUT_MIN_PIXELS pixels of it: `token_layout_cm_objects` with the shares the model's
     segmentation head gives (the model alone), `token_layout_cm_objects_true_share` with the true shares (the where
-    without the which). `guess` [N, S, n, 3]: a centroid guess in place of the head's (the trivial row)."""
+    without the which; with roles, "the objects" as one). `guess` [N, S, n, 3]: a centroid guess in place of the
+    head's (the trivial row)."""
+    share = None if seg_logits is None else torch.softmax(seg_logits.double(), dim=-1)
+    if roles:
+        class_pts, frac = role_groups(class_pts, -2), role_groups(frac, -1)
+        share = None if share is None else role_groups(share, -1)
     truth = view_centroids(class_pts, frac)
     shown = frac.sum(2) * patch_pixels >= LAYOUT_MIN_PIXELS                 # [N, S, n]
     shown[..., :2] = False                                                   # objects only: not the scene, not the robot
@@ -570,7 +601,7 @@ def token_point_metrics(pred: torch.Tensor | None, seg_logits: torch.Tensor | No
             out["token_layout_cm_objects"] = out["token_layout_cm_objects_true_share"] = cm(guess)
         return out
     return {"token_point_cm": token_point_cm(pred - class_pts, frac, scale),
-            "token_layout_cm_objects": cm(view_centroids(pred, torch.softmax(seg_logits.double(), dim=-1))),
+            "token_layout_cm_objects": cm(view_centroids(pred, share)),
             "token_layout_cm_objects_true_share": cm(view_centroids(pred, frac))}
 
 
