@@ -213,13 +213,13 @@ def predict(model, scenes: dict, n_classes: int, batch: int = 4) -> dict:
             keep["gt_seg"].append(target.seg)
             keep["tokens"].append(out["tokens"][:, :2][:, :, layers].numpy())   # the policy's two views, even4
             if "layout" in out:                                                 # a run with the layout head
-                for k, v in (("layout", out["layout"]), ("gt_layout", target.layout), ("present", target.present),
-                             ("scale", target.scale)):
+                for k, v in (("layout", out["layout"]), ("gt_layout", target.layout), ("present", target.present)):
                     keep.setdefault(k, []).append(v)
             if "token_points" in out:                                           # a run with the token point head
-                for k, v in (("token_points", out["token_points"].mean(dim=2)), ("gt_class_points", target.class_points),
-                             ("scale_tp", target.scale)):
+                for k, v in (("token_points", out["token_points"].mean(dim=2)), ("gt_class_points", target.class_points)):
                     keep.setdefault(k, []).append(v)
+            if "layout" in out or "token_points" in out:                        # scene units -> metres, for both
+                keep.setdefault("scale", []).append(target.scale)
     pred = {k: (np.concatenate(v) if k == "tokens" else torch.cat(v)) for k, v in keep.items()}
     if "token_points" in pred:
         pred["token_roles"] = pred["token_points"].shape[-2] != n_classes     # a head of the 3 roles
@@ -235,7 +235,7 @@ def measure(pred: dict, view_names: np.ndarray) -> dict:
     if "gt_class_points" in pred:          # the token point head's own read of held-out scenes (or the trivial row's guess)
         H, W = pred["gt_depth"].shape[-2:]
         m.update(token_point_metrics(pred.get("token_points"), pred["seg"], pred["gt_class_points"], pred["gt_seg"],
-                                     pred["scale_tp"], H * W // pred["gt_seg"].shape[2], guess=pred.get("centroid_guess"),
+                                     pred["scale"], H * W // pred["gt_seg"].shape[2], guess=pred.get("centroid_guess"),
                                      roles=pred["token_roles"]))
     per_view = {}
     for name in sorted(set(view_names.reshape(-1)) - {"wrist"}):
@@ -341,7 +341,7 @@ def run(cfg: BackboneEvalConfig) -> Path:
     else:
         tpred.pop("layout")
     if "gt_class_points" in pred:          # the token points' trivial row: the all-zero guess; each class's mean centroid
-        tpred.update({k: pred[k] for k in ("gt_class_points", "scale_tp", "token_roles")})
+        tpred.update({k: pred[k] for k in ("gt_class_points", "scale", "token_roles")})
         if not pred["token_roles"]:
             tpred["centroid_guess"] = triv["layout"]
     result["trivial"] = {**measure(tpred, scenes["views"]), "probe_err_cm": result["model"]["probe_mean_cm"],

@@ -70,13 +70,13 @@ for name, idx in (("train32", tr[:32]), ("val", va)):
 cfg = BackboneEvalConfig(backbone=a.run, n=a.n, workers=1, artifacts=str(artifacts), progress=False)
 scenes = load_scenes(held_out_scenes(cfg))
 pred = predict(model, scenes, spec.n_classes)
-result["held_out"] = read(pred["token_points"], pred["gt_class_points"], pred["gt_seg"], pred["scale_tp"])
+result["held_out"] = read(pred["token_points"], pred["gt_class_points"], pred["gt_seg"], pred["scale"])
 print("held_out", json.dumps(result["held_out"]))
 views = scenes["views"]
 by_view = {}
 for v in sorted(set(views.reshape(-1))):
     sel = torch.as_tensor(views == v)
-    sc = pred["scale_tp"][:, None].expand(*sel.shape)[sel]
+    sc = pred["scale"][:, None].expand(*sel.shape)[sel]
     by_view[v] = read(pred["token_points"][sel][:, None], pred["gt_class_points"][sel][:, None], pred["gt_seg"][sel][:, None], sc)["objects"]
 result["held_out_by_view"] = by_view
 print("by view", json.dumps({v: round(r["ratio"], 3) for v, r in by_view.items()}))
